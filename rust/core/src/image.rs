@@ -1,0 +1,263 @@
+//! Grayscale float images, their pyramids and gradients, and bilinear sampling.
+//!
+//! Intensities are in the 0..255 range of 8-bit images (the photometric thresholds of DSO, such
+//! as the Huber width 9, are in these units). Gradients are central differences,
+//! `∂I/∂x (x, y) = (I(x+1, y) − I(x−1, y)) / 2`, and zero on the one-pixel border.
+
+use crate::error::{Error, Result};
+
+/// A row-major single-channel f32 image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl Image {
+    /// An image from row-major data; every value must be finite.
+    pub fn new(width: usize, height: usize, data: Vec<f32>) -> Result<Self> {
+        if width == 0 || height == 0 {
+            return Err(Error::input(format!("image must not be empty (got {width}x{height})")));
+        }
+        if data.len() != width * height {
+            return Err(Error::input(format!(
+                "image data has {} values but {width}x{height} needs {}",
+                data.len(),
+                width * height
+            )));
+        }
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::input(format!(
+                "image contains NaN or infinity (first at row {}, column {})",
+                i / width,
+                i % width
+            )));
+        }
+        Ok(Image { width, height, data })
+    }
+
+    /// An image from 8-bit data.
+    pub fn from_u8(width: usize, height: usize, data: &[u8]) -> Result<Self> {
+        Image::new(width, height, data.iter().map(|&v| v as f32).collect())
+    }
+
+    pub fn from_fn(width: usize, height: usize, f: impl Fn(usize, usize) -> f32) -> Self {
+        let mut data = Vec::with_capacity(width * height);
+        for y in 0..height {
+            for x in 0..width {
+                data.push(f(x, y));
+            }
+        }
+        Image { width, height, data }
+    }
+
+    #[inline]
+    pub fn at(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.width + x]
+    }
+
+    /// Half resolution by averaging 2×2 blocks (an odd last row or column is dropped).
+    pub fn downsample(&self) -> Image {
+        let (w, h) = (self.width / 2, self.height / 2);
+        let src = &self.data;
+        let sw = self.width;
+        Image::from_fn(w, h, |x, y| {
+            let i = 2 * y * sw + 2 * x;
+            0.25 * (src[i] + src[i + 1] + src[i + sw] + src[i + sw + 1])
+        })
+    }
+
+    /// Central-difference gradients `(gx, gy)`, zero on the border.
+    pub fn gradients(&self) -> (Vec<f32>, Vec<f32>) {
+        let (w, h) = (self.width, self.height);
+        let mut gx = vec![0.0f32; w * h];
+        let mut gy = vec![0.0f32; w * h];
+        if w < 3 || h < 3 {
+            return (gx, gy);
+        }
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                let i = y * w + x;
+                gx[i] = 0.5 * (self.data[i + 1] - self.data[i - 1]);
+                gy[i] = 0.5 * (self.data[i + w] - self.data[i - w]);
+            }
+        }
+        (gx, gy)
+    }
+}
+
+/// One pyramid level: intensity and gradients interleaved as `[I, ∂I/∂x, ∂I/∂y]` per pixel, so a
+/// bilinear lookup touches four contiguous triples.
+#[derive(Debug, Clone)]
+pub struct ImageLevel {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<[f32; 3]>,
+}
+
+impl ImageLevel {
+    pub fn from_image(img: &Image) -> Self {
+        let (gx, gy) = img.gradients();
+        let data = img.data.iter().zip(gx.iter().zip(gy.iter())).map(|(&i, (&x, &y))| [i, x, y]).collect();
+        ImageLevel { width: img.width, height: img.height, data }
+    }
+
+    #[inline]
+    pub fn intensity(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.width + x][0]
+    }
+
+    /// Squared gradient magnitude at an integer pixel.
+    #[inline]
+    pub fn gradient_sq(&self, x: usize, y: usize) -> f32 {
+        let d = self.data[y * self.width + x];
+        d[1] * d[1] + d[2] * d[2]
+    }
+
+    /// The intensity channel as an image.
+    pub fn to_image(&self) -> Image {
+        Image { width: self.width, height: self.height, data: self.data.iter().map(|d| d[0]).collect() }
+    }
+
+    /// True when (u, v) can be sampled bilinearly (all four neighbours exist).
+    #[inline]
+    pub fn can_sample(&self, u: f64, v: f64) -> bool {
+        u >= 0.0 && v >= 0.0 && u < (self.width - 1) as f64 && v < (self.height - 1) as f64
+    }
+
+    /// Bilinear interpolation of `[I, ∂I/∂x, ∂I/∂y]` at (u, v); `None` outside the image.
+    #[inline]
+    pub fn sample(&self, u: f64, v: f64) -> Option<[f64; 3]> {
+        if self.can_sample(u, v) {
+            Some(self.sample_unchecked(u, v))
+        } else {
+            None
+        }
+    }
+
+    /// Bilinear interpolation without the bounds check; the caller guarantees
+    /// `0 ≤ u < width − 1` and `0 ≤ v < height − 1`.
+    #[inline]
+    pub fn sample_unchecked(&self, u: f64, v: f64) -> [f64; 3] {
+        let x0 = u.floor();
+        let y0 = v.floor();
+        let (fx, fy) = (u - x0, v - y0);
+        let i = y0 as usize * self.width + x0 as usize;
+        let w00 = (1.0 - fx) * (1.0 - fy);
+        let w10 = fx * (1.0 - fy);
+        let w01 = (1.0 - fx) * fy;
+        let w11 = fx * fy;
+        let (a, b, c, d) = (self.data[i], self.data[i + 1], self.data[i + self.width], self.data[i + self.width + 1]);
+        let mut out = [0.0; 3];
+        for k in 0..3 {
+            out[k] = w00 * a[k] as f64 + w10 * b[k] as f64 + w01 * c[k] as f64 + w11 * d[k] as f64;
+        }
+        out
+    }
+
+    /// Bilinear interpolation of the intensity only.
+    #[inline]
+    pub fn sample_intensity(&self, u: f64, v: f64) -> Option<f64> {
+        self.sample(u, v).map(|s| s[0])
+    }
+}
+
+/// An image pyramid: level 0 is full resolution, each next level half the size.
+#[derive(Debug, Clone)]
+pub struct Pyramid {
+    pub levels: Vec<ImageLevel>,
+}
+
+/// Most pyramid levels ever used (DSO's coarse-to-fine tracking uses up to 5).
+pub const MAX_PYRAMID_LEVELS: usize = 5;
+
+impl Pyramid {
+    /// Number of levels for an image: halve while both sides are even and the current level has
+    /// more than 5000 pixels, capped at `max_levels` (and at [`MAX_PYRAMID_LEVELS`]).
+    pub fn level_count(width: usize, height: usize, max_levels: usize) -> usize {
+        let cap = max_levels.clamp(1, MAX_PYRAMID_LEVELS);
+        let (mut w, mut h, mut n) = (width, height, 1);
+        while n < cap && w % 2 == 0 && h % 2 == 0 && w * h > 5000 {
+            w /= 2;
+            h /= 2;
+            n += 1;
+        }
+        n
+    }
+
+    pub fn new(image: &Image, max_levels: usize) -> Self {
+        let n = Pyramid::level_count(image.width, image.height, max_levels);
+        let mut levels = Vec::with_capacity(n);
+        let mut current = image.clone();
+        for l in 0..n {
+            if l > 0 {
+                current = current.downsample();
+            }
+            levels.push(ImageLevel::from_image(&current));
+        }
+        Pyramid { levels }
+    }
+
+    pub fn len(&self) -> usize {
+        self.levels.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.levels.is_empty()
+    }
+
+    pub fn level(&self, l: usize) -> &ImageLevel {
+        &self.levels[l]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ramp(w: usize, h: usize) -> Image {
+        Image::from_fn(w, h, |x, y| (3 * x + 7 * y) as f32 + ((x * y) % 5) as f32)
+    }
+
+    #[test]
+    fn level_count_rule() {
+        assert_eq!(Pyramid::level_count(640, 480, 5), 4); // 80x60 has 4800 pixels: stop
+        assert_eq!(Pyramid::level_count(1241, 376, 5), 1); // odd width never halves
+        assert_eq!(Pyramid::level_count(1216, 352, 5), 5);
+        assert_eq!(Pyramid::level_count(100, 50, 5), 1); // 5000 pixels: not more than 5000
+        assert_eq!(Pyramid::level_count(102, 50, 5), 2);
+        assert_eq!(Pyramid::level_count(640, 480, 3), 3);
+    }
+
+    #[test]
+    fn downsample_averages_blocks() {
+        let img = ramp(8, 6);
+        let d = img.downsample();
+        assert_eq!((d.width, d.height), (4, 3));
+        let expect = 0.25 * (img.at(2, 4) + img.at(3, 4) + img.at(2, 5) + img.at(3, 5));
+        assert_eq!(d.at(1, 2), expect);
+    }
+
+    #[test]
+    fn bilinear_sampling_is_exact_on_affine_images() {
+        // On I = 3x + 7y + 2 bilinear interpolation is exact and gradients are (3, 7) inside.
+        let img = Image::from_fn(20, 12, |x, y| (3 * x + 7 * y + 2) as f32);
+        let lvl = ImageLevel::from_image(&img);
+        for &(u, v) in &[(1.25, 1.5), (5.0, 5.0), (17.9, 9.99), (10.5, 2.75)] {
+            let s = lvl.sample(u, v).unwrap();
+            assert!((s[0] - (3.0 * u + 7.0 * v + 2.0)).abs() < 1e-4);
+            assert!((s[1] - 3.0).abs() < 1e-6 && (s[2] - 7.0).abs() < 1e-6);
+        }
+        assert!(lvl.sample(19.0, 3.0).is_none());
+        assert!(lvl.sample(-0.01, 3.0).is_none());
+        assert!(lvl.sample(18.99, 10.99).is_some());
+    }
+
+    #[test]
+    fn rejects_bad_images() {
+        assert!(Image::new(0, 3, vec![]).is_err());
+        assert!(Image::new(2, 2, vec![0.0; 3]).is_err());
+        assert!(Image::new(2, 2, vec![0.0, f32::NAN, 0.0, 0.0]).is_err());
+    }
+}

@@ -1,0 +1,18 @@
+//! # ddso-core
+//!
+//! Direct Sparse Odometry (Engel, Koltun, Cremers, TPAMI 2017) with learned relative-pose priors
+//! (DDSO, Zhao et al., "Deep Direct Visual Odometry"). Pure Rust: this crate knows nothing of
+//! Python; `ddso-python` wraps it as `ddso._core`.
+//!
+//! Modules follow the data flow of the tracker: [`geometry`] and [`camera`] model motion and
+//! projection, [`image`] holds pyramids.
+
+pub mod camera;
+pub mod error;
+pub mod geometry;
+pub mod image;
+
+pub use camera::PinholeCamera;
+pub use error::{Error, Result};
+pub use geometry::{Se3, Sim3, So3};
+pub use image::{Image, ImageLevel, Pyramid};
