@@ -426,23 +426,7 @@ mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    /// Deterministic pseudo-random numbers for tests (no dependency on a rand crate).
-    pub(crate) struct TestRng(u64);
-    impl TestRng {
-        pub fn new(seed: u64) -> Self {
-            TestRng(seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407))
-        }
-        pub fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
-        }
-        pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-            lo + (hi - lo) * self.uniform()
-        }
-        pub fn vec3(&mut self, scale: f64) -> Vector3<f64> {
-            Vector3::new(self.range(-scale, scale), self.range(-scale, scale), self.range(-scale, scale))
-        }
-    }
+    use crate::test_support::TestRng;
 
     /// Matrix exponential by scaling and squaring of a Taylor series: an independent reference.
     fn expm(a: &Matrix4<f64>) -> Matrix4<f64> {

@@ -11,8 +11,17 @@ pub mod camera;
 pub mod error;
 pub mod geometry;
 pub mod image;
+pub mod motion;
+pub mod normal_equations;
+pub mod residual;
+pub mod select;
+pub mod settings;
+pub mod track;
+#[cfg(test)]
+mod test_support;
 
 pub use camera::PinholeCamera;
 pub use error::{Error, Result};
 pub use geometry::{Se3, Sim3, So3};
 pub use image::{Image, ImageLevel, Pyramid};
+pub use settings::Settings;

@@ -1,0 +1,518 @@
+//! The photometric residual of DSO (paper eq. 4) and its exact Jacobians.
+//!
+//! A point hosted in frame h at pixel p with inverse depth ρ is observed in frame t at
+//! `p' = π(R π⁻¹(p + o, 1) + t ρ)` for each offset `o` of the residual pattern. With affine
+//! brightness parameters (a, b) per frame and exposure times e, the residual of one pattern pixel
+//! is
+//!
+//! ```text
+//! r = I_t[p'] − b_t − (e_t e^{a_t}) / (e_h e^{a_h}) · (I_h[p + o] − b_h)
+//! ```
+//!
+//! weighted by the gradient weight `w = c² / (c² + |∇I_h(p + o)|²)` and robustified with the
+//! Huber norm. This one implementation serves the frame tracker (single-pixel pattern on
+//! dilated reference points), the epipolar search of immature points, the initializer and the
+//! window optimizer (8-pixel pattern), so all of them agree on the model.
+//!
+//! Jacobians are exact for the continuous image model whose gradient the sampler returns (with
+//! bilinear sampling of precomputed central-difference gradients, as DSO does, that is the usual
+//! approximation). Pose derivatives are with respect to a left increment of the relative pose
+//! `T_th ← exp(δ) T_th`, translation first.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::camera::PinholeCamera;
+use crate::geometry::Se3;
+use crate::image::ImageLevel;
+
+/// DSO's 8-pixel residual pattern (spread over a 5×5 neighbourhood).
+pub const PATTERN8: [[i32; 2]; 8] = [[0, -2], [-1, -1], [1, -1], [-2, 0], [0, 0], [2, 0], [-1, 1], [0, 2]];
+/// A single-pixel pattern, used by the frame tracker on dilated reference points.
+pub const PATTERN1: [[i32; 2]; 1] = [[0, 0]];
+/// Largest pattern supported.
+pub const MAX_PATTERN: usize = 8;
+
+/// Anything that returns `[I, ∂I/∂u, ∂I/∂v]` at a continuous pixel position.
+pub trait IntensitySampler {
+    fn sample(&self, u: f64, v: f64) -> Option<[f64; 3]>;
+}
+
+impl IntensitySampler for ImageLevel {
+    #[inline]
+    fn sample(&self, u: f64, v: f64) -> Option<[f64; 3]> {
+        ImageLevel::sample(self, u, v)
+    }
+}
+
+/// Affine brightness parameters of one frame: intensities behave like `e^{−a}(I − b)`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AffineBrightness {
+    pub a: f64,
+    pub b: f64,
+}
+
+impl AffineBrightness {
+    pub fn new(a: f64, b: f64) -> Self {
+        AffineBrightness { a, b }
+    }
+}
+
+/// The host → target brightness transfer of eq. 4: `I_t ≈ scale · (I_h − b_h) + b_t`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BrightnessTransfer {
+    pub scale: f64,
+    pub host_b: f64,
+    pub target_b: f64,
+}
+
+impl BrightnessTransfer {
+    /// From the frames' affine parameters and exposure times (use 1.0 when unknown).
+    pub fn new(host: AffineBrightness, host_exposure: f64, target: AffineBrightness, target_exposure: f64) -> Self {
+        BrightnessTransfer {
+            scale: (target.a - host.a).exp() * target_exposure / host_exposure,
+            host_b: host.b,
+            target_b: target.b,
+        }
+    }
+
+    /// The identity transfer.
+    pub fn identity() -> Self {
+        BrightnessTransfer { scale: 1.0, host_b: 0.0, target_b: 0.0 }
+    }
+
+    /// Predicted target intensity of a host intensity.
+    #[inline]
+    pub fn apply(&self, host_intensity: f64) -> f64 {
+        self.scale * (host_intensity - self.host_b) + self.target_b
+    }
+}
+
+/// The robust cost of DSO: Huber norm (×2, so that it is r² inside the threshold) times the
+/// gradient weight.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RobustCost {
+    /// Huber threshold in intensity units (DSO: 9).
+    pub huber: f64,
+    /// Constant c of the gradient weight `c² / (c² + |∇I|²)` (DSO: 50).
+    pub gradient_c: f64,
+}
+
+impl Default for RobustCost {
+    fn default() -> Self {
+        RobustCost { huber: 9.0, gradient_c: 50.0 }
+    }
+}
+
+impl RobustCost {
+    /// Gradient weight of a host pixel with squared gradient `grad_sq`.
+    #[inline]
+    pub fn gradient_weight(&self, grad_sq: f64) -> f64 {
+        let c2 = self.gradient_c * self.gradient_c;
+        c2 / (c2 + grad_sq)
+    }
+
+    /// `(energy, irls_weight)` of a residual with gradient weight `w`: energy
+    /// `w·‖r‖_γ` (Huber ×2) and the weight to use in the normal equations.
+    #[inline]
+    pub fn evaluate(&self, r: f64, w: f64) -> (f64, f64) {
+        let a = r.abs();
+        let hw = if a <= self.huber { 1.0 } else { self.huber / a };
+        (w * hw * r * r * (2.0 - hw), w * hw)
+    }
+}
+
+/// The host side of a point: the pattern's pixel offsets, host intensities and gradient
+/// weights, all fixed once the point exists.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HostPatch {
+    pub u: f64,
+    pub v: f64,
+    pub len: usize,
+    pub offsets: [[f64; 2]; MAX_PATTERN],
+    pub intensity: [f64; MAX_PATTERN],
+    pub weight: [f64; MAX_PATTERN],
+}
+
+impl HostPatch {
+    /// Sample the pattern around (u, v) of a host image. `None` if any pattern pixel falls
+    /// outside the image.
+    pub fn new<S: IntensitySampler>(host: &S, u: f64, v: f64, pattern: &[[i32; 2]], cost: &RobustCost) -> Option<Self> {
+        debug_assert!(pattern.len() <= MAX_PATTERN);
+        let mut patch = HostPatch {
+            u,
+            v,
+            len: pattern.len(),
+            offsets: [[0.0; 2]; MAX_PATTERN],
+            intensity: [0.0; MAX_PATTERN],
+            weight: [0.0; MAX_PATTERN],
+        };
+        for (k, o) in pattern.iter().enumerate() {
+            let (du, dv) = (o[0] as f64, o[1] as f64);
+            let s = host.sample(u + du, v + dv)?;
+            patch.offsets[k] = [du, dv];
+            patch.intensity[k] = s[0];
+            patch.weight[k] = cost.gradient_weight(s[1] * s[1] + s[2] * s[2]);
+        }
+        Some(patch)
+    }
+
+    /// A patch from known values (e.g. a tracker reference point at a coarse level).
+    pub fn single(u: f64, v: f64, intensity: f64, weight: f64) -> Self {
+        let mut p = HostPatch { u, v, len: 1, offsets: [[0.0; 2]; MAX_PATTERN], intensity: [0.0; MAX_PATTERN], weight: [0.0; MAX_PATTERN] };
+        p.intensity[0] = intensity;
+        p.weight[0] = weight;
+        p
+    }
+}
+
+/// Host-to-target geometry precomputed once per frame pair and pyramid level.
+#[derive(Debug, Clone, Copy)]
+pub struct PairGeometry {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+    pub camera: PinholeCamera,
+}
+
+impl PairGeometry {
+    /// From the relative pose `T_th` (host → target) and the camera of the level.
+    pub fn new(t_th: &Se3, camera: &PinholeCamera) -> Self {
+        PairGeometry { rotation: t_th.rotation.matrix(), translation: t_th.translation, camera: *camera }
+    }
+
+    /// Project host pixel (u, v) with inverse depth ρ: `(u', v', ρ')` in the target, where ρ'
+    /// is the inverse depth in the target; `None` behind the target camera.
+    #[inline]
+    pub fn project(&self, u: f64, v: f64, idepth: f64) -> Option<(f64, f64, f64)> {
+        let ray = self.camera.ray(u, v);
+        let q = self.rotation * ray + self.translation * idepth;
+        if q.z <= 1e-9 {
+            return None;
+        }
+        let iz = 1.0 / q.z;
+        Some((self.camera.fx * q.x * iz + self.camera.cx, self.camera.fy * q.y * iz + self.camera.cy, idepth * iz))
+    }
+}
+
+/// One pattern pixel's residual.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PixelResidual {
+    /// `I_t[p'] − transfer(I_h[p])`.
+    pub residual: f64,
+    /// Gradient weight of the host pixel.
+    pub weight: f64,
+    /// Projected position in the target.
+    pub u: f64,
+    pub v: f64,
+    /// Target image gradient at the projected position.
+    pub gradient: [f64; 2],
+    /// Host intensity minus the host offset, `I_h − b_h` (used by the affine Jacobians).
+    pub host_centered: f64,
+}
+
+/// Derivatives of one pattern pixel's residual.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PixelJacobian {
+    /// With respect to a left increment of `T_th`, `(ρ, ω)` ordering.
+    pub pose: [f64; 6],
+    /// With respect to the point's inverse depth in the host.
+    pub idepth: f64,
+    /// With respect to `(a_h, b_h, a_t, b_t)`.
+    pub affine: [f64; 4],
+    /// With respect to `(fx, fy, cx, cy)` of the camera passed in [`PairGeometry`].
+    pub intrinsics: [f64; 4],
+}
+
+/// Why a point could not be evaluated in a target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProjectionFailure {
+    BehindCamera,
+    OutOfImage,
+}
+
+/// The residuals (and optionally Jacobians) of a whole pattern.
+#[derive(Debug, Clone, Copy)]
+pub struct PatchResidual {
+    pub len: usize,
+    pub pixels: [PixelResidual; MAX_PATTERN],
+    pub jacobians: [PixelJacobian; MAX_PATTERN],
+    /// Inverse depth of the pattern centre in the target frame.
+    pub target_idepth: f64,
+    /// Projected pattern centre.
+    pub center: [f64; 2],
+}
+
+impl PatchResidual {
+    /// `(energy, irls_weights)` under a robust cost.
+    pub fn energy(&self, cost: &RobustCost) -> f64 {
+        self.pixels[..self.len].iter().map(|p| cost.evaluate(p.residual, p.weight).0).sum()
+    }
+}
+
+/// Evaluate a host patch with inverse depth `idepth` in a target image. `margin` is the distance
+/// in pixels that projections must keep from the image border. With `JAC`, Jacobians are filled.
+#[inline]
+pub fn evaluate_patch<S: IntensitySampler, const JAC: bool>(
+    geometry: &PairGeometry,
+    target: &S,
+    patch: &HostPatch,
+    idepth: f64,
+    transfer: &BrightnessTransfer,
+    margin: f64,
+) -> Result<PatchResidual, ProjectionFailure> {
+    let cam = &geometry.camera;
+    let (r, t) = (&geometry.rotation, &geometry.translation);
+    let mut out = PatchResidual {
+        len: patch.len,
+        pixels: [PixelResidual::default(); MAX_PATTERN],
+        jacobians: [PixelJacobian::default(); MAX_PATTERN],
+        target_idepth: 0.0,
+        center: [0.0; 2],
+    };
+    for k in 0..patch.len {
+        let (hu, hv) = (patch.u + patch.offsets[k][0], patch.v + patch.offsets[k][1]);
+        let ray = cam.ray(hu, hv);
+        let q = r * ray + t * idepth;
+        if q.z <= 1e-9 {
+            return Err(ProjectionFailure::BehindCamera);
+        }
+        let iz = 1.0 / q.z;
+        let (un, vn) = (q.x * iz, q.y * iz);
+        let (u, v) = (cam.fx * un + cam.cx, cam.fy * vn + cam.cy);
+        if !cam.contains(u, v, margin) {
+            return Err(ProjectionFailure::OutOfImage);
+        }
+        let s = target.sample(u, v).ok_or(ProjectionFailure::OutOfImage)?;
+        let host_centered = patch.intensity[k] - transfer.host_b;
+        let residual = s[0] - transfer.scale * host_centered - transfer.target_b;
+        out.pixels[k] = PixelResidual { residual, weight: patch.weight[k], u, v, gradient: [s[1], s[2]], host_centered };
+        if k == 0 || patch.offsets[k] == [0.0, 0.0] {
+            out.target_idepth = idepth * iz;
+            out.center = [u, v];
+        }
+        if JAC {
+            let (gx, gy) = (s[1], s[2]);
+            let (fx, fy) = (cam.fx, cam.fy);
+            let rho = idepth * iz; // inverse depth in the target
+            // d(u, v)/dδ for a left increment of T_th (DSO paper, eq. 8 ff., written out).
+            let du = [fx * rho, 0.0, -fx * rho * un, -fx * un * vn, fx * (1.0 + un * un), -fx * vn];
+            let dv = [0.0, fy * rho, -fy * rho * vn, -fy * (1.0 + vn * vn), fy * un * vn, fy * un];
+            let mut jac = PixelJacobian::default();
+            for i in 0..6 {
+                jac.pose[i] = gx * du[i] + gy * dv[i];
+            }
+            // d(u, v)/dρ through q = R·ray + t·ρ.
+            let du_drho = fx * (t.x - un * t.z) * iz;
+            let dv_drho = fy * (t.y - vn * t.z) * iz;
+            jac.idepth = gx * du_drho + gy * dv_drho;
+            // Brightness: r = I_t − scale·(I_h − b_h) − b_t with scale ∝ e^{a_t − a_h}.
+            let sh = transfer.scale * host_centered;
+            jac.affine = [sh, transfer.scale, -sh, -1.0];
+            // Intrinsics act on both the host ray and the target projection.
+            let (a, b) = (ray.x, ray.y);
+            let c0: Vector3<f64> = r.column(0).into_owned();
+            let c1: Vector3<f64> = r.column(1).into_owned();
+            // d(u, v)/dq
+            let duq = Vector3::new(fx * iz, 0.0, -fx * un * iz);
+            let dvq = Vector3::new(0.0, fy * iz, -fy * vn * iz);
+            let (du_c0, du_c1) = (duq.dot(&c0), duq.dot(&c1));
+            let (dv_c0, dv_c1) = (dvq.dot(&c0), dvq.dot(&c1));
+            let da_dfx = -a / fx;
+            let da_dcx = -1.0 / fx;
+            let db_dfy = -b / fy;
+            let db_dcy = -1.0 / fy;
+            let du_dfx = un + du_c0 * da_dfx;
+            let dv_dfx = dv_c0 * da_dfx;
+            let du_dfy = du_c1 * db_dfy;
+            let dv_dfy = vn + dv_c1 * db_dfy;
+            let du_dcx = 1.0 + du_c0 * da_dcx;
+            let dv_dcx = dv_c0 * da_dcx;
+            let du_dcy = du_c1 * db_dcy;
+            let dv_dcy = 1.0 + dv_c1 * db_dcy;
+            jac.intrinsics = [
+                gx * du_dfx + gy * dv_dfx,
+                gx * du_dfy + gy * dv_dfy,
+                gx * du_dcx + gy * dv_dcx,
+                gx * du_dcy + gy * dv_dcy,
+            ];
+            out.jacobians[k] = jac;
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::geometry::So3;
+    use nalgebra::Vector6;
+
+    /// A continuous image with an exact gradient: a sum of Gaussian blobs whose amplitudes come
+    /// from a textured pattern, i.e. a smoothed image. Lets finite differences of the residual
+    /// be compared with the analytic Jacobians exactly.
+    pub(crate) struct BlobImage {
+        blobs: Vec<(f64, f64, f64)>,
+        sigma: f64,
+        width: f64,
+        height: f64,
+    }
+
+    impl BlobImage {
+        pub(crate) fn new(width: usize, height: usize, seed: u64) -> Self {
+            let mut rng = crate::test_support::TestRng::new(seed);
+            let mut blobs = Vec::new();
+            let step = 4.0;
+            let mut y = -8.0;
+            while y < height as f64 + 8.0 {
+                let mut x = -8.0;
+                while x < width as f64 + 8.0 {
+                    let amp = 40.0 * (0.13 * x).sin() * (0.07 * y).cos() + rng.range(-30.0, 30.0);
+                    blobs.push((x + rng.range(-1.5, 1.5), y + rng.range(-1.5, 1.5), amp));
+                    x += step;
+                }
+                y += step;
+            }
+            BlobImage { blobs, sigma: 2.5, width: width as f64, height: height as f64 }
+        }
+    }
+
+    impl IntensitySampler for BlobImage {
+        fn sample(&self, u: f64, v: f64) -> Option<[f64; 3]> {
+            if u < 0.0 || v < 0.0 || u > self.width - 1.0 || v > self.height - 1.0 {
+                return None;
+            }
+            let s2 = self.sigma * self.sigma;
+            let mut out = [120.0, 0.0, 0.0];
+            for &(bx, by, a) in &self.blobs {
+                let (dx, dy) = (u - bx, v - by);
+                let d2 = dx * dx + dy * dy;
+                if d2 > 120.0 * s2 {
+                    continue;
+                }
+                let g = a * (-0.5 * d2 / s2).exp();
+                out[0] += g;
+                out[1] -= g * dx / s2;
+                out[2] -= g * dy / s2;
+            }
+            Some(out)
+        }
+    }
+
+    fn residuals(geom: &PairGeometry, img: &BlobImage, patch: &HostPatch, idepth: f64, tr: &BrightnessTransfer) -> Vec<f64> {
+        let p = evaluate_patch::<_, false>(geom, img, patch, idepth, tr, 0.0).expect("projects");
+        p.pixels[..p.len].iter().map(|x| x.residual).collect()
+    }
+
+    fn rel_err(a: f64, b: f64) -> f64 {
+        (a - b).abs() / a.abs().max(b.abs()).max(1e-2)
+    }
+
+    #[test]
+    fn jacobians_match_central_finite_differences() {
+        let (w, h) = (160usize, 120usize);
+        let host = BlobImage::new(w, h, 11);
+        let target = BlobImage::new(w, h, 12);
+        let cam = PinholeCamera::new(140.0, 135.0, 79.3, 60.1, w, h).unwrap();
+        let cost = RobustCost::default();
+        let mut rng = crate::test_support::TestRng::new(5);
+        let mut checked = 0;
+        let mut worst: f64 = 0.0;
+        for _ in 0..60 {
+            let pose = Se3::new(So3::exp(&rng.vec3(0.05)), rng.vec3(0.2));
+            let idepth = rng.range(0.2, 2.0);
+            let (u, v) = (rng.range(30.0, 130.0), rng.range(25.0, 95.0));
+            let host_aff = AffineBrightness::new(rng.range(-0.3, 0.3), rng.range(-10.0, 10.0));
+            let tgt_aff = AffineBrightness::new(rng.range(-0.3, 0.3), rng.range(-10.0, 10.0));
+            let (eh, et) = (rng.range(0.5, 2.0), rng.range(0.5, 2.0));
+            let tr = BrightnessTransfer::new(host_aff, eh, tgt_aff, et);
+            let patch = HostPatch::new(&host, u, v, &PATTERN8, &cost).unwrap();
+            let geom = PairGeometry::new(&pose, &cam);
+            let Ok(res) = evaluate_patch::<_, true>(&geom, &target, &patch, idepth, &tr, 2.0) else { continue };
+            checked += 1;
+            let hstep = 1e-6;
+            let mut check = |name: &str, analytic: &dyn Fn(&PixelJacobian) -> f64, plus: Vec<f64>, minus: Vec<f64>, step: f64| {
+                for k in 0..res.len {
+                    let num = (plus[k] - minus[k]) / (2.0 * step);
+                    let ana = analytic(&res.jacobians[k]);
+                    let e = rel_err(num, ana);
+                    worst = worst.max(e);
+                    assert!(e < 1e-4, "{name} pixel {k}: analytic {ana}, numeric {num}");
+                }
+            };
+            for i in 0..6 {
+                let mut d = Vector6::zeros();
+                d[i] = hstep;
+                let gp = PairGeometry::new(&(Se3::exp(&d) * pose), &cam);
+                let gm = PairGeometry::new(&(Se3::exp(&(-d)) * pose), &cam);
+                check("pose", &|j| j.pose[i], residuals(&gp, &target, &patch, idepth, &tr), residuals(&gm, &target, &patch, idepth, &tr), hstep);
+            }
+            check("idepth", &|j| j.idepth, residuals(&geom, &target, &patch, idepth + hstep, &tr), residuals(&geom, &target, &patch, idepth - hstep, &tr), hstep);
+            let affs = |i: usize, s: f64| {
+                let (mut ha, mut ta) = (host_aff, tgt_aff);
+                match i {
+                    0 => ha.a += s,
+                    1 => ha.b += s,
+                    2 => ta.a += s,
+                    _ => ta.b += s,
+                }
+                BrightnessTransfer::new(ha, eh, ta, et)
+            };
+            for i in 0..4 {
+                check("affine", &|j| j.affine[i], residuals(&geom, &target, &patch, idepth, &affs(i, hstep)), residuals(&geom, &target, &patch, idepth, &affs(i, -hstep)), hstep);
+            }
+            for i in 0..4 {
+                let cams = |s: f64| {
+                    let mut c = cam;
+                    match i {
+                        0 => c.fx += s,
+                        1 => c.fy += s,
+                        2 => c.cx += s,
+                        _ => c.cy += s,
+                    }
+                    PairGeometry::new(&pose, &c)
+                };
+                let step = 1e-5;
+                check("intrinsics", &|j| j.intrinsics[i], residuals(&cams(step), &target, &patch, idepth, &tr), residuals(&cams(-step), &target, &patch, idepth, &tr), step);
+            }
+        }
+        assert!(checked > 40, "only {checked} configurations projected inside the image");
+        assert!(worst < 1e-4);
+    }
+
+    #[test]
+    fn identity_pose_and_transfer_give_zero_residual() {
+        let img = BlobImage::new(100, 80, 3);
+        let cam = PinholeCamera::new(90.0, 90.0, 49.5, 39.5, 100, 80).unwrap();
+        let cost = RobustCost::default();
+        let patch = HostPatch::new(&img, 40.0, 30.0, &PATTERN8, &cost).unwrap();
+        let geom = PairGeometry::new(&Se3::identity(), &cam);
+        let res = evaluate_patch::<_, false>(&geom, &img, &patch, 0.7, &BrightnessTransfer::identity(), 2.0).unwrap();
+        for p in &res.pixels[..8] {
+            assert!(p.residual.abs() < 1e-9);
+        }
+        assert!((res.target_idepth - 0.7).abs() < 1e-12);
+    }
+
+    #[test]
+    fn huber_energy_and_weights() {
+        let c = RobustCost::default();
+        let (e, w) = c.evaluate(3.0, 1.0);
+        assert!((e - 9.0).abs() < 1e-12 && (w - 1.0).abs() < 1e-12);
+        let (e, w) = c.evaluate(-18.0, 0.5);
+        assert!((e - 0.5 * (2.0 * 9.0 * 18.0 - 81.0)).abs() < 1e-9);
+        assert!((w - 0.25).abs() < 1e-12);
+        assert!((c.gradient_weight(0.0) - 1.0).abs() < 1e-12);
+        assert!((c.gradient_weight(2500.0) - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn projection_failures_are_reported() {
+        let img = BlobImage::new(100, 80, 3);
+        let cam = PinholeCamera::new(90.0, 90.0, 49.5, 39.5, 100, 80).unwrap();
+        let patch = HostPatch::new(&img, 40.0, 30.0, &PATTERN8, &RobustCost::default()).unwrap();
+        let tr = BrightnessTransfer::identity();
+        let behind = PairGeometry::new(&Se3::new(So3::identity(), Vector3::new(0.0, 0.0, -5.0)), &cam);
+        assert_eq!(evaluate_patch::<_, false>(&behind, &img, &patch, 1.0, &tr, 2.0).unwrap_err(), ProjectionFailure::BehindCamera);
+        let aside = PairGeometry::new(&Se3::new(So3::identity(), Vector3::new(3.0, 0.0, 0.0)), &cam);
+        assert_eq!(evaluate_patch::<_, false>(&aside, &img, &patch, 1.0, &tr, 2.0).unwrap_err(), ProjectionFailure::OutOfImage);
+    }
+}

@@ -1,0 +1,103 @@
+//! Helpers shared by the unit tests.
+#![cfg(test)]
+
+use nalgebra::Vector3;
+
+/// Deterministic pseudo-random numbers for tests (no dependency on a rand crate).
+pub struct TestRng(u64);
+impl TestRng {
+    pub fn new(seed: u64) -> Self {
+        TestRng(seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407))
+    }
+    pub fn uniform(&mut self) -> f64 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
+    }
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.uniform()
+    }
+    pub fn vec3(&mut self, scale: f64) -> Vector3<f64> {
+        Vector3::new(self.range(-scale, scale), self.range(-scale, scale), self.range(-scale, scale))
+    }
+}
+
+use crate::camera::PinholeCamera;
+use crate::geometry::Se3;
+use crate::image::Image;
+
+/// A textured plane `n·x = d` of a test scene, with two in-plane axes for texture coordinates.
+struct Plane {
+    normal: Vector3<f64>,
+    d: f64,
+    axis_s: Vector3<f64>,
+    axis_t: Vector3<f64>,
+    phase: f64,
+}
+
+/// Smooth multi-scale texture (intensity about 30..200) at plane coordinates (s, t) in metres.
+fn texture(s: f64, t: f64, phase: f64) -> f64 {
+    let mut v = 115.0;
+    let terms = [(1.3, 0.7, 30.0), (3.1, 2.3, 22.0), (6.7, 5.1, 16.0), (11.0, 13.0, 10.0)];
+    for (k, &(fs, ft, a)) in terms.iter().enumerate() {
+        let p = phase + k as f64 * 1.7;
+        v += a * (fs * s + p).sin() * (ft * t - 0.5 * p).cos();
+    }
+    v + 12.0 * ((2.0 * s + 0.8 * t + phase).sin() * 4.0).tanh()
+}
+
+/// A corridor along +z: floor at y = 1.5, ceiling at y = −2.5, walls at x = ±3, an end wall at
+/// z = 40. Camera coordinates: x right, y down, z forward.
+fn corridor() -> Vec<Plane> {
+    let x = Vector3::x();
+    let y = Vector3::y();
+    let z = Vector3::z();
+    vec![
+        Plane { normal: y, d: 1.5, axis_s: x, axis_t: z, phase: 0.0 },
+        Plane { normal: y, d: -2.5, axis_s: x, axis_t: z, phase: 1.0 },
+        Plane { normal: x, d: -3.0, axis_s: z, axis_t: y, phase: 2.0 },
+        Plane { normal: x, d: 3.0, axis_s: z, axis_t: y, phase: 3.0 },
+        Plane { normal: z, d: 40.0, axis_s: x, axis_t: y, phase: 4.0 },
+    ]
+}
+
+/// Ray-trace the corridor seen from a camera with world-to-camera pose `t_cw`, 3×3
+/// supersampled. Returns the image (scaled by `gain`, clamped to 0..255) and the z-depth map.
+pub fn render_corridor(cam: &PinholeCamera, t_cw: &Se3, gain: f64) -> (Image, Vec<f64>) {
+    let planes = corridor();
+    let t_wc = t_cw.inverse();
+    let r = t_wc.rotation.matrix();
+    let o = t_wc.translation;
+    let (w, h) = (cam.width, cam.height);
+    let mut data = vec![0.0f32; w * h];
+    let mut depth = vec![0.0f64; w * h];
+    let trace = |u: f64, v: f64| -> (f64, f64) {
+        let ray_c = cam.ray(u, v);
+        let dir = r * ray_c;
+        let mut best = (f64::INFINITY, 0.0);
+        for p in &planes {
+            let denom = p.normal.dot(&dir);
+            if denom.abs() < 1e-12 {
+                continue;
+            }
+            let lambda = (p.d - p.normal.dot(&o)) / denom;
+            if lambda > 1e-6 && lambda < best.0 {
+                let x = o + dir * lambda;
+                best = (lambda, texture(p.axis_s.dot(&x), p.axis_t.dot(&x), p.phase));
+            }
+        }
+        best
+    };
+    for y in 0..h {
+        for x in 0..w {
+            let mut acc = 0.0;
+            for sy in [-1.0 / 3.0, 0.0, 1.0 / 3.0] {
+                for sx in [-1.0 / 3.0, 0.0, 1.0 / 3.0] {
+                    acc += trace(x as f64 + sx, y as f64 + sy).1;
+                }
+            }
+            data[y * w + x] = ((acc / 9.0) * gain).clamp(0.0, 255.0) as f32;
+            depth[y * w + x] = trace(x as f64, y as f64).0; // ray has z = 1: λ is the z-depth
+        }
+    }
+    (Image { width: w, height: h, data }, depth)
+}

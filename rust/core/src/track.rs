@@ -1,0 +1,583 @@
+//! Coarse-to-fine direct alignment of a new frame to the latest keyframe (DSO paper, section
+//! 4.1 "Frame Management", initial frame tracking).
+//!
+//! The keyframe's sparse inverse-depth points (all active points of the window, projected into
+//! the keyframe) are spread onto every pyramid level — summed into coarser cells and dilated so
+//! that coarse levels see a dense enough map. The new frame's pose relative to the keyframe and
+//! its affine brightness are found by Levenberg-Marquardt on each level, coarse to fine, from
+//! each initial hypothesis in turn until one's RMSE is close to the last frame's.
+
+use nalgebra::{SMatrix, SVector};
+
+use crate::camera::PinholeCamera;
+use crate::error::{Error, Result};
+use crate::geometry::Se3;
+use crate::image::Pyramid;
+use crate::normal_equations::{chunked_reduce, NormalEquations};
+use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost};
+use crate::settings::Settings;
+
+/// Distance in pixels that a projected reference point keeps from the border.
+const PROJECTION_MARGIN: f64 = 2.0;
+
+/// One reference pixel on one level: a single-pixel host patch and its inverse depth.
+#[derive(Debug, Clone)]
+pub struct ReferencePoint {
+    pub patch: HostPatch,
+    pub idepth: f64,
+}
+
+/// The keyframe side of tracking: reference points on every level, the keyframe's brightness
+/// parameters and exposure.
+#[derive(Debug, Clone)]
+pub struct TrackingReference {
+    pub camera: PinholeCamera,
+    pub levels: Vec<Vec<ReferencePoint>>,
+    pub affine: AffineBrightness,
+    pub exposure: f64,
+}
+
+/// A sparse inverse-depth observation in the reference keyframe (level-0 pixel coordinates).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthSample {
+    pub u: f64,
+    pub v: f64,
+    pub idepth: f64,
+    /// Confidence (e.g. the inverse-depth Hessian); samples landing in one cell are averaged
+    /// with these weights.
+    pub weight: f64,
+}
+
+impl TrackingReference {
+    /// Build the per-level reference from the keyframe's pyramid and its depth samples.
+    pub fn new(
+        pyramid: &Pyramid,
+        camera: &PinholeCamera,
+        samples: &[DepthSample],
+        affine: AffineBrightness,
+        exposure: f64,
+        cost: &RobustCost,
+    ) -> Result<Self> {
+        let l0 = pyramid.level(0);
+        camera.check_image_size(l0.width, l0.height)?;
+        let n_levels = pyramid.len();
+        // Level-0 grid of weighted inverse-depth sums.
+        let mut grids: Vec<(usize, usize, Vec<f64>, Vec<f64>)> = Vec::with_capacity(n_levels);
+        let (w0, h0) = (l0.width, l0.height);
+        let mut sum_id = vec![0.0; w0 * h0];
+        let mut sum_w = vec![0.0; w0 * h0];
+        for s in samples {
+            if !(s.idepth.is_finite() && s.idepth > 0.0 && s.weight.is_finite() && s.weight > 0.0) {
+                continue;
+            }
+            let (x, y) = (s.u.round(), s.v.round());
+            if x < 0.0 || y < 0.0 || x >= w0 as f64 || y >= h0 as f64 {
+                continue;
+            }
+            let i = y as usize * w0 + x as usize;
+            sum_id[i] += s.idepth * s.weight;
+            sum_w[i] += s.weight;
+        }
+        grids.push((w0, h0, sum_id, sum_w));
+        // Coarser levels sum their four children (before dilation, so coarse cells average the
+        // real samples).
+        for l in 1..n_levels {
+            let lvl = pyramid.level(l);
+            let (w, h) = (lvl.width, lvl.height);
+            let (pw, _, ref pid, ref pwt) = grids[l - 1];
+            let mut id = vec![0.0; w * h];
+            let mut wt = vec![0.0; w * h];
+            for y in 0..h {
+                for x in 0..w {
+                    let c = 2 * y * pw + 2 * x;
+                    for k in [c, c + 1, c + pw, c + pw + 1] {
+                        id[y * w + x] += pid[k];
+                        wt[y * w + x] += pwt[k];
+                    }
+                }
+            }
+            grids.push((w, h, id, wt));
+        }
+        // Dilate once: diagonal neighbours on the two finest levels, direct neighbours on the
+        // coarser ones, so that every level has a dense enough set of reference pixels.
+        for (l, grid) in grids.iter_mut().enumerate() {
+            let (w, h) = (grid.0, grid.1);
+            let (id, wt) = (grid.2.clone(), grid.3.clone());
+            let neighbours: [(isize, isize); 4] =
+                if l < 2 { [(-1, -1), (1, -1), (-1, 1), (1, 1)] } else { [(-1, 0), (1, 0), (0, -1), (0, 1)] };
+            for y in 1..h.saturating_sub(1) {
+                for x in 1..w.saturating_sub(1) {
+                    let i = y * w + x;
+                    if wt[i] > 0.0 {
+                        continue;
+                    }
+                    for (dx, dy) in neighbours {
+                        let j = (y as isize + dy) as usize * w + (x as isize + dx) as usize;
+                        grid.2[i] += id[j];
+                        grid.3[i] += wt[j];
+                    }
+                }
+            }
+        }
+        let mut levels = Vec::with_capacity(n_levels);
+        for (l, (w, h, id, wt)) in grids.iter().enumerate() {
+            let lvl = pyramid.level(l);
+            let margin = 2usize;
+            let mut points = Vec::new();
+            for y in margin..h.saturating_sub(margin) {
+                for x in margin..w.saturating_sub(margin) {
+                    let i = y * w + x;
+                    if wt[i] <= 0.0 {
+                        continue;
+                    }
+                    let d = lvl.data[i];
+                    let weight = cost.gradient_weight((d[1] * d[1] + d[2] * d[2]) as f64);
+                    points.push(ReferencePoint {
+                        patch: HostPatch::single(x as f64, y as f64, d[0] as f64, weight),
+                        idepth: id[i] / wt[i],
+                    });
+                }
+            }
+            levels.push(points);
+        }
+        Ok(TrackingReference { camera: *camera, levels, affine, exposure })
+    }
+
+    pub fn level_count(&self) -> usize {
+        self.levels.len()
+    }
+}
+
+/// Optical-flow magnitudes of the reference points under the tracked pose, used for keyframe
+/// decisions (DSO: mean squared shift, with and without rotation).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FlowIndicators {
+    /// RMS pixel shift under the full pose.
+    pub full: f64,
+    /// RMS shift from the translation alone (R = I).
+    pub translation: f64,
+    /// RMS shift from the rotation alone (t = 0).
+    pub rotation: f64,
+}
+
+/// The outcome of aligning from one initial hypothesis.
+#[derive(Debug, Clone)]
+pub struct Alignment {
+    /// `T_frame_ref`: maps reference-keyframe coordinates into the new frame's.
+    pub pose: Se3,
+    pub affine: AffineBrightness,
+    /// Final RMSE per level (finest first; `∞` for levels not reached or absent).
+    pub rmse: [f64; 5],
+    /// LM iterations spent per level.
+    pub iterations: [usize; 5],
+    /// Reference points that projected into the frame, per level (at the final estimate).
+    pub points: [usize; 5],
+    /// Fraction of the finest level's residuals above the base cutoff.
+    pub saturated_fraction: f64,
+    pub flow: FlowIndicators,
+    /// The hypothesis was abandoned because a level's RMSE exceeded the abort threshold.
+    pub aborted: bool,
+}
+
+/// Result of tracking a frame over a list of hypotheses.
+#[derive(Debug, Clone)]
+pub struct TrackResult {
+    /// The best alignment found (also when lost, for diagnostics).
+    pub alignment: Alignment,
+    /// Index of the hypothesis that gave it.
+    pub hypothesis: usize,
+    /// Number of hypotheses tried.
+    pub tried: usize,
+    /// No hypothesis gave a trustworthy alignment.
+    pub lost: bool,
+}
+
+/// Coarse-to-fine LM tracker against one reference keyframe.
+#[derive(Debug, Clone)]
+pub struct FrameTracker {
+    settings: Settings,
+    cost: RobustCost,
+    reference: TrackingReference,
+    parallel: bool,
+}
+
+impl FrameTracker {
+    pub fn new(settings: &Settings, reference: TrackingReference) -> Self {
+        let cost = RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c };
+        FrameTracker { settings: settings.clone(), cost, reference, parallel: settings.threads != 1 }
+    }
+
+    pub fn reference(&self) -> &TrackingReference {
+        &self.reference
+    }
+
+    /// Conditioning scales of the 8 parameters (translation, rotation, a, b).
+    fn scales(&self) -> [f64; 8] {
+        let s = &self.settings;
+        let (t, r) = (s.scale_translation, s.scale_rotation);
+        [t, t, t, r, r, r, s.scale_affine_a, s.scale_affine_b]
+    }
+
+    /// Normal equations of one level at a pose, with saturation `cutoff`.
+    fn accumulate(&self, frame: &Pyramid, level: usize, pose: &Se3, affine: AffineBrightness, exposure: f64, cutoff: f64) -> NormalEquations<8> {
+        let cam = self.reference.camera.at_level(level);
+        let geometry = PairGeometry::new(pose, &cam);
+        let transfer = BrightnessTransfer::new(self.reference.affine, self.reference.exposure, affine, exposure);
+        let target = frame.level(level);
+        let scales = self.scales();
+        let cost = self.cost;
+        let (cap_energy, _) = cost.evaluate(cutoff, 1.0);
+        let mut ne = chunked_reduce(
+            &self.reference.levels[level],
+            self.parallel,
+            NormalEquations::<8>::default(),
+            |acc, p| {
+                let Ok(res) = evaluate_patch::<_, true>(&geometry, target, &p.patch, p.idepth, &transfer, PROJECTION_MARGIN) else {
+                    return;
+                };
+                let px = &res.pixels[0];
+                acc.terms += 1;
+                if px.residual.abs() > cutoff {
+                    acc.energy += cap_energy * px.weight;
+                    acc.saturated += 1;
+                    return;
+                }
+                let (e, w) = cost.evaluate(px.residual, px.weight);
+                acc.energy += e;
+                let j = &res.jacobians[0];
+                let row = [
+                    j.pose[0] * scales[0],
+                    j.pose[1] * scales[1],
+                    j.pose[2] * scales[2],
+                    j.pose[3] * scales[3],
+                    j.pose[4] * scales[4],
+                    j.pose[5] * scales[5],
+                    j.affine[2] * scales[6],
+                    j.affine[3] * scales[7],
+                ];
+                acc.add(&row, px.residual, w);
+            },
+            |a, b| a.merge(b),
+        );
+        ne.symmetrize();
+        ne
+    }
+
+    fn flow(&self, pose: &Se3) -> FlowIndicators {
+        let cam = self.reference.camera;
+        let r = pose.rotation.matrix();
+        let t = pose.translation;
+        let (mut full, mut trans, mut rot, mut n) = (0.0, 0.0, 0.0, 0usize);
+        for p in &self.reference.levels[0] {
+            let (u, v) = (p.patch.u, p.patch.v);
+            let ray = cam.ray(u, v);
+            let project = |q: nalgebra::Vector3<f64>| -> Option<(f64, f64)> {
+                if q.z <= 1e-9 {
+                    None
+                } else {
+                    Some((cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy))
+                }
+            };
+            let (Some(f), Some(tr), Some(ro)) = (project(r * ray + t * p.idepth), project(ray + t * p.idepth), project(r * ray)) else {
+                continue;
+            };
+            if !cam.contains(f.0, f.1, 0.0) {
+                continue;
+            }
+            full += (f.0 - u).powi(2) + (f.1 - v).powi(2);
+            trans += (tr.0 - u).powi(2) + (tr.1 - v).powi(2);
+            rot += (ro.0 - u).powi(2) + (ro.1 - v).powi(2);
+            n += 1;
+        }
+        if n == 0 {
+            return FlowIndicators::default();
+        }
+        let n = n as f64;
+        FlowIndicators { full: (full / n).sqrt(), translation: (trans / n).sqrt(), rotation: (rot / n).sqrt() }
+    }
+
+    /// Align the frame starting from `initial` (`T_frame_ref`) and `affine`. A level whose RMSE
+    /// exceeds `abort_rmse[level]` abandons the hypothesis.
+    pub fn align(&self, frame: &Pyramid, initial: &Se3, affine: AffineBrightness, exposure: f64, abort_rmse: &[f64; 5]) -> Alignment {
+        let s = &self.settings;
+        let levels = self.reference.level_count().min(frame.len()).min(s.pyramid_levels);
+        let scales = self.scales();
+        let mut pose = *initial;
+        let mut aff = affine;
+        let mut out = Alignment {
+            pose,
+            affine: aff,
+            rmse: [f64::INFINITY; 5],
+            iterations: [0; 5],
+            points: [0; 5],
+            saturated_fraction: 1.0,
+            flow: FlowIndicators::default(),
+            aborted: false,
+        };
+        let prior = [s.tracker_affine_prior_a, s.tracker_affine_prior_b];
+        let add_prior = |ne: &mut NormalEquations<8>, a: &AffineBrightness| {
+            let d = [a.a - affine.a, a.b - affine.b];
+            for k in 0..2 {
+                if prior[k] > 0.0 {
+                    let sc = scales[6 + k];
+                    ne.hessian[(6 + k, 6 + k)] += prior[k] * sc * sc;
+                    ne.gradient[6 + k] += prior[k] * sc * d[k];
+                    ne.energy += prior[k] * d[k] * d[k];
+                }
+            }
+        };
+        for level in (0..levels).rev() {
+            let mut cutoff = s.tracker_cutoff;
+            let mut ne = self.accumulate(frame, level, &pose, aff, exposure, cutoff);
+            let mut repeats = 0;
+            while ne.terms > 0 && (ne.saturated as f64) > s.tracker_saturation_fraction * ne.terms as f64 && repeats < 50 {
+                cutoff *= 2.0;
+                repeats += 1;
+                ne = self.accumulate(frame, level, &pose, aff, exposure, cutoff);
+            }
+            add_prior(&mut ne, &aff);
+            let mut lambda = s.tracker_lambda_initial;
+            let max_it = s.tracker_iterations[level.min(4)];
+            for _ in 0..max_it {
+                out.iterations[level] += 1;
+                let mut h = ne.hessian;
+                for k in 0..8 {
+                    h[(k, k)] *= 1.0 + lambda;
+                }
+                let Some(step) = solve8(&h, &ne.gradient) else { break };
+                let inc: [f64; 8] = std::array::from_fn(|k| step[k] * scales[k]);
+                let xi = nalgebra::Vector6::new(inc[0], inc[1], inc[2], inc[3], inc[4], inc[5]);
+                let new_pose = Se3::exp(&xi) * pose;
+                let new_aff = AffineBrightness::new(aff.a + inc[6], aff.b + inc[7]);
+                let mut new_ne = self.accumulate(frame, level, &new_pose, new_aff, exposure, cutoff);
+                add_prior(&mut new_ne, &new_aff);
+                if new_ne.terms > 0 && new_ne.mean_energy() < ne.mean_energy() {
+                    pose = new_pose;
+                    aff = new_aff;
+                    ne = new_ne;
+                    lambda *= s.tracker_lambda_accept;
+                } else {
+                    lambda *= s.tracker_lambda_reject;
+                    if lambda > 1e8 {
+                        break;
+                    }
+                }
+                if step.norm() < s.tracker_convergence {
+                    break;
+                }
+            }
+            out.rmse[level] = ne.mean_energy().sqrt();
+            out.points[level] = ne.terms;
+            if ne.terms < 3 || !out.rmse[level].is_finite() || out.rmse[level] > abort_rmse[level] {
+                out.aborted = true;
+                out.pose = pose;
+                out.affine = aff;
+                return out;
+            }
+        }
+        let base = self.accumulate(frame, 0, &pose, aff, exposure, s.tracker_cutoff);
+        out.saturated_fraction = if base.terms > 0 { base.saturated as f64 / base.terms as f64 } else { 1.0 };
+        out.pose = pose;
+        out.affine = aff;
+        out.flow = self.flow(&pose);
+        out
+    }
+
+    /// Try the hypotheses (`T_frame_ref` each) in order, DSO style: stop at the first whose
+    /// finest RMSE is within `retrack_threshold` × `reference_rmse` (the last frame's), abandon a
+    /// hypothesis as soon as a level is much worse than the best so far, and return the best.
+    pub fn track(&self, frame: &Pyramid, hypotheses: &[Se3], affine: AffineBrightness, exposure: f64, reference_rmse: Option<f64>) -> Result<TrackResult> {
+        if hypotheses.is_empty() {
+            return Err(Error::input("frame tracking needs at least one pose hypothesis"));
+        }
+        let l0 = frame.level(0);
+        self.reference.camera.check_image_size(l0.width, l0.height)?;
+        let s = &self.settings;
+        let mut best: Option<(usize, Alignment)> = None;
+        let mut achieved = [f64::INFINITY; 5];
+        let mut tried = 0;
+        for (i, h) in hypotheses.iter().enumerate() {
+            tried += 1;
+            let abort: [f64; 5] = std::array::from_fn(|l| achieved[l] * s.retrack_threshold);
+            let a = self.align(frame, h, affine, exposure, &abort);
+            if !a.aborted && best.as_ref().is_none_or(|(_, b)| a.rmse[0] < b.rmse[0]) {
+                achieved = a.rmse;
+                best = Some((i, a));
+            }
+            let good_enough = match (reference_rmse, &best) {
+                (Some(r), Some((_, b))) => b.rmse[0] < r * s.retrack_threshold,
+                (None, Some(_)) => true,
+                _ => false,
+            };
+            if good_enough {
+                break;
+            }
+        }
+        let Some((hypothesis, alignment)) = best else {
+            let a = self.align(frame, &hypotheses[0], affine, exposure, &[f64::INFINITY; 5]);
+            return Ok(TrackResult { alignment: a, hypothesis: 0, tried, lost: true });
+        };
+        let too_few = alignment.points[0] < s.lost_min_points;
+        let saturated = alignment.saturated_fraction > s.lost_saturated_fraction;
+        let diverged = match reference_rmse {
+            Some(r) => alignment.rmse[0] > s.lost_rmse_factor * r && alignment.rmse[0] > s.lost_rmse_floor,
+            None => false,
+        };
+        let lost = too_few || saturated || diverged || !alignment.rmse[0].is_finite();
+        Ok(TrackResult { alignment, hypothesis, tried, lost })
+    }
+}
+
+/// Solve the 8×8 damped system `H x = −g` by Cholesky; `None` when H is not positive definite.
+fn solve8(h: &SMatrix<f64, 8, 8>, g: &SVector<f64, 8>) -> Option<SVector<f64, 8>> {
+    let chol = h.cholesky()?;
+    let x = chol.solve(&(-g));
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::So3;
+    use crate::motion::{hypotheses, MotionHistory};
+    use crate::select::{select_pixels, SelectionSettings};
+    use crate::test_support::{render_corridor, TestRng};
+    use crate::Image;
+    use nalgebra::Vector3;
+
+    fn camera() -> PinholeCamera {
+        PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap()
+    }
+
+    /// World-to-camera pose of a camera at `position` turned by `yaw` degrees about the
+    /// vertical axis.
+    fn pose_at(position: Vector3<f64>, yaw_deg: f64) -> Se3 {
+        let t_wc = Se3::new(So3::exp(&Vector3::new(0.0, yaw_deg.to_radians(), 0.0)), position);
+        t_wc.inverse()
+    }
+
+    fn reference(settings: &Settings, gain: f64) -> (TrackingReference, PinholeCamera) {
+        let cam = camera();
+        let (img, depth) = render_corridor(&cam, &Se3::identity(), gain);
+        let pyr = Pyramid::new(&img, settings.pyramid_levels);
+        let sel = select_pixels(&pyr, 0, 2000, SelectionSettings::default(), 1);
+        let samples: Vec<DepthSample> = sel
+            .iter()
+            .map(|p| DepthSample { u: p.x as f64, v: p.y as f64, idepth: 1.0 / depth[p.y * cam.width + p.x], weight: 1.0 })
+            .collect();
+        let cost = RobustCost::default();
+        (TrackingReference::new(&pyr, &cam, &samples, AffineBrightness::default(), 1.0, &cost).unwrap(), cam)
+    }
+
+    fn errors(est: &Se3, gt: &Se3) -> (f64, f64) {
+        let d = *est * gt.inverse();
+        (d.rotation.angle().to_degrees(), (est.translation - gt.translation).norm())
+    }
+
+    #[test]
+    fn tracks_ten_frames_from_constant_motion() {
+        let settings = Settings::default();
+        let (reference, cam) = reference(&settings, 1.0);
+        assert_eq!(reference.level_count(), 4);
+        let tracker = FrameTracker::new(&settings, reference);
+        let positions: Vec<Vector3<f64>> = (0..=10).map(|i| Vector3::new(0.02 * i as f64, -0.01 * i as f64, 0.25 * i as f64)).collect();
+        let gts: Vec<Se3> = (0..=10).map(|i| pose_at(positions[i], 0.5 * i as f64)).collect();
+        let mut estimates = vec![Se3::identity()];
+        let mut last_rmse = None;
+        for i in 1..=10 {
+            let (img, _) = render_corridor(&cam, &gts[i], 1.0);
+            let pyr = Pyramid::new(&img, 5);
+            let last = estimates[i - 1];
+            let motion = if i >= 2 { last * estimates[i - 2].inverse() } else { Se3::identity() };
+            let hyps = hypotheses(&MotionHistory { last_to_ref: last, last_motion: motion }, None, 0.02);
+            let res = tracker.track(&pyr, &hyps, AffineBrightness::default(), 1.0, last_rmse).unwrap();
+            assert!(!res.lost, "frame {i} lost");
+            let (rot, trans) = errors(&res.alignment.pose, &gts[i]);
+            let step = (positions[i] - positions[i - 1]).norm();
+            assert!(rot < 0.1, "frame {i}: rotation error {rot}°");
+            assert!(trans < 0.01 * step, "frame {i}: translation error {trans} m for a {step} m step");
+            last_rmse = Some(res.alignment.rmse[0]);
+            estimates.push(res.alignment.pose);
+        }
+    }
+
+    #[test]
+    fn estimates_an_exposure_change() {
+        let settings = Settings::default();
+        let (reference, cam) = reference(&settings, 0.6);
+        let tracker = FrameTracker::new(&settings, reference);
+        let gt = pose_at(Vector3::new(0.0, 0.0, 0.3), 1.0);
+        let (img, _) = render_corridor(&cam, &gt, 0.6 * 1.6);
+        let pyr = Pyramid::new(&img, 5);
+        let res = tracker.track(&pyr, &[Se3::identity()], AffineBrightness::default(), 1.0, None).unwrap();
+        assert!(!res.lost);
+        let (rot, trans) = errors(&res.alignment.pose, &gt);
+        assert!(rot < 0.1 && trans < 0.003, "rotation {rot}°, translation {trans} m");
+        let a = res.alignment.affine.a;
+        let b = res.alignment.affine.b;
+        // Bilinear interpolation of the target softens its contrast slightly, which the affine
+        // scale absorbs: require the gain within 6 % and the transfer of mid-grey within 2 levels.
+        assert!((a.exp() / 1.6 - 1.0).abs() < 0.06, "affine a = {a} (b = {b}), expected ln 1.6");
+        let mid = 80.0;
+        let predicted = a.exp() * mid + b;
+        assert!((predicted - 1.6 * mid).abs() < 2.0, "transfer of {mid}: {predicted}");
+    }
+
+    #[test]
+    fn a_good_prior_converges_where_identity_fails() {
+        let settings = Settings::default();
+        let (reference, cam) = reference(&settings, 1.0);
+        let tracker = FrameTracker::new(&settings, reference);
+        let mut identity_failures = 0;
+        for (k, &(fwd, yaw)) in [(1.2, 9.0), (0.8, -12.0), (1.5, 6.0)].iter().enumerate() {
+            let gt = pose_at(Vector3::new(0.1, 0.0, fwd), yaw);
+            let (img, _) = render_corridor(&cam, &gt, 1.0);
+            let pyr = Pyramid::new(&img, 5);
+            // Prior off by 3° of rotation and 30 % of the translation.
+            let off = Se3::new(So3::exp(&Vector3::new(0.0, 3f64.to_radians(), 0.0)), gt.translation * 0.3);
+            let prior = off * gt;
+            let with_prior = tracker.track(&pyr, &[prior], AffineBrightness::default(), 1.0, None).unwrap();
+            let (rot, trans) = errors(&with_prior.alignment.pose, &gt);
+            assert!(!with_prior.lost && rot < 0.1 && trans < 0.01 * fwd, "case {k}: prior gave {rot}°, {trans} m");
+            let from_identity = tracker.track(&pyr, &[Se3::identity()], AffineBrightness::default(), 1.0, None).unwrap();
+            let (rot, trans) = errors(&from_identity.alignment.pose, &gt);
+            if from_identity.lost || rot > 0.1 || trans > 0.01 * fwd {
+                identity_failures += 1;
+            }
+        }
+        assert!(identity_failures >= 1, "identity converged on every case: the test is too easy");
+    }
+
+    #[test]
+    fn a_frame_of_noise_is_lost() {
+        let settings = Settings::default();
+        let (reference, cam) = reference(&settings, 1.0);
+        let tracker = FrameTracker::new(&settings, reference);
+        let mut rng = TestRng::new(3);
+        let data: Vec<f32> = (0..cam.width * cam.height).map(|_| rng.range(0.0, 255.0) as f32).collect();
+        let noise = Image::new(cam.width, cam.height, data).unwrap();
+        let pyr = Pyramid::new(&noise, 5);
+        let hyps = hypotheses(&MotionHistory { last_to_ref: Se3::identity(), last_motion: Se3::identity() }, None, 0.02);
+        let res = tracker.track(&pyr, &hyps, AffineBrightness::default(), 1.0, Some(3.0)).unwrap();
+        assert!(res.lost, "noise frame tracked with RMSE {:?}", res.alignment.rmse);
+        assert_eq!(res.tried, 31);
+    }
+
+    #[test]
+    fn results_do_not_depend_on_threads() {
+        let (reference, cam) = reference(&Settings::default(), 1.0);
+        let gt = pose_at(Vector3::new(0.05, 0.0, 0.4), 2.0);
+        let (img, _) = render_corridor(&cam, &gt, 1.0);
+        let pyr = Pyramid::new(&img, 5);
+        let run = |threads: usize| {
+            let s = Settings { threads, ..Settings::default() };
+            let t = FrameTracker::new(&s, reference.clone());
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads.max(1)).build().unwrap();
+            pool.install(|| t.track(&pyr, &[Se3::identity()], AffineBrightness::default(), 1.0, None).unwrap())
+        };
+        let a = run(1);
+        let b = run(2);
+        assert_eq!(a.alignment.pose.matrix(), b.alignment.pose.matrix());
+        assert_eq!(a.alignment.rmse, b.alignment.rmse);
+    }
+}
