@@ -17,6 +17,7 @@ pub mod residual;
 pub mod select;
 pub mod settings;
 pub mod track;
+pub mod window;
 #[cfg(test)]
 mod test_support;
 

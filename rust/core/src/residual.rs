@@ -259,6 +259,24 @@ pub fn evaluate_patch<S: IntensitySampler, const JAC: bool>(
     transfer: &BrightnessTransfer,
     margin: f64,
 ) -> Result<PatchResidual, ProjectionFailure> {
+    evaluate_patch_fej::<S, JAC>(geometry, geometry, target, patch, idepth, transfer, margin)
+}
+
+/// As [`evaluate_patch`], with the geometric part of the Jacobians (d pixel / d pose, inverse
+/// depth, intrinsics) evaluated at `jacobian_geometry` — the First-Estimate linearization point
+/// of the window optimizer — while residuals and image gradients use `geometry`, the current
+/// estimate. Keeping every frame's Jacobians at one linearization point keeps the gauge null
+/// space of the energy intact across marginalization (DSO paper, section 2.3).
+#[inline]
+pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool>(
+    geometry: &PairGeometry,
+    jacobian_geometry: &PairGeometry,
+    target: &S,
+    patch: &HostPatch,
+    idepth: f64,
+    transfer: &BrightnessTransfer,
+    margin: f64,
+) -> Result<PatchResidual, ProjectionFailure> {
     let cam = &geometry.camera;
     let (r, t) = (&geometry.rotation, &geometry.translation);
     let mut out = PatchResidual {
@@ -291,7 +309,13 @@ pub fn evaluate_patch<S: IntensitySampler, const JAC: bool>(
         }
         if JAC {
             let (gx, gy) = (s[1], s[2]);
-            let (fx, fy) = (cam.fx, cam.fy);
+            let jg = jacobian_geometry;
+            let (r, t) = (&jg.rotation, &jg.translation);
+            let (fx, fy) = (jg.camera.fx, jg.camera.fy);
+            let ray = jg.camera.ray(hu, hv);
+            let q = r * ray + t * idepth;
+            let iz = 1.0 / q.z.max(1e-9);
+            let (un, vn) = (q.x * iz, q.y * iz);
             let rho = idepth * iz; // inverse depth in the target
             // d(u, v)/dδ for a left increment of T_th (DSO paper, eq. 8 ff., written out).
             let du = [fx * rho, 0.0, -fx * rho * un, -fx * un * vn, fx * (1.0 + un * un), -fx * vn];

@@ -5,106 +5,199 @@
 
 use crate::error::{Error, Result};
 
-/// Tracker settings. Defaults are DSO's (Engel et al. 2017, and its reference settings) unless a
-/// field says otherwise. "Levels" arrays go from the finest (index 0) to the coarsest.
+/// A value of one setting, for access by name (used by the Python bindings).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Settings {
+pub enum SettingValue {
+    Float(f64),
+    Int(i64),
+    Bool(bool),
+    Levels(Vec<i64>),
+}
+
+impl From<f64> for SettingValue {
+    fn from(v: f64) -> Self {
+        SettingValue::Float(v)
+    }
+}
+impl From<usize> for SettingValue {
+    fn from(v: usize) -> Self {
+        SettingValue::Int(v as i64)
+    }
+}
+impl From<u64> for SettingValue {
+    fn from(v: u64) -> Self {
+        SettingValue::Int(v as i64)
+    }
+}
+impl From<bool> for SettingValue {
+    fn from(v: bool) -> Self {
+        SettingValue::Bool(v)
+    }
+}
+impl From<[usize; 5]> for SettingValue {
+    fn from(v: [usize; 5]) -> Self {
+        SettingValue::Levels(v.iter().map(|&x| x as i64).collect())
+    }
+}
+
+impl TryFrom<SettingValue> for f64 {
+    type Error = String;
+    fn try_from(v: SettingValue) -> std::result::Result<Self, String> {
+        match v {
+            SettingValue::Float(x) => Ok(x),
+            SettingValue::Int(x) => Ok(x as f64),
+            other => Err(format!("expected a number, got {other:?}")),
+        }
+    }
+}
+impl TryFrom<SettingValue> for usize {
+    type Error = String;
+    fn try_from(v: SettingValue) -> std::result::Result<Self, String> {
+        match v {
+            SettingValue::Int(x) if x >= 0 => Ok(x as usize),
+            other => Err(format!("expected a non-negative integer, got {other:?}")),
+        }
+    }
+}
+impl TryFrom<SettingValue> for u64 {
+    type Error = String;
+    fn try_from(v: SettingValue) -> std::result::Result<Self, String> {
+        match v {
+            SettingValue::Int(x) if x >= 0 => Ok(x as u64),
+            other => Err(format!("expected a non-negative integer, got {other:?}")),
+        }
+    }
+}
+impl TryFrom<SettingValue> for bool {
+    type Error = String;
+    fn try_from(v: SettingValue) -> std::result::Result<Self, String> {
+        match v {
+            SettingValue::Bool(x) => Ok(x),
+            other => Err(format!("expected a bool, got {other:?}")),
+        }
+    }
+}
+impl TryFrom<SettingValue> for [usize; 5] {
+    type Error = String;
+    fn try_from(v: SettingValue) -> std::result::Result<Self, String> {
+        match v {
+            SettingValue::Levels(x) if x.len() == 5 && x.iter().all(|&n| n >= 0) => {
+                Ok(std::array::from_fn(|i| x[i] as usize))
+            }
+            other => Err(format!("expected 5 non-negative integers (finest to coarsest level), got {other:?}")),
+        }
+    }
+}
+
+/// Defines [`Settings`] once: the struct, its defaults, and access to every field by name.
+macro_rules! define_settings {
+    ($( $(#[doc = $doc:expr])* $name:ident : $ty:ty = $default:expr ),* $(,)?) => {
+        /// Tracker settings. Defaults are DSO's (Engel et al. 2017, and its reference settings)
+        /// unless a field says otherwise. "Levels" arrays go from the finest (index 0) to the
+        /// coarsest.
+        #[derive(Debug, Clone, PartialEq)]
+        pub struct Settings {
+            $( $(#[doc = $doc])* pub $name: $ty, )*
+        }
+
+        impl Default for Settings {
+            fn default() -> Self {
+                Settings { $( $name: $default, )* }
+            }
+        }
+
+        impl Settings {
+            /// Every field's name and documentation, in declaration order.
+            pub const FIELDS: &'static [(&'static str, &'static str)] =
+                &[ $( (stringify!($name), concat!($($doc),*)) ),* ];
+
+            /// The value of a field by name.
+            pub fn get(&self, name: &str) -> Option<SettingValue> {
+                match name {
+                    $( stringify!($name) => Some(SettingValue::from(self.$name.clone())), )*
+                    _ => None,
+                }
+            }
+
+            /// Set a field by name (type-checked; call [`Settings::validate`] for ranges).
+            pub fn set(&mut self, name: &str, value: SettingValue) -> Result<()> {
+                match name {
+                    $( stringify!($name) => {
+                        self.$name = <$ty>::try_from(value)
+                            .map_err(|e| Error::input(format!("setting {}: {e}", stringify!($name))))?;
+                        Ok(())
+                    } )*
+                    _ => Err(Error::input(format!("there is no setting named {name:?}"))),
+                }
+            }
+        }
+    };
+}
+
+define_settings! {
+
     // --- photometric model ---
     /// Huber threshold of the photometric residual (intensity units).
-    pub huber_threshold: f64,
+    huber_threshold: f64 = 9.0,
     /// Constant c of the gradient weight c²/(c² + |∇I|²).
-    pub gradient_weight_c: f64,
+    gradient_weight_c: f64 = 50.0,
 
     // --- pixel selection ---
     /// Points selected per new keyframe (candidates for activation).
-    pub candidates_per_keyframe: usize,
+    candidates_per_keyframe: usize = 1500,
     /// Added to a region's median gradient to form its selection threshold.
-    pub selection_gradient_add: f64,
+    selection_gradient_add: f64 = 7.0,
     /// Selection threshold factor per coarser level.
-    pub selection_level_downweight: f64,
+    selection_level_downweight: f64 = 0.75,
 
     // --- frame tracking ---
     /// Largest number of pyramid levels used (the image size may allow fewer).
-    pub pyramid_levels: usize,
+    pyramid_levels: usize = 5,
     /// Gauss-Newton/LM iterations per level of the frame tracker (finest → coarsest).
-    pub tracker_iterations: [usize; 5],
+    tracker_iterations: [usize; 5] = [10, 20, 50, 50, 50],
     /// Initial Levenberg-Marquardt damping λ of the tracker.
-    pub tracker_lambda_initial: f64,
+    tracker_lambda_initial: f64 = 0.01,
     /// λ factor after an accepted step.
-    pub tracker_lambda_accept: f64,
+    tracker_lambda_accept: f64 = 0.5,
     /// λ factor after a rejected step.
-    pub tracker_lambda_reject: f64,
+    tracker_lambda_reject: f64 = 4.0,
     /// Residuals above this (intensity units) count as saturated in the tracker.
-    pub tracker_cutoff: f64,
+    tracker_cutoff: f64 = 20.0,
     /// If more than this fraction saturates, the cutoff is doubled for the level.
-    pub tracker_saturation_fraction: f64,
+    tracker_saturation_fraction: f64 = 0.6,
     /// Stop iterating when the (conditioned) increment is smaller than this.
-    pub tracker_convergence: f64,
+    tracker_convergence: f64 = 1e-3,
     /// A hypothesis is accepted when its RMSE is below this factor times the last frame's.
-    pub retrack_threshold: f64,
+    retrack_threshold: f64 = 1.5,
     /// Size of the small rotations among DSO's fallback hypotheses (quaternion components).
-    pub rotation_hypothesis_delta: f64,
+    rotation_hypothesis_delta: f64 = 0.02,
     /// Conditioning scale of translations in the solvers.
-    pub scale_translation: f64,
+    scale_translation: f64 = 0.5,
     /// Conditioning scale of rotations.
-    pub scale_rotation: f64,
+    scale_rotation: f64 = 1.0,
     /// Conditioning scale of the affine brightness a.
-    pub scale_affine_a: f64,
+    scale_affine_a: f64 = 10.0,
     /// Conditioning scale of the affine brightness b.
-    pub scale_affine_b: f64,
+    scale_affine_b: f64 = 1000.0,
     /// Tracking is lost when more than this fraction of the finest level's residuals saturate
     /// at the base cutoff, for the best hypothesis (a frame of noise, a blackout).
-    pub lost_saturated_fraction: f64,
+    lost_saturated_fraction: f64 = 0.5,
     /// ... or when the best RMSE exceeds this factor times the reference RMSE …
-    pub lost_rmse_factor: f64,
+    lost_rmse_factor: f64 = 4.0,
     /// ... and this absolute RMSE (intensity units).
-    pub lost_rmse_floor: f64,
+    lost_rmse_floor: f64 = 18.0,
     /// Fewer reference points than this visible in the new frame also means lost.
-    pub lost_min_points: usize,
+    lost_min_points: usize = 30,
     /// Weight of the prior pulling the tracker's affine a toward its initial value (0 = none).
-    pub tracker_affine_prior_a: f64,
+    tracker_affine_prior_a: f64 = 0.0,
     /// Weight of the prior pulling the tracker's affine b toward its initial value.
-    pub tracker_affine_prior_b: f64,
+    tracker_affine_prior_b: f64 = 0.0,
 
     // --- parallelism / determinism ---
     /// Worker threads for residual and Hessian accumulation (0 = one per core).
-    pub threads: usize,
+    threads: usize = 0,
     /// Seed of the pixel selector's random directions.
-    pub seed: u64,
-}
-
-impl Default for Settings {
-    fn default() -> Self {
-        Settings {
-            huber_threshold: 9.0,
-            gradient_weight_c: 50.0,
-            candidates_per_keyframe: 1500,
-            selection_gradient_add: 7.0,
-            selection_level_downweight: 0.75,
-            pyramid_levels: 5,
-            tracker_iterations: [10, 20, 50, 50, 50],
-            tracker_lambda_initial: 0.01,
-            tracker_lambda_accept: 0.5,
-            tracker_lambda_reject: 4.0,
-            tracker_cutoff: 20.0,
-            tracker_saturation_fraction: 0.6,
-            tracker_convergence: 1e-3,
-            retrack_threshold: 1.5,
-            rotation_hypothesis_delta: 0.02,
-            scale_translation: 0.5,
-            scale_rotation: 1.0,
-            scale_affine_a: 10.0,
-            scale_affine_b: 1000.0,
-            lost_saturated_fraction: 0.5,
-            lost_rmse_factor: 4.0,
-            lost_rmse_floor: 18.0,
-            lost_min_points: 30,
-            tracker_affine_prior_a: 0.0,
-            tracker_affine_prior_b: 0.0,
-            threads: 0,
-            seed: 0,
-        }
-    }
+    seed: u64 = 0,
 }
 
 impl Settings {
@@ -188,5 +281,22 @@ mod tests {
         assert!(s.validate().is_err());
         let s = Settings { tracker_cutoff: f64::NAN, ..Settings::default() };
         assert!(s.validate().is_err());
+    }
+
+    #[test]
+    fn fields_can_be_read_and_written_by_name() {
+        let mut s = Settings::default();
+        for (name, doc) in Settings::FIELDS {
+            let v = s.get(name).expect("every listed field is readable");
+            s.set(name, v).expect("a field accepts its own value");
+            assert!(!doc.trim().is_empty(), "{name} has no documentation");
+        }
+        s.set("huber_threshold", SettingValue::Float(5.0)).unwrap();
+        assert_eq!(s.huber_threshold, 5.0);
+        s.set("tracker_iterations", SettingValue::Levels(vec![1, 2, 3, 4, 5])).unwrap();
+        assert_eq!(s.tracker_iterations, [1, 2, 3, 4, 5]);
+        assert!(s.set("no_such_setting", SettingValue::Int(1)).is_err());
+        assert!(s.set("pyramid_levels", SettingValue::Float(1.5)).is_err());
+        assert!(s.set("tracker_iterations", SettingValue::Levels(vec![1, 2])).is_err());
     }
 }

@@ -13,6 +13,7 @@ use crate::camera::PinholeCamera;
 use crate::error::{Error, Result};
 use crate::geometry::Se3;
 use crate::image::Pyramid;
+use crate::motion::{hypotheses, MotionHistory};
 use crate::normal_equations::{chunked_reduce, NormalEquations};
 use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost};
 use crate::settings::Settings;
@@ -428,6 +429,23 @@ impl FrameTracker {
     }
 }
 
+impl FrameTracker {
+    /// Track the next frame of a sequence: the hypotheses come from the motion history (and
+    /// the prior `T_new_last`, when given), see [`crate::motion::hypotheses`].
+    pub fn track_next(
+        &self,
+        frame: &Pyramid,
+        history: &MotionHistory,
+        prior: Option<&Se3>,
+        affine: AffineBrightness,
+        exposure: f64,
+        reference_rmse: Option<f64>,
+    ) -> Result<TrackResult> {
+        let hyps = hypotheses(history, prior, self.settings.rotation_hypothesis_delta);
+        self.track(frame, &hyps, affine, exposure, reference_rmse)
+    }
+}
+
 /// Solve the 8×8 damped system `H x = −g` by Cholesky; `None` when H is not positive definite.
 fn solve8(h: &SMatrix<f64, 8, 8>, g: &SVector<f64, 8>) -> Option<SVector<f64, 8>> {
     let chol = h.cholesky()?;
@@ -439,7 +457,6 @@ fn solve8(h: &SMatrix<f64, 8, 8>, g: &SVector<f64, 8>) -> Option<SVector<f64, 8>
 mod tests {
     use super::*;
     use crate::geometry::So3;
-    use crate::motion::{hypotheses, MotionHistory};
     use crate::select::{select_pixels, SelectionSettings};
     use crate::test_support::{render_corridor, TestRng};
     use crate::Image;

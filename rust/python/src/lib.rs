@@ -8,6 +8,8 @@ mod camera;
 mod errors;
 mod geometry;
 mod image;
+mod settings;
+mod tracking;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -16,5 +18,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     geometry::register(m)?;
     camera::register(m)?;
     image::register(m)?;
+    settings::register(m)?;
+    tracking::register(m)?;
     Ok(())
 }

@@ -1,0 +1,414 @@
+//! Linearization of the window energy and accumulation of the normal equations.
+//!
+//! Per residual only the small relative problem is touched: each pattern pixel's Jacobian with
+//! respect to the pair's relative pose, the two frames' affine parameters and the intrinsics
+//! (14 numbers) is accumulated into that (host, target) pair's 14×14 block. Once all points are
+//! done, every pair block is mapped onto the absolute frame variables with the adjoint
+//! (`δξ_th = δξ_t − Ad(T_th) δξ_h`), which is where the per-pair sums pay off: the adjoint work
+//! is per pair, not per residual.
+//!
+//! Accumulation runs over fixed chunks of points in parallel and reduces them in chunk order, so
+//! results are bit-identical for any number of threads.
+
+use nalgebra::{DMatrix, DVector, SMatrix, SVector};
+use rayon::prelude::*;
+
+use super::{robust_cost, Matrix8, PairState, ResidualState, Vector8, Window, WindowOptions, WindowPoint, FRAME_DIM, INTRINSICS_DIM, PAIR_DIM};
+use crate::residual::evaluate_patch_fej;
+
+pub type PairMatrix = SMatrix<f64, PAIR_DIM, PAIR_DIM>;
+pub type PairVector = SVector<f64, PAIR_DIM>;
+pub type Vector4 = SVector<f64, INTRINSICS_DIM>;
+
+/// Distance to the image border that window residuals keep.
+pub const WINDOW_MARGIN: f64 = 2.0;
+
+/// A symmetric matrix over the frame variables (8 per keyframe, optionally 4 intrinsics),
+/// stored as 8×8 blocks that exist only where frames are connected, with its right-hand side.
+#[derive(Debug, Clone)]
+pub struct FrameSystem {
+    pub frames: usize,
+    pub intrinsics: bool,
+    /// Upper-triangular blocks `(i, j)`, `i ≤ j`, at `i * frames + j`.
+    blocks: Vec<Option<Box<Matrix8>>>,
+    /// Frame-intrinsics coupling blocks.
+    frame_intrinsics: Vec<SMatrix<f64, FRAME_DIM, INTRINSICS_DIM>>,
+    intrinsics_block: SMatrix<f64, INTRINSICS_DIM, INTRINSICS_DIM>,
+    pub g: Vec<Vector8>,
+    pub g_intrinsics: Vector4,
+}
+
+impl FrameSystem {
+    pub fn new(frames: usize, intrinsics: bool) -> Self {
+        FrameSystem {
+            frames,
+            intrinsics,
+            blocks: vec![None; frames * frames],
+            frame_intrinsics: vec![SMatrix::zeros(); if intrinsics { frames } else { 0 }],
+            intrinsics_block: SMatrix::zeros(),
+            g: vec![Vector8::zeros(); frames],
+            g_intrinsics: Vector4::zeros(),
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.frames * FRAME_DIM + if self.intrinsics { INTRINSICS_DIM } else { 0 }
+    }
+
+    /// Add `m` to block (i, j) (and so `mᵀ` to block (j, i)).
+    pub fn add_block(&mut self, i: usize, j: usize, m: &Matrix8) {
+        let (a, b, t) = if i <= j { (i, j, false) } else { (j, i, true) };
+        let slot = self.blocks[a * self.frames + b].get_or_insert_with(|| Box::new(Matrix8::zeros()));
+        if t {
+            **slot += m.transpose();
+        } else {
+            **slot += m;
+        }
+    }
+
+    pub fn block(&self, i: usize, j: usize) -> Matrix8 {
+        let (a, b, t) = if i <= j { (i, j, false) } else { (j, i, true) };
+        match &self.blocks[a * self.frames + b] {
+            Some(m) if t => m.transpose(),
+            Some(m) => **m,
+            None => Matrix8::zeros(),
+        }
+    }
+
+    pub fn has_block(&self, i: usize, j: usize) -> bool {
+        let (a, b) = if i <= j { (i, j) } else { (j, i) };
+        self.blocks[a * self.frames + b].is_some()
+    }
+
+    pub fn add_frame_intrinsics(&mut self, i: usize, m: &SMatrix<f64, FRAME_DIM, INTRINSICS_DIM>) {
+        if self.intrinsics {
+            self.frame_intrinsics[i] += m;
+        }
+    }
+
+    pub fn add_intrinsics(&mut self, m: &SMatrix<f64, INTRINSICS_DIM, INTRINSICS_DIM>) {
+        if self.intrinsics {
+            self.intrinsics_block += m;
+        }
+    }
+
+    /// Add another system of the same shape.
+    pub fn merge(&mut self, other: &FrameSystem) {
+        for (mine, theirs) in self.blocks.iter_mut().zip(&other.blocks) {
+            if let Some(t) = theirs {
+                match mine {
+                    Some(m) => **m += **t,
+                    None => *mine = Some(t.clone()),
+                }
+            }
+        }
+        for (a, b) in self.frame_intrinsics.iter_mut().zip(&other.frame_intrinsics) {
+            *a += b;
+        }
+        self.intrinsics_block += other.intrinsics_block;
+        for (a, b) in self.g.iter_mut().zip(&other.g) {
+            *a += b;
+        }
+        self.g_intrinsics += other.g_intrinsics;
+    }
+
+    /// The full symmetric matrix and right-hand side.
+    pub fn to_dense(&self) -> (DMatrix<f64>, DVector<f64>) {
+        let n = self.dim();
+        let mut h = DMatrix::zeros(n, n);
+        for i in 0..self.frames {
+            for j in i..self.frames {
+                if let Some(m) = &self.blocks[i * self.frames + j] {
+                    h.view_mut((i * FRAME_DIM, j * FRAME_DIM), (FRAME_DIM, FRAME_DIM)).copy_from(&**m);
+                    if i != j {
+                        h.view_mut((j * FRAME_DIM, i * FRAME_DIM), (FRAME_DIM, FRAME_DIM)).copy_from(&m.transpose());
+                    }
+                }
+            }
+        }
+        let c0 = self.frames * FRAME_DIM;
+        if self.intrinsics {
+            for i in 0..self.frames {
+                let m = &self.frame_intrinsics[i];
+                h.view_mut((i * FRAME_DIM, c0), (FRAME_DIM, INTRINSICS_DIM)).copy_from(m);
+                h.view_mut((c0, i * FRAME_DIM), (INTRINSICS_DIM, FRAME_DIM)).copy_from(&m.transpose());
+            }
+            h.view_mut((c0, c0), (INTRINSICS_DIM, INTRINSICS_DIM)).copy_from(&self.intrinsics_block);
+        }
+        let mut g = DVector::zeros(n);
+        for i in 0..self.frames {
+            g.rows_mut(i * FRAME_DIM, FRAME_DIM).copy_from(&self.g[i]);
+        }
+        if self.intrinsics {
+            g.rows_mut(c0, INTRINSICS_DIM).copy_from(&self.g_intrinsics);
+        }
+        (h, g)
+    }
+
+    /// Add a dense symmetric matrix and vector of this system's dimension (e.g. a prior).
+    pub fn add_dense(&mut self, h: &DMatrix<f64>, g: &DVector<f64>) {
+        let k = self.frames;
+        for i in 0..k {
+            for j in i..k {
+                let m: Matrix8 = h.fixed_view::<FRAME_DIM, FRAME_DIM>(i * FRAME_DIM, j * FRAME_DIM).into_owned();
+                if m.iter().any(|v| *v != 0.0) {
+                    self.add_block(i, j, &m);
+                }
+            }
+            self.g[i] += g.fixed_rows::<FRAME_DIM>(i * FRAME_DIM);
+        }
+        if self.intrinsics {
+            let c0 = k * FRAME_DIM;
+            for i in 0..k {
+                self.frame_intrinsics[i] += h.fixed_view::<FRAME_DIM, INTRINSICS_DIM>(i * FRAME_DIM, c0);
+            }
+            self.intrinsics_block += h.fixed_view::<INTRINSICS_DIM, INTRINSICS_DIM>(c0, c0);
+            self.g_intrinsics += g.fixed_rows::<INTRINSICS_DIM>(c0);
+        }
+    }
+}
+
+/// One point's share of the linearization: its inverse-depth Hessian and gradient, and its
+/// coupling with the frame variables (`H_fp`, sparse over the frames that observe it).
+#[derive(Debug, Clone, Default)]
+pub struct PointLinearization {
+    pub hpp: f64,
+    pub gp: f64,
+    /// `(window index, 8-vector)` for the host and each target with an inlier residual.
+    pub coupling: Vec<(usize, Vector8)>,
+    pub coupling_intrinsics: Vector4,
+    /// Residual pixels that contributed.
+    pub pixels: usize,
+}
+
+/// The linearized window: the photometric frame system (before eliminating points), every
+/// point's share, and the energy at the linearization point.
+#[derive(Debug, Clone)]
+pub struct Linearization {
+    pub frames: FrameSystem,
+    pub points: Vec<PointLinearization>,
+    pub energy: f64,
+    pub pixels: usize,
+}
+
+/// Per-chunk accumulator: pair blocks and point shares.
+#[derive(Clone)]
+struct ChunkAccumulator {
+    pairs: Vec<Option<Box<(PairMatrix, PairVector)>>>,
+    points: Vec<PointLinearization>,
+    energy: f64,
+    pixels: usize,
+}
+
+/// Map a pair's z-space (relative pose, host affine, target affine, intrinsics) vector onto the
+/// host and target frame variables: `(host 8-vector, target 8-vector, intrinsics)`.
+#[inline]
+pub(crate) fn split_pair_vector(v: &PairVector, adjoint: &nalgebra::Matrix6<f64>) -> (Vector8, Vector8, Vector4) {
+    let pose: SVector<f64, 6> = v.fixed_rows::<6>(0).into_owned();
+    let host_pose = -(adjoint.transpose() * pose);
+    let mut host = Vector8::zeros();
+    host.fixed_rows_mut::<6>(0).copy_from(&host_pose);
+    host[6] = v[6];
+    host[7] = v[7];
+    let mut target = Vector8::zeros();
+    target.fixed_rows_mut::<6>(0).copy_from(&pose);
+    target[6] = v[8];
+    target[7] = v[9];
+    (host, target, v.fixed_rows::<4>(10).into_owned())
+}
+
+/// The 14×8 maps from a frame's variables to a pair's z-space, for the host and the target.
+pub(crate) fn pair_maps(adjoint: &nalgebra::Matrix6<f64>) -> (SMatrix<f64, PAIR_DIM, FRAME_DIM>, SMatrix<f64, PAIR_DIM, FRAME_DIM>) {
+    let mut ph = SMatrix::<f64, PAIR_DIM, FRAME_DIM>::zeros();
+    ph.fixed_view_mut::<6, 6>(0, 0).copy_from(&(-adjoint));
+    ph[(6, 6)] = 1.0;
+    ph[(7, 7)] = 1.0;
+    let mut pt = SMatrix::<f64, PAIR_DIM, FRAME_DIM>::zeros();
+    pt.fixed_view_mut::<6, 6>(0, 0).copy_from(&nalgebra::Matrix6::identity());
+    pt[(8, 6)] = 1.0;
+    pt[(9, 7)] = 1.0;
+    (ph, pt)
+}
+
+/// Number of points per accumulation chunk: fixed by the problem size alone (never by the
+/// thread count), so the reduction order is reproducible; capped at 32 chunks.
+pub(crate) fn chunk_size(points: usize) -> usize {
+    points.div_ceil(32).max(256)
+}
+
+/// Linearize every inlier residual of the window at its current state, with First-Estimate
+/// Jacobians.
+pub fn linearize(window: &Window, options: &WindowOptions) -> Linearization {
+    linearize_points(window, &window.points, options)
+}
+
+/// Linearize the inlier residuals of `points` (hosted in the window's keyframes).
+pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &WindowOptions) -> Linearization {
+    let k = window.keyframes.len();
+    let pairs = window.pair_geometry();
+    let cost = robust_cost(options);
+    let index: Vec<Option<usize>> = {
+        let max_id = window.keyframes.iter().map(|kf| kf.id).max().unwrap_or(0);
+        let mut v = vec![None; max_id + 1];
+        for (i, kf) in window.keyframes.iter().enumerate() {
+            v[kf.id] = Some(i);
+        }
+        v
+    };
+    let lookup = |id: usize| index.get(id).copied().flatten();
+    let chunk = chunk_size(points.len());
+    let accumulate = |points: &[WindowPoint]| -> ChunkAccumulator {
+        let mut acc = ChunkAccumulator { pairs: vec![None; k * k], points: Vec::with_capacity(points.len()), energy: 0.0, pixels: 0 };
+        for p in points {
+            let mut lin = PointLinearization::default();
+            let Some(hi) = lookup(p.host) else {
+                acc.points.push(lin);
+                continue;
+            };
+            let mut host_coupling = Vector8::zeros();
+            for res in p.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
+                let Some(ti) = lookup(res.target) else { continue };
+                if ti == hi {
+                    continue;
+                }
+                let pair: &PairState = &pairs[hi * k + ti];
+                let target = window.keyframes[ti].pyramid.level(0);
+                let Ok(pr) = evaluate_patch_fej::<_, true>(&pair.current, &pair.fej, target, &p.patch, p.idepth, &pair.transfer, WINDOW_MARGIN) else {
+                    continue;
+                };
+                let block = acc.pairs[hi * k + ti].get_or_insert_with(|| Box::new((PairMatrix::zeros(), PairVector::zeros())));
+                let mut b = PairVector::zeros();
+                for px in 0..pr.len {
+                    let r = pr.pixels[px].residual;
+                    let (e, w) = cost.evaluate(r, pr.pixels[px].weight);
+                    acc.energy += e;
+                    acc.pixels += 1;
+                    lin.pixels += 1;
+                    let j = &pr.jacobians[px];
+                    let jz: [f64; PAIR_DIM] = [
+                        j.pose[0], j.pose[1], j.pose[2], j.pose[3], j.pose[4], j.pose[5],
+                        j.affine[0], j.affine[1], j.affine[2], j.affine[3],
+                        j.intrinsics[0], j.intrinsics[1], j.intrinsics[2], j.intrinsics[3],
+                    ];
+                    for a in 0..PAIR_DIM {
+                        let wa = w * jz[a];
+                        block.1[a] += wa * r;
+                        b[a] += wa * j.idepth;
+                        for c in a..PAIR_DIM {
+                            block.0[(a, c)] += wa * jz[c];
+                        }
+                    }
+                    lin.hpp += w * j.idepth * j.idepth;
+                    lin.gp += w * j.idepth * r;
+                }
+                let (hc, tc, cc) = split_pair_vector(&b, &pair.host_adjoint);
+                host_coupling += hc;
+                lin.coupling.push((ti, tc));
+                lin.coupling_intrinsics += cc;
+            }
+            if !lin.coupling.is_empty() {
+                lin.coupling.push((hi, host_coupling));
+            }
+            acc.points.push(lin);
+        }
+        acc
+    };
+    let parts: Vec<ChunkAccumulator> = if options.parallel && points.len() > chunk {
+        points.par_chunks(chunk).map(accumulate).collect()
+    } else {
+        points.chunks(chunk).map(accumulate).collect()
+    };
+    // Ordered reduction of the pair blocks; point shares are concatenated in order.
+    let mut pair_sum: Vec<Option<Box<(PairMatrix, PairVector)>>> = vec![None; k * k];
+    let mut point_lin = Vec::with_capacity(points.len());
+    let (mut energy, mut pixels) = (0.0, 0);
+    for part in parts {
+        for (sum, p) in pair_sum.iter_mut().zip(part.pairs) {
+            if let Some(p) = p {
+                match sum {
+                    Some(s) => {
+                        s.0 += p.0;
+                        s.1 += p.1;
+                    }
+                    None => *sum = Some(p),
+                }
+            }
+        }
+        point_lin.extend(part.points);
+        energy += part.energy;
+        pixels += part.pixels;
+    }
+    let mut frames = FrameSystem::new(k, window.optimize_intrinsics);
+    for h in 0..k {
+        for t in 0..k {
+            let Some(block) = &pair_sum[h * k + t] else { continue };
+            let (mut hz, gz) = (block.0, block.1);
+            for a in 0..PAIR_DIM {
+                for c in 0..a {
+                    hz[(a, c)] = hz[(c, a)];
+                }
+            }
+            stitch_pair(&mut frames, h, t, &hz, &gz, &pairs[h * k + t].host_adjoint);
+        }
+    }
+    Linearization { frames, points: point_lin, energy, pixels }
+}
+
+/// Add one pair's z-space normal equations onto the frame system.
+pub(crate) fn stitch_pair(frames: &mut FrameSystem, h: usize, t: usize, hz: &PairMatrix, gz: &PairVector, adjoint: &nalgebra::Matrix6<f64>) {
+    let (ph, pt) = pair_maps(adjoint);
+    let hph = hz * ph;
+    let hpt = hz * pt;
+    frames.add_block(h, h, &(ph.transpose() * hph));
+    frames.add_block(t, t, &(pt.transpose() * hpt));
+    frames.add_block(h, t, &(ph.transpose() * hpt));
+    frames.g[h] += ph.transpose() * gz;
+    frames.g[t] += pt.transpose() * gz;
+    if frames.intrinsics {
+        let hzc: SMatrix<f64, PAIR_DIM, INTRINSICS_DIM> = hz.fixed_view::<PAIR_DIM, INTRINSICS_DIM>(0, 10).into_owned();
+        frames.add_frame_intrinsics(h, &(ph.transpose() * hzc));
+        frames.add_frame_intrinsics(t, &(pt.transpose() * hzc));
+        frames.add_intrinsics(&hz.fixed_view::<INTRINSICS_DIM, INTRINSICS_DIM>(10, 10).into_owned());
+        frames.g_intrinsics += gz.fixed_rows::<INTRINSICS_DIM>(10);
+    }
+}
+
+/// Energy of the window at its current state over the inlier residuals. A residual that no
+/// longer projects into its target costs its target's outlier threshold, so that a step cannot
+/// lower the energy by pushing points out of view.
+pub fn photometric_energy(window: &Window, options: &WindowOptions) -> f64 {
+    photometric_energy_of(window, &window.points, options)
+}
+
+/// [`photometric_energy`] of some points.
+pub fn photometric_energy_of(window: &Window, points: &[WindowPoint], options: &WindowOptions) -> f64 {
+    let k = window.keyframes.len();
+    let pairs = window.pair_geometry();
+    let cost = robust_cost(options);
+    let chunk = chunk_size(points.len());
+    let energy_of = |points: &[WindowPoint]| -> f64 {
+        let mut e = 0.0;
+        for p in points {
+            let Some(hi) = window.index_of(p.host) else { continue };
+            for res in p.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
+                let Some(ti) = window.index_of(res.target) else { continue };
+                let pair = &pairs[hi * k + ti];
+                let target = window.keyframes[ti].pyramid.level(0);
+                match evaluate_patch_fej::<_, false>(&pair.current, &pair.fej, target, &p.patch, p.idepth, &pair.transfer, WINDOW_MARGIN) {
+                    Ok(pr) => e += pr.energy(&cost),
+                    Err(_) => {
+                        let th = window.keyframes[ti].energy_threshold;
+                        e += if th.is_finite() { th } else { cost.evaluate(cost.huber * 3.0, 1.0).0 * 8.0 };
+                    }
+                }
+            }
+        }
+        e
+    };
+    let parts: Vec<f64> = if options.parallel && points.len() > chunk {
+        points.par_chunks(chunk).map(energy_of).collect()
+    } else {
+        points.chunks(chunk).map(energy_of).collect()
+    };
+    parts.iter().sum()
+}

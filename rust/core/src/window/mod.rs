@@ -1,0 +1,221 @@
+//! The sliding window of keyframes and the photometric bundle adjustment over it (DSO paper,
+//! section 2.3 "Windowed Optimization").
+//!
+//! Variables: per keyframe a pose `T_kw` (world → camera; increments on the left) and affine
+//! brightness (a, b); per active point one inverse depth in its host keyframe; optionally the
+//! four pinhole intrinsics. The energy is the sum of the robust photometric residuals of every
+//! point in every other keyframe it is observed in (8-pixel pattern), plus priors: weak ones on
+//! the affine parameters, a strong one anchoring the first keyframe, and the marginalization
+//! prior that summarizes everything that left the window.
+//!
+//! - [`hessian`]: linearization and accumulation of the normal equations;
+//! - [`schur`]: elimination of the inverse depths and their back-substitution;
+//! - [`solve`]: dense and sparse solves of the reduced camera system, gauge handling;
+//! - [`marginalize`]: folding points and keyframes into the marginalization prior;
+//! - [`optimize`]: the Levenberg-Marquardt loop.
+
+pub mod hessian;
+pub mod marginalize;
+pub mod optimize;
+pub mod schur;
+pub mod solve;
+
+use std::sync::Arc;
+
+use nalgebra::SMatrix;
+
+use crate::camera::PinholeCamera;
+use crate::geometry::Se3;
+use crate::image::Pyramid;
+use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost};
+
+pub use marginalize::MarginalizationPrior;
+pub use optimize::{optimize, OptimizationReport, WindowOptions};
+
+/// Parameters per keyframe: SE(3) (6) and affine brightness (2).
+pub const FRAME_DIM: usize = 8;
+/// Pinhole intrinsics (fx, fy, cx, cy).
+pub const INTRINSICS_DIM: usize = 4;
+/// Parameters of one host-target pair of the residual Jacobian: relative pose (6), host affine
+/// (2), target affine (2), intrinsics (4).
+pub const PAIR_DIM: usize = 14;
+
+pub type Vector8 = SMatrix<f64, 8, 1>;
+pub type Matrix8 = SMatrix<f64, 8, 8>;
+
+/// A keyframe in the window.
+#[derive(Debug, Clone)]
+pub struct Keyframe {
+    /// Unique id (keyframes are numbered in creation order).
+    pub id: usize,
+    /// Index of the input frame it was made from.
+    pub frame_index: usize,
+    pub timestamp: f64,
+    pub pyramid: Arc<Pyramid>,
+    /// Exposure time (1.0 when unknown).
+    pub exposure: f64,
+    /// Current estimate of `T_kw`.
+    pub pose: Se3,
+    pub affine: AffineBrightness,
+    /// First-Estimate linearization point: Jacobians of this frame's variables are evaluated
+    /// here for its whole life in the window.
+    pub pose_fej: Se3,
+    pub affine_fej: AffineBrightness,
+    /// Energy above which a residual observed in this keyframe is an outlier.
+    pub energy_threshold: f64,
+    /// The first keyframe of a map segment: its pose gets a strong prior (fixing the world
+    /// frame).
+    pub anchored: bool,
+}
+
+impl Keyframe {
+    pub fn new(id: usize, frame_index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, pose: Se3, affine: AffineBrightness) -> Self {
+        Keyframe {
+            id,
+            frame_index,
+            timestamp,
+            pyramid,
+            exposure,
+            pose,
+            affine,
+            pose_fej: pose,
+            affine_fej: affine,
+            energy_threshold: f64::INFINITY,
+            anchored: false,
+        }
+    }
+
+    /// The state increment from the linearization point, `(log(T T₀⁻¹), a − a₀, b − b₀)`.
+    pub fn delta(&self) -> Vector8 {
+        let xi = (self.pose * self.pose_fej.inverse()).log();
+        let mut d = Vector8::zeros();
+        d.fixed_rows_mut::<6>(0).copy_from(&xi);
+        d[6] = self.affine.a - self.affine_fej.a;
+        d[7] = self.affine.b - self.affine_fej.b;
+        d
+    }
+}
+
+/// State of one point-in-target residual.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ResidualState {
+    /// Used in the optimization.
+    Inlier,
+    /// Energy above the target's threshold: ignored until re-checked.
+    Outlier,
+    /// Projects outside the target image (or behind it).
+    OutOfBounds,
+}
+
+/// One point observed in one target keyframe.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointResidual {
+    /// Target keyframe id.
+    pub target: usize,
+    pub state: ResidualState,
+    /// Energy at the last evaluation.
+    pub energy: f64,
+}
+
+/// An active point: an inverse depth in its host keyframe, observed in other keyframes.
+#[derive(Debug, Clone)]
+pub struct WindowPoint {
+    /// Host keyframe id.
+    pub host: usize,
+    /// Pattern intensities and gradient weights in the host image (level 0).
+    pub patch: HostPatch,
+    pub idepth: f64,
+    /// Inverse-depth Hessian (information) at the last linearization.
+    pub idepth_hessian: f64,
+    pub residuals: Vec<PointResidual>,
+}
+
+impl WindowPoint {
+    pub fn new(host: usize, patch: HostPatch, idepth: f64) -> Self {
+        WindowPoint { host, patch, idepth, idepth_hessian: 0.0, residuals: Vec::new() }
+    }
+
+    /// Number of residuals currently used by the optimizer.
+    pub fn inliers(&self) -> usize {
+        self.residuals.iter().filter(|r| r.state == ResidualState::Inlier).count()
+    }
+}
+
+/// The sliding window: keyframes (oldest first), active points and the marginalization prior.
+#[derive(Debug, Clone)]
+pub struct Window {
+    pub camera: PinholeCamera,
+    pub keyframes: Vec<Keyframe>,
+    pub points: Vec<WindowPoint>,
+    pub prior: MarginalizationPrior,
+    /// Optimize the intrinsics too (off by default: calibrated cameras).
+    pub optimize_intrinsics: bool,
+    /// Linearization point of the intrinsics (when optimized).
+    pub camera_fej: PinholeCamera,
+}
+
+impl Window {
+    pub fn new(camera: PinholeCamera) -> Self {
+        Window {
+            camera,
+            keyframes: Vec::new(),
+            points: Vec::new(),
+            prior: MarginalizationPrior::default(),
+            optimize_intrinsics: false,
+            camera_fej: camera,
+        }
+    }
+
+    /// Window index of a keyframe id.
+    pub fn index_of(&self, id: usize) -> Option<usize> {
+        self.keyframes.iter().position(|k| k.id == id)
+    }
+
+    pub fn keyframe(&self, id: usize) -> Option<&Keyframe> {
+        self.keyframes.iter().find(|k| k.id == id)
+    }
+
+    /// Number of variables of the reduced (frame) system.
+    pub fn frame_system_dim(&self) -> usize {
+        self.keyframes.len() * FRAME_DIM + if self.optimize_intrinsics { INTRINSICS_DIM } else { 0 }
+    }
+
+    /// Residual geometry of every (host, target) pair, by window indices `h * K + t`: current
+    /// and First-Estimate relative poses, brightness transfer and the adjoint that maps host
+    /// increments to relative ones.
+    pub(crate) fn pair_geometry(&self) -> Vec<PairState> {
+        let k = self.keyframes.len();
+        let mut out = Vec::with_capacity(k * k);
+        for h in &self.keyframes {
+            for t in &self.keyframes {
+                let rel = t.pose * h.pose.inverse();
+                let rel_fej = t.pose_fej * h.pose_fej.inverse();
+                out.push(PairState {
+                    current: PairGeometry::new(&rel, &self.camera),
+                    fej: PairGeometry::new(&rel_fej, &self.camera_fej),
+                    transfer: BrightnessTransfer::new(h.affine, h.exposure, t.affine, t.exposure),
+                    host_adjoint: rel_fej.adjoint(),
+                });
+            }
+        }
+        out
+    }
+}
+
+/// Precomputed per-pair quantities of one linearization.
+#[derive(Debug, Clone)]
+pub(crate) struct PairState {
+    pub current: PairGeometry,
+    pub fej: PairGeometry,
+    pub transfer: BrightnessTransfer,
+    /// `Ad(T_th)` at the linearization point: `δξ_th = δξ_t − Ad · δξ_h`.
+    pub host_adjoint: nalgebra::Matrix6<f64>,
+}
+
+/// Photometric model shared by the window's evaluations.
+pub(crate) fn robust_cost(options: &WindowOptions) -> RobustCost {
+    RobustCost { huber: options.huber_threshold, gradient_c: options.gradient_weight_c }
+}
+
+#[cfg(test)]
+mod tests;

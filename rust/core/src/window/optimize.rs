@@ -1,0 +1,247 @@
+//! Levenberg-Marquardt over the window: linearize, eliminate the depths, solve the reduced
+//! camera system, back-substitute, and accept the step only if the total energy went down.
+
+use nalgebra::{DVector, Vector6};
+
+use super::hessian::{linearize, photometric_energy, FrameSystem};
+use super::schur::{back_substitute, reduce};
+use super::solve::{gauge_basis, project_out_gauge, ConditioningScales, ReducedSolver, SolverChoice};
+use super::{Window, FRAME_DIM};
+use crate::error::Result;
+use crate::geometry::Se3;
+use crate::residual::AffineBrightness;
+
+/// Options of the window optimizer (built from [`crate::Settings`] by the odometry).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindowOptions {
+    pub huber_threshold: f64,
+    pub gradient_weight_c: f64,
+    /// Gauss-Newton iterations (at most; fewer when converged).
+    pub iterations: usize,
+    /// Initial Levenberg-Marquardt λ (multiplies the diagonal: `H_ii (1 + λ)`).
+    pub lambda_initial: f64,
+    /// Weight of the prior pulling each keyframe's affine a toward 0.
+    pub affine_prior_a: f64,
+    /// Weight of the prior pulling each keyframe's affine b toward 0.
+    pub affine_prior_b: f64,
+    /// Weight of the prior holding an anchored keyframe's pose at its linearization point.
+    pub anchor_prior: f64,
+    /// Project steps off the 7-DoF gauge null space.
+    pub project_gauge: bool,
+    pub scales: ConditioningScales,
+    pub solver: SolverChoice,
+    /// With `SolverChoice::Auto`: the sparse solver from this many keyframes on.
+    pub sparse_min_frames: usize,
+    /// Converged when the largest conditioned frame increment is below this …
+    pub convergence_frames: f64,
+    /// … and the RMS relative inverse-depth increment below this.
+    pub convergence_depths: f64,
+    /// Accumulate in parallel (results do not depend on it).
+    pub parallel: bool,
+}
+
+impl Default for WindowOptions {
+    fn default() -> Self {
+        WindowOptions {
+            huber_threshold: 9.0,
+            gradient_weight_c: 50.0,
+            iterations: 6,
+            lambda_initial: 1e-4,
+            affine_prior_a: 1e3,
+            affine_prior_b: 1.0,
+            anchor_prior: 1e8,
+            project_gauge: true,
+            scales: ConditioningScales::default(),
+            solver: SolverChoice::Auto,
+            sparse_min_frames: 24,
+            convergence_frames: 1e-5,
+            convergence_depths: 1e-4,
+            parallel: true,
+        }
+    }
+}
+
+/// What an optimization did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct OptimizationReport {
+    pub iterations: usize,
+    pub accepted: usize,
+    pub initial_energy: f64,
+    pub final_energy: f64,
+    /// RMSE per residual pixel at the end (photometric part only).
+    pub rmse: f64,
+    pub pixels: usize,
+    pub converged: bool,
+    pub used_sparse: bool,
+}
+
+/// Add the per-frame priors: weak affine priors toward 0 on every keyframe and the strong pose
+/// prior of an anchored keyframe. With `only`, just that keyframe's.
+pub(crate) fn add_frame_priors(window: &Window, sys: &mut FrameSystem, options: &WindowOptions, only: Option<usize>) {
+    for (i, kf) in window.keyframes.iter().enumerate() {
+        if only.is_some_and(|o| o != i) {
+            continue;
+        }
+        let mut h = super::Matrix8::zeros();
+        let mut g = super::Vector8::zeros();
+        h[(6, 6)] = options.affine_prior_a;
+        h[(7, 7)] = options.affine_prior_b;
+        g[6] = options.affine_prior_a * kf.affine.a;
+        g[7] = options.affine_prior_b * kf.affine.b;
+        if kf.anchored {
+            let d: Vector6<f64> = (kf.pose * kf.pose_fej.inverse()).log();
+            for k in 0..6 {
+                h[(k, k)] += options.anchor_prior;
+                g[k] += options.anchor_prior * d[k];
+            }
+        }
+        sys.add_block(i, i, &h);
+        sys.g[i] += g;
+    }
+}
+
+/// Energy of the per-frame priors.
+fn frame_prior_energy(window: &Window, options: &WindowOptions) -> f64 {
+    window
+        .keyframes
+        .iter()
+        .map(|kf| {
+            let mut e = options.affine_prior_a * kf.affine.a * kf.affine.a + options.affine_prior_b * kf.affine.b * kf.affine.b;
+            if kf.anchored {
+                e += options.anchor_prior * (kf.pose * kf.pose_fej.inverse()).log().norm_squared();
+            }
+            e
+        })
+        .sum()
+}
+
+/// Total energy: photometric, frame priors and marginalization prior.
+pub fn total_energy(window: &Window, options: &WindowOptions) -> f64 {
+    photometric_energy(window, options) + frame_prior_energy(window, options) + window.prior.energy(window)
+}
+
+/// The state the optimizer changes, for rolling back a rejected step.
+struct Backup {
+    poses: Vec<(Se3, AffineBrightness)>,
+    idepths: Vec<f64>,
+    camera: crate::camera::PinholeCamera,
+}
+
+fn backup(window: &Window) -> Backup {
+    Backup {
+        poses: window.keyframes.iter().map(|k| (k.pose, k.affine)).collect(),
+        idepths: window.points.iter().map(|p| p.idepth).collect(),
+        camera: window.camera,
+    }
+}
+
+fn restore(window: &mut Window, b: &Backup) {
+    for (k, (p, a)) in window.keyframes.iter_mut().zip(&b.poses) {
+        k.pose = *p;
+        k.affine = *a;
+    }
+    for (p, d) in window.points.iter_mut().zip(&b.idepths) {
+        p.idepth = *d;
+    }
+    window.camera = b.camera;
+}
+
+fn apply_step(window: &mut Window, delta: &DVector<f64>, depth_steps: &[f64]) {
+    for (i, k) in window.keyframes.iter_mut().enumerate() {
+        let o = i * FRAME_DIM;
+        let xi = Vector6::new(delta[o], delta[o + 1], delta[o + 2], delta[o + 3], delta[o + 4], delta[o + 5]);
+        k.pose = Se3::exp(&xi) * k.pose;
+        k.affine.a += delta[o + 6];
+        k.affine.b += delta[o + 7];
+    }
+    for (p, d) in window.points.iter_mut().zip(depth_steps) {
+        // Inverse depths stay positive: a point does not cross the camera plane in one step.
+        p.idepth = (p.idepth + d).max(p.idepth * 0.25).max(1e-6);
+    }
+    if window.optimize_intrinsics {
+        let o = window.keyframes.len() * FRAME_DIM;
+        window.camera.fx += delta[o];
+        window.camera.fy += delta[o + 1];
+        window.camera.cx += delta[o + 2];
+        window.camera.cy += delta[o + 3];
+    }
+}
+
+/// Optimize the window in place.
+pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut ReducedSolver) -> Result<OptimizationReport> {
+    let mut report = OptimizationReport::default();
+    if window.keyframes.len() < 2 || window.points.is_empty() {
+        report.initial_energy = total_energy(window, options);
+        report.final_energy = report.initial_energy;
+        return Ok(report);
+    }
+    solver.choice = options.solver;
+    solver.sparse_min_frames = options.sparse_min_frames;
+    let scales = options.scales.diagonal(window.keyframes.len(), window.optimize_intrinsics);
+    let basis = gauge_basis(window);
+    let mut energy = total_energy(window, options);
+    report.initial_energy = energy;
+    let mut lambda = options.lambda_initial;
+    for _ in 0..options.iterations {
+        report.iterations += 1;
+        let lin = linearize(window, options);
+        report.pixels = lin.pixels;
+        let mut accepted = false;
+        let mut small_step = false;
+        for _attempt in 0..6 {
+            let mut sys = reduce(&lin, lambda, options.parallel);
+            add_frame_priors(window, &mut sys, options, None);
+            window.prior.add_to(window, &mut sys);
+            for i in 0..sys.frames {
+                let mut b = sys.block(i, i);
+                for d in 0..FRAME_DIM {
+                    b[(d, d)] = b[(d, d)] * lambda + 1e-12;
+                }
+                let mut diag = super::Matrix8::zeros();
+                diag.set_diagonal(&b.diagonal());
+                sys.add_block(i, i, &diag);
+            }
+            let mut delta = solver.solve(&sys, &scales)?;
+            report.used_sparse = solver.last_was_sparse;
+            if options.project_gauge {
+                delta = project_out_gauge(&delta, &basis, &scales);
+            }
+            let depth_steps = back_substitute(&lin, lambda, &delta);
+            let saved = backup(window);
+            apply_step(window, &delta, &depth_steps);
+            let new_energy = total_energy(window, options);
+            let frame_step = delta.component_div(&scales).amax();
+            let depth_rms = {
+                let (mut s, mut n) = (0.0, 0usize);
+                for (p, d) in window.points.iter().zip(&depth_steps) {
+                    if *d != 0.0 {
+                        s += (d / p.idepth).powi(2);
+                        n += 1;
+                    }
+                }
+                if n > 0 { (s / n as f64).sqrt() } else { 0.0 }
+            };
+            small_step = frame_step < options.convergence_frames && depth_rms < options.convergence_depths;
+            if new_energy.is_finite() && new_energy <= energy {
+                energy = new_energy;
+                lambda = (lambda * 0.25).max(1e-10);
+                accepted = true;
+                report.accepted += 1;
+                break;
+            }
+            restore(window, &saved);
+            lambda *= 10.0;
+            if small_step {
+                break;
+            }
+        }
+        if !accepted || small_step {
+            report.converged = small_step;
+            break;
+        }
+    }
+    report.final_energy = energy;
+    let pixels = report.pixels.max(1);
+    report.rmse = (photometric_energy(window, options) / pixels as f64).sqrt();
+    Ok(report)
+}

@@ -1,0 +1,327 @@
+//! Tests of the window optimizer on windows rendered from the test corridor.
+
+use std::sync::Arc;
+
+use nalgebra::{DMatrix, DVector, Vector3};
+
+use super::hessian::{linearize, FrameSystem};
+use super::marginalize::{marginalize_keyframe, marginalize_points, MarginalizationPrior};
+use super::optimize::{add_frame_priors, total_energy};
+use super::schur::{back_substitute, full_system, reduce};
+use super::solve::{gauge_basis, solve_symmetric, ConditioningScales, ReducedSolver, SolverChoice};
+use super::*;
+use crate::camera::PinholeCamera;
+use crate::geometry::{Se3, So3};
+use crate::image::Pyramid;
+use crate::residual::{evaluate_patch, HostPatch, PATTERN8};
+use crate::select::{select_pixels, SelectionSettings};
+use crate::test_support::{render_corridor, TestRng};
+
+fn camera() -> PinholeCamera {
+    PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap()
+}
+
+/// World-to-camera pose of keyframe i on a gently turning forward path.
+fn gt_pose(i: usize) -> Se3 {
+    let i = i as f64;
+    let t_wc = Se3::new(So3::exp(&Vector3::new(0.0, (0.8 * i).to_radians(), 0.0)), Vector3::new(0.03 * i, -0.01 * i, 0.35 * i));
+    t_wc.inverse()
+}
+
+struct Scene {
+    window: Window,
+    gt: Vec<Se3>,
+}
+
+/// A window of `n` keyframes with `per_frame` points each; depths multiplied by
+/// `1 + depth_noise·u` (u uniform in [−1, 1]), poses after the first perturbed by
+/// `rot_deg` degrees and `trans_frac` of their translation.
+fn scene(n: usize, per_frame: usize, depth_noise: f64, rot_deg: f64, trans_frac: f64, seed: u64) -> Scene {
+    let cam = camera();
+    let cost = crate::residual::RobustCost::default();
+    let mut rng = TestRng::new(seed);
+    let mut window = Window::new(cam);
+    let mut depths = Vec::new();
+    let gt: Vec<Se3> = (0..n).map(gt_pose).collect();
+    for (i, pose) in gt.iter().enumerate() {
+        let (img, depth) = render_corridor(&cam, pose, 1.0);
+        let pyr = Arc::new(Pyramid::new(&img, 5));
+        let mut est = *pose;
+        if i > 0 {
+            let axis = rng.vec3(1.0).normalize();
+            let dir = rng.vec3(1.0).normalize();
+            let t_wc = pose.inverse();
+            let moved = Se3::new(So3::exp(&(axis * rot_deg.to_radians())) * t_wc.rotation, t_wc.translation + dir * (trans_frac * t_wc.translation.norm()));
+            est = moved.inverse();
+        }
+        let mut kf = Keyframe::new(i, i, i as f64 * 0.1, pyr, 1.0, est, AffineBrightness::default());
+        kf.pose_fej = est;
+        kf.anchored = i == 0;
+        window.keyframes.push(kf);
+        depths.push(depth);
+    }
+    for h in 0..n {
+        let pyr = window.keyframes[h].pyramid.clone();
+        let sel = select_pixels(&pyr, 0, per_frame, SelectionSettings::default(), h as u64);
+        for p in sel {
+            let d = depths[h][p.y * cam.width + p.x];
+            let Some(patch) = HostPatch::new(pyr.level(0), p.x as f64, p.y as f64, &PATTERN8, &cost) else { continue };
+            let noisy = d * (1.0 + depth_noise * rng.range(-1.0, 1.0));
+            let mut point = WindowPoint::new(h, patch, 1.0 / noisy);
+            for t in 0..n {
+                if t == h {
+                    continue;
+                }
+                // Visible in the target with the true geometry.
+                let rel = gt[t] * gt[h].inverse();
+                let geom = crate::residual::PairGeometry::new(&rel, &cam);
+                let ok = evaluate_patch::<_, false>(&geom, window.keyframes[t].pyramid.level(0), &point.patch, 1.0 / d, &crate::residual::BrightnessTransfer::identity(), 4.0).is_ok();
+                if ok {
+                    point.residuals.push(PointResidual { target: t, state: ResidualState::Inlier, energy: 0.0 });
+                }
+            }
+            if !point.residuals.is_empty() {
+                window.points.push(point);
+            }
+        }
+    }
+    Scene { window, gt }
+}
+
+fn options() -> WindowOptions {
+    WindowOptions { parallel: true, ..WindowOptions::default() }
+}
+
+/// Rotation (degrees) and relative translation errors of each keyframe relative to the first,
+/// after fitting the unobservable scale.
+fn pose_errors(window: &Window, gt: &[Se3]) -> Vec<(f64, f64)> {
+    let e0 = window.keyframes[0].pose;
+    let g0 = gt[0];
+    let rel_est: Vec<Se3> = window.keyframes.iter().map(|k| k.pose * e0.inverse()).collect();
+    let rel_gt: Vec<Se3> = gt.iter().map(|g| *g * g0.inverse()).collect();
+    let (mut num, mut den) = (0.0, 0.0);
+    for (e, g) in rel_est.iter().zip(&rel_gt).skip(1) {
+        num += e.translation.dot(&g.translation);
+        den += e.translation.norm_squared();
+    }
+    let s = num / den;
+    rel_est
+        .iter()
+        .zip(&rel_gt)
+        .skip(1)
+        .map(|(e, g)| {
+            let rot = (e.rotation * g.rotation.inverse()).angle().to_degrees();
+            let trans = (e.translation * s - g.translation).norm() / g.translation.norm();
+            (rot, trans)
+        })
+        .collect()
+}
+
+#[test]
+fn schur_solution_equals_full_dense_solution() {
+    for seed in 0..3 {
+        let sc = scene(4, 150, 0.05, 0.3, 0.02, seed);
+        let w = &sc.window;
+        let opts = options();
+        let lin = linearize(w, &opts);
+        let lambda = 1e-3;
+        let mut priors = FrameSystem::new(w.keyframes.len(), false);
+        add_frame_priors(w, &mut priors, &opts, None);
+        let (hp, gp) = priors.to_dense();
+        // Reduced path.
+        let mut red = reduce(&lin, lambda, true);
+        red.add_dense(&hp, &gp);
+        let (hr, gr) = red.to_dense();
+        let df = solve_symmetric(&hr, &(-&gr)).unwrap();
+        let dp = back_substitute(&lin, lambda, &df);
+        // Full dense path.
+        let (mut hf, mut gf) = full_system(&lin, lambda);
+        let nf = hp.nrows();
+        let mut top = hf.view_mut((0, 0), (nf, nf));
+        top += &hp;
+        let mut gt = gf.rows_mut(0, nf);
+        gt += &gp;
+        let full = hf.clone().cholesky().expect("full system is positive definite").solve(&(-&gf));
+        let reference = DVector::from_iterator(full.len(), df.iter().copied().chain(dp.iter().copied()));
+        let rel = (&reference - &full).norm() / full.norm();
+        assert!(rel < 1e-8, "seed {seed}: Schur and full solutions differ by {rel:e} (relative)");
+    }
+}
+
+#[test]
+fn sparse_and_dense_reduced_solves_agree() {
+    let sc = scene(5, 150, 0.05, 0.3, 0.02, 7);
+    let w = &sc.window;
+    let opts = options();
+    let lin = linearize(w, &opts);
+    let mut sys = reduce(&lin, 1e-3, true);
+    add_frame_priors(w, &mut sys, &opts, None);
+    let scales = ConditioningScales::default().diagonal(w.keyframes.len(), false);
+    let mut dense = ReducedSolver::new(SolverChoice::Dense, 0);
+    let mut sparse = ReducedSolver::new(SolverChoice::Sparse, 0);
+    let a = dense.solve(&sys, &scales).unwrap();
+    let b = sparse.solve(&sys, &scales).unwrap();
+    assert!(sparse.last_was_sparse && !dense.last_was_sparse);
+    let rel = (&a - &b).norm() / a.norm();
+    assert!(rel < 1e-10, "sparse and dense differ by {rel:e}");
+    // The symbolic factorization is reused for the same pattern.
+    let c = sparse.solve(&sys, &scales).unwrap();
+    assert_eq!(sparse.symbolic_reuses, 1);
+    assert!((&b - &c).norm() == 0.0);
+}
+
+#[test]
+fn optimization_recovers_poses_from_perturbed_depths_and_poses() {
+    let mut sc = scene(5, 500, 0.2, 1.0, 0.05, 11);
+    let opts = WindowOptions { iterations: 30, ..options() };
+    let before = pose_errors(&sc.window, &sc.gt);
+    let mut solver = ReducedSolver::new(SolverChoice::Dense, 0);
+    let report = optimize(&mut sc.window, &opts, &mut solver).unwrap();
+    let after = pose_errors(&sc.window, &sc.gt);
+    assert!(report.final_energy < 0.5 * report.initial_energy, "{report:?}");
+    for (i, ((rb, tb), (ra, ta))) in before.iter().zip(&after).enumerate() {
+        assert!(*ra < 0.05 && *ta < 0.005, "keyframe {}: before {rb:.3}° {tb:.4}, after {ra:.4}° {ta:.5}", i + 1);
+    }
+}
+
+#[test]
+fn optimization_is_bit_identical_across_runs_and_threads() {
+    let run = |threads: usize| {
+        let mut sc = scene(4, 200, 0.1, 0.5, 0.03, 5);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let mut solver = ReducedSolver::new(SolverChoice::Auto, 24);
+        pool.install(|| optimize(&mut sc.window, &options(), &mut solver).unwrap());
+        let poses: Vec<_> = sc.window.keyframes.iter().map(|k| k.pose.matrix()).collect();
+        let depths: Vec<u64> = sc.window.points.iter().map(|p| p.idepth.to_bits()).collect();
+        (poses, depths)
+    };
+    let a = run(2);
+    let b = run(2);
+    let c = run(1);
+    assert_eq!(a, b);
+    assert_eq!(a, c);
+}
+
+/// A random symmetric positive definite matrix.
+fn random_spd(n: usize, rng: &mut TestRng) -> DMatrix<f64> {
+    let a = DMatrix::from_fn(n, n, |_, _| rng.range(-1.0, 1.0));
+    &a * a.transpose() + DMatrix::identity(n, n) * 0.5
+}
+
+#[test]
+fn marginalizing_a_frame_equals_solving_the_full_problem() {
+    let mut rng = TestRng::new(3);
+    let n = 3 * FRAME_DIM;
+    let h = random_spd(n, &mut rng);
+    let b = DVector::from_fn(n, |_, _| rng.range(-1.0, 1.0));
+    let mut prior = MarginalizationPrior { ids: vec![10, 11, 12], h: h.clone(), b: b.clone(), intrinsics: false };
+    // Minimizer of 2bᵀx + xᵀHx: x = −H⁻¹ b.
+    let full = h.clone().cholesky().unwrap().solve(&(-&b));
+    prior.marginalize_frame(11);
+    assert_eq!(prior.ids, vec![10, 12]);
+    let reduced = prior.h.clone().cholesky().unwrap().solve(&(-&prior.b));
+    let expect = DVector::from_iterator(16, full.rows(0, 8).iter().chain(full.rows(16, 8).iter()).copied());
+    assert!((reduced - expect).norm() < 1e-10);
+}
+
+#[test]
+fn marginalization_prior_is_psd_and_keeps_the_gauge_unobservable() {
+    let mut sc = scene(5, 300, 0.0, 0.0, 0.0, 9);
+    // No anchor and no affine priors: only photometric information enters the prior.
+    for k in &mut sc.window.keyframes {
+        k.anchored = false;
+    }
+    let opts = WindowOptions { affine_prior_a: 0.0, affine_prior_b: 0.0, ..options() };
+    // Move the current state away from the linearization point: with FEJ this must not make the
+    // gauge observable.
+    for k in sc.window.keyframes.iter_mut().skip(1) {
+        k.pose = Se3::exp(&nalgebra::Vector6::new(0.01, -0.005, 0.02, 0.002, -0.001, 0.003)) * k.pose;
+    }
+    for p in &mut sc.window.points {
+        p.idepth_hessian = 1e9;
+    }
+    // Marginalize a third of the points, then the oldest keyframe.
+    let idx: Vec<usize> = (0..sc.window.points.len()).step_by(3).collect();
+    marginalize_points(&mut sc.window, &idx, &opts);
+    let basis_before = gauge_basis(&sc.window);
+    check_prior(&sc.window, &basis_before);
+    let first = sc.window.keyframes[0].id;
+    marginalize_keyframe(&mut sc.window, first, &opts, 50.0);
+    let basis = gauge_basis(&sc.window);
+    check_prior(&sc.window, &basis);
+}
+
+fn check_prior(w: &Window, basis: &DMatrix<f64>) {
+    let n = w.keyframes.len() * FRAME_DIM;
+    assert_eq!(w.prior.h.nrows(), n);
+    // Judge ranks in the conditioned coordinates, where all variables have comparable units.
+    let s = ConditioningScales::default().diagonal(w.keyframes.len(), false);
+    let h = DMatrix::from_fn(n, n, |i, j| s[i] * w.prior.h[(i, j)] * s[j]);
+    let eig = nalgebra::SymmetricEigen::new(h.clone());
+    let max = eig.eigenvalues.amax();
+    let min = eig.eigenvalues.min();
+    assert!(min > -1e-9 * max, "prior not PSD: min eigenvalue {min:e}, max {max:e}");
+    // Energy along each (normalized) gauge direction, relative to the largest eigenvalue.
+    for c in 0..7 {
+        let v = basis.column(c).component_div(&s).normalize();
+        let e = v.dot(&(&h * &v));
+        assert!(e < 1e-9 * max, "gauge direction {c} has energy {e:e} (max eigenvalue {max:e})");
+    }
+    // Everything else is observable, except the common brightness offsets (a shared a and b
+    // change nothing without affine priors).
+    let informative = eig.eigenvalues.iter().filter(|&&l| l > 1e-7 * max).count();
+    assert_eq!(informative, n - 7 - 2, "eigenvalues: {:?}", eig.eigenvalues);
+}
+
+#[test]
+fn energy_is_invariant_along_the_gauge() {
+    let sc = scene(4, 200, 0.05, 0.3, 0.02, 2);
+    let opts = WindowOptions { affine_prior_a: 0.0, affine_prior_b: 0.0, anchor_prior: 0.0, ..options() };
+    let e0 = total_energy(&sc.window, &opts);
+    // A change of world frame and scale: T_kw → T_kw · G⁻¹ with translations scaled, and depths
+    // scaled with them.
+    let g = Se3::new(So3::exp(&Vector3::new(0.1, -0.2, 0.05)), Vector3::new(0.5, 0.1, -0.3));
+    let s = 1.7;
+    let mut w = sc.window.clone();
+    for k in &mut w.keyframes {
+        let t = k.pose * g.inverse();
+        k.pose = Se3::new(t.rotation, t.translation * s);
+        k.pose_fej = k.pose;
+    }
+    for p in &mut w.points {
+        p.idepth /= s;
+    }
+    let e1 = total_energy(&w, &opts);
+    assert!((e1 - e0).abs() < 1e-6 * e0, "{e0} vs {e1}");
+}
+
+#[test]
+fn without_fej_marginalization_makes_the_gauge_observable() {
+    // The negative control of the test above: linearizing later marginalizations at a moved
+    // state (instead of each frame's first estimate) leaks information into the gauge.
+    let mut sc = scene(4, 300, 0.0, 0.0, 0.0, 9);
+    for k in &mut sc.window.keyframes {
+        k.anchored = false;
+    }
+    let opts = WindowOptions { affine_prior_a: 0.0, affine_prior_b: 0.0, ..options() };
+    let idx: Vec<usize> = (0..sc.window.points.len()).step_by(3).collect();
+    marginalize_points(&mut sc.window, &idx, &opts);
+    for k in sc.window.keyframes.iter_mut().skip(1) {
+        k.pose = Se3::exp(&nalgebra::Vector6::new(0.05, -0.02, 0.08, 0.02, -0.01, 0.03)) * k.pose;
+        k.pose_fej = k.pose; // no FEJ: relinearize at the new state
+    }
+    let idx: Vec<usize> = (0..sc.window.points.len()).step_by(2).collect();
+    marginalize_points(&mut sc.window, &idx, &opts);
+    let n = sc.window.keyframes.len() * FRAME_DIM;
+    let s = ConditioningScales::default().diagonal(sc.window.keyframes.len(), false);
+    let h = DMatrix::from_fn(n, n, |i, j| s[i] * sc.window.prior.h[(i, j)] * s[j]);
+    let max = nalgebra::SymmetricEigen::new(h.clone()).eigenvalues.amax();
+    let basis = gauge_basis(&sc.window);
+    let leak = (0..7)
+        .map(|c| {
+            let v = basis.column(c).component_div(&s).normalize();
+            v.dot(&(&h * &v)) / max
+        })
+        .fold(0.0f64, f64::max);
+    assert!(leak > 1e-6, "expected the gauge to leak without FEJ, got {leak:e}");
+}
