@@ -1,0 +1,276 @@
+"""The ``ddso`` command line.
+
+Each subcommand is a pair of functions: ``add_<name>_parser(subparsers)`` declares its arguments
+and ``cmd_<name>(args) -> int`` runs it; :func:`build_parser` lists the subcommands. Errors that
+ddso raises on purpose (:class:`~ddso.errors.DdsoError`) end the command with a one-line message
+and exit status 1; usage errors exit with status 2 (argparse's convention).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from ddso.errors import DdsoError, InvalidInput
+from ddso.trajectory import Trajectory
+
+_FORMATS = ("auto", "tum", "kitti")
+
+
+# --------------------------------------------------------------------------------------------
+# Text tables
+# --------------------------------------------------------------------------------------------
+
+
+def format_table(
+    headers: Sequence[str], rows: Sequence[Sequence[Any]], indent: str = "  ", left_columns: int = 1
+) -> str:
+    """A plain-text table: the first ``left_columns`` columns left-aligned (labels), the others
+    right-aligned, floats with 6 significant digits, ``None`` as ``-``."""
+
+    def cell(v: Any) -> str:
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return "nan" if math.isnan(v) else f"{v:.6g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.3e}"
+        return str(v)
+
+    text = [[cell(v) for v in row] for row in rows]
+    widths = [max(len(str(h)), *(len(r[i]) for r in text)) if text else len(str(h)) for i, h in enumerate(headers)]
+
+    def line(values: Sequence[str]) -> str:
+        parts = [v.ljust(w) if i < left_columns else v.rjust(w) for i, (v, w) in enumerate(zip(values, widths))]
+        return indent + "  ".join(parts).rstrip()
+
+    return "\n".join([line([str(h) for h in headers]), *(line(r) for r in text)])
+
+
+def format_eval_report(result: dict[str, Any]) -> str:
+    """The text ``ddso eval`` prints for a result of :func:`ddso.evaluation.evaluate`."""
+    kitti = result["kitti"]
+    align = {"sim3": "Sim(3) alignment", "se3": "SE(3) alignment", "none": "no alignment"}[result["alignment"]]
+    out = [
+        f"{result['frames_compared']} frames compared (of {result['frames_estimate']} estimated, "
+        f"{result['frames_groundtruth']} in the ground truth; paired by {result['association']}), "
+        f"{align}, scale {result['alignment_scale']:.6g}",
+        "",
+    ]
+    if kitti["lengths_source"] == "kitti":
+        what = "segments of 100..800 m"
+    elif kitti["lengths_source"] == "scaled":
+        what = (
+            f"ground-truth path only {kitti['path_length']:.4g} m long: segments of 0.1..0.8 × the "
+            f"path length instead of 100..800 m"
+        )
+    else:
+        what = "custom segment lengths"
+    out.append(f"KITTI odometry error ({what}, first frames every {kitti['step']}; {kitti['segments']} segments)")
+    t_err = "-" if result["t_err"] is None else f"{result['t_err']:.4f} %"
+    r_err = "-" if result["r_err"] is None else f"{result['r_err']:.4f} deg/100m"
+    out.append(f"  t_err  {t_err}")
+    out.append(f"  r_err  {r_err}")
+    out.append("")
+    out.append(
+        format_table(
+            ["length [m]", "segments", "t_err [%]", "r_err [deg/100m]"],
+            [[f"{row['length']:.4g}", row["segments"], row["t_err"], row["r_err"]] for row in kitti["per_length"]],
+            left_columns=0,
+        )
+    )
+    out.append("")
+    ape, rpe = result["ape"], result["rpe"]
+    out.append(
+        f"APE and RPE w.r.t. {ape['pose_relation'].replace('_', ' ')} "
+        f"(RPE delta {rpe['delta']:g} {rpe['delta_unit']}, {rpe['pairs']} pairs)"
+    )
+    stats = ["max", "mean", "median", "min", "rmse", "std", "sse"]
+    out.append(
+        format_table(
+            ["", f"APE [{ape['unit']}]", f"RPE [{rpe['unit']}]"], [[s, ape[s], rpe[s]] for s in stats]
+        )
+    )
+    if "initialized_at_frame" in result:
+        out.append("")
+        out.append(f"initialized at frame {result['initialized_at_frame']}, ICD {result['icd']}")
+    return "\n".join(out)
+
+
+def _json_safe(value: Any) -> Any:
+    """Non-finite floats as None, so that the file is strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def write_json(data: dict[str, Any], path: str | Path) -> None:
+    """Write ``data`` as indented strict JSON, atomically."""
+    from ddso.io import atomic_write
+
+    with atomic_write(path, "w") as f:
+        f.write(json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
+
+
+# --------------------------------------------------------------------------------------------
+# ddso eval
+# --------------------------------------------------------------------------------------------
+
+
+def load_input_trajectory(path: str | Path, format: str = "auto", timestamps: str | Path | None = None) -> Trajectory:
+    """A trajectory file (``format`` ``auto``/``tum``/``kitti``; ``timestamps`` is used for
+    KITTI-format files only, which carry none), or the ground truth of a dataset folder."""
+    from ddso import io
+
+    p = Path(path)
+    if p.is_dir():
+        from ddso.datasets import open_sequence
+
+        dataset = open_sequence(p)
+        if dataset.groundtruth is None:
+            raise InvalidInput(f"{p} is a {type(dataset).__name__} without ground truth")
+        return dataset.groundtruth
+    fmt = io.trajectory_format(p) if format == "auto" else format
+    fmt = fmt or "tum"
+    return io.load_trajectory(p, format=fmt, timestamps=timestamps if fmt == "kitti" else None)
+
+
+def add_eval_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "eval",
+        help="compare an estimated trajectory with ground truth (KITTI t_err/r_err, APE, RPE)",
+        description=(
+            "Compare an estimated trajectory with ground truth: the KITTI odometry metric (t_err in "
+            "%, r_err in deg/100 m, per segment length) and APE/RPE statistics computed by evo. "
+            "Monocular estimates have an arbitrary scale, so they are aligned by a 7-DoF "
+            "similarity (Umeyama) first unless --align says otherwise."
+        ),
+        epilog=(
+            "Trajectory files: TUM ('t tx ty tz qx qy qz qw', camera-to-world) or KITTI (12 numbers "
+            "per frame, a 3x4 camera-to-world matrix; NaN rows for frames without a pose), told "
+            "apart by their column count. Poses are paired by timestamp or frame index, whichever "
+            "pairs more (see --association)."
+        ),
+    )
+    p.add_argument("estimate", help="estimated trajectory file (TUM or KITTI format)")
+    p.add_argument(
+        "groundtruth",
+        help="ground-truth trajectory file (TUM or KITTI format), or a dataset folder whose ground truth to use",
+    )
+    p.add_argument(
+        "--align",
+        choices=("sim3", "se3", "none"),
+        default="sim3",
+        help="alignment of the estimate to the ground truth before comparing: sim3 = rotation, "
+        "translation and scale (default, for monocular estimates), se3 = rotation and translation, "
+        "none = as is",
+    )
+    p.add_argument("--format-est", choices=_FORMATS, default="auto", help="format of ESTIMATE (default: auto, by column count)")
+    p.add_argument("--format-gt", choices=_FORMATS, default="auto", help="format of GROUNDTRUTH (default: auto, by column count)")
+    p.add_argument(
+        "--timestamps",
+        metavar="TIMES_TXT",
+        help="timestamps (one per line) for KITTI-format inputs, which carry none; without it their "
+        "timestamps are the frame numbers 0, 1, 2, ...",
+    )
+    p.add_argument(
+        "--association",
+        choices=("auto", "timestamp", "index"),
+        default="auto",
+        help="how poses are paired: by nearest timestamp, by frame index (row number of KITTI files), "
+        "or auto (default): whichever pairs more",
+    )
+    p.add_argument(
+        "--max-diff",
+        type=float,
+        default=0.01,
+        metavar="SECONDS",
+        help="largest timestamp difference for pairing poses by time (default 0.01, as evo)",
+    )
+    p.add_argument("--rpe-delta", type=int, default=1, metavar="FRAMES", help="RPE between poses this many frames apart (default 1)")
+    p.add_argument(
+        "--pose-relation",
+        default="translation_part",
+        choices=("translation_part", "rotation_angle_deg", "rotation_angle_rad", "rotation_part", "full_transformation", "point_distance"),
+        help="the part of the pose error that APE/RPE measure (evo's PoseRelation; default translation_part, in metres)",
+    )
+    p.add_argument("--json", metavar="OUT.json", help="also write all numbers to this JSON file")
+    p.add_argument("--plot", metavar="OUT.png", help="also draw the aligned estimate and the ground truth (top view, x-z)")
+    p.set_defaults(handler=cmd_eval)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """``ddso eval``: print the metrics, write JSON and a plot when asked."""
+    from ddso import evaluation
+
+    estimate = load_input_trajectory(args.estimate, args.format_est, args.timestamps)
+    groundtruth = load_input_trajectory(args.groundtruth, args.format_gt, args.timestamps)
+    result = evaluation.evaluate(
+        estimate,
+        groundtruth,
+        align=args.align,
+        by=args.association,
+        max_diff=args.max_diff,
+        rpe_delta=args.rpe_delta,
+        pose_relation=args.pose_relation,
+    )
+    print(format_eval_report(result))
+    if args.json:
+        write_json({"estimate": str(args.estimate), "groundtruth": str(args.groundtruth), **result}, args.json)
+    if args.plot:
+        from ddso.plot import plot_trajectories
+
+        aligned = evaluation.align(estimate, groundtruth, args.align, args.association, args.max_diff)
+        plot_trajectories(
+            {Path(args.estimate).stem or "estimate": aligned},
+            groundtruth,
+            args.plot,
+            title=f"{Path(args.estimate).name} ({args.align} aligned)",
+        )
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Entry point
+# --------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``ddso`` argument parser with all subcommands."""
+    from ddso import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="ddso",
+        description="Deep Direct Sparse Odometry: monocular visual odometry with learned pose priors.",
+    )
+    parser.add_argument("--version", action="version", version=f"ddso {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    # Further subcommands (run, demo, bench, export-onnx) register here the same way.
+    add_eval_parser(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``ddso`` command with ``argv`` (default: ``sys.argv[1:]``); returns the exit
+    status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler = getattr(args, "handler", None)
+    if handler is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(handler(args) or 0)
+    except DdsoError as e:
+        print(f"ddso {args.command}: error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
