@@ -12,6 +12,7 @@ keeps whole images), float64 ``timestamps`` in seconds, and ``groundtruth`` (a
 - :class:`ImageFolder`: any folder of images with a small calibration file
 - :class:`Video`: a video file (needs the optional OpenCV dependency)
 - :func:`open_sequence`: pick the reader from what a path holds
+- :func:`~ddso.datasets.synthetic.render_sequence`: rendered sequences with exact poses and depth
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any
 from ddso.datasets.base import CROP_MULTIPLE, Dataset, Frame, pyramid_crop
 from ddso.datasets.folder import ImageFolder
 from ddso.datasets.kitti import KittiOdometry
+from ddso.datasets.synthetic import SyntheticSequence, load_synthetic, render_sequence
 from ddso.datasets.tum import TumRgbd
 from ddso.datasets.video import VIDEO_EXTENSIONS, Video
 from ddso.errors import DatasetError
@@ -32,10 +34,13 @@ __all__ = [
     "Frame",
     "ImageFolder",
     "KittiOdometry",
+    "SyntheticSequence",
     "TumRgbd",
     "Video",
+    "load_synthetic",
     "open_sequence",
     "pyramid_crop",
+    "render_sequence",
     "sequence_kind",
 ]
 
