@@ -4,8 +4,8 @@ Monocular direct sparse odometry (DSO) implemented in Rust, with initialization 
 seeded by relative-pose priors from a learned pose network (TrajNet).
 """
 
-from ddso._core import Camera, __version__
-from ddso.errors import (
+from ddso._core import Camera, Settings, __version__
+from ddso.errors import (  # noqa: I001 - errors first: other modules import them
     CalibrationError,
     DatasetError,
     DdsoError,
@@ -15,9 +15,15 @@ from ddso.errors import (
     NumericalError,
     TrackerStateError,
 )
+from ddso.tracker import Tracker, TrackResult
+from ddso.trajectory import Trajectory
 
 __all__ = [
+    "Tracker",
+    "TrackResult",
+    "Trajectory",
     "Camera",
+    "Settings",
     "DdsoError",
     "InvalidInput",
     "CalibrationError",

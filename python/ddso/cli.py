@@ -237,6 +237,109 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# ddso run
+# --------------------------------------------------------------------------------------------
+
+
+def parse_settings(pairs: Sequence[str] | None) -> dict[str, Any]:
+    """``["huber_threshold=7", "tracker_iterations=[5,5,10,20,20]"]`` → a settings dict (values
+    parsed as JSON where they parse, else kept as strings)."""
+    out: dict[str, Any] = {}
+    for item in pairs or []:
+        if "=" not in item:
+            raise InvalidInput(f"--set expects NAME=VALUE, got {item!r}")
+        name, value = item.split("=", 1)
+        try:
+            out[name.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name.strip()] = value
+    return out
+
+
+def add_run_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="track a sequence and write its trajectory, keyframes, point cloud and metrics",
+        description=(
+            "Track a sequence (a KITTI-layout folder, a TUM RGB-D folder, an image folder with a "
+            "calibration file, or a video) and write trajectory.txt, keyframes.txt, points.ply, "
+            "run.json, log.txt, trajectory.png and, when the sequence has ground truth, "
+            "metrics.json into DIR. The trajectory is written as frames are tracked, so an "
+            "interrupted run keeps its poses."
+        ),
+    )
+    p.add_argument("sequence", help="the sequence: a dataset folder or a video file")
+    p.add_argument(
+        "--prior",
+        choices=("trajnet", "constant-motion", "none"),
+        default="trajnet",
+        help="pose prior for initialization and tracking: trajnet (the learned TrajNet: DDSO, "
+        "default), constant-motion (DSO's motion model as an explicit prior), none (plain DSO)",
+    )
+    p.add_argument("--model", metavar="ONNX", help="TrajNet model for --prior trajnet (default: the bundled one)")
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder (created if needed)")
+    p.add_argument(
+        "--format",
+        choices=("tum", "kitti"),
+        default="tum",
+        help="trajectory.txt format: tum (default; one row per frame with a pose, input timestamps) "
+        "or kitti (one 3x4 row per input frame, NaN rows for frames without a pose)",
+    )
+    p.add_argument("--max-frames", type=int, metavar="N", help="track only the first N frames")
+    p.add_argument("--camera", default=None, help="KITTI layout: which camera folder (image_0 .. image_3)")
+    p.add_argument("--no-crop", action="store_true", help="do not crop images to a pyramid-friendly size")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="change a tracker setting (repeatable), e.g. --set active_points=1500; see "
+        "ddso.Settings.fields() for the list",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(handler=cmd_run)
+
+
+def open_input_sequence(path: str | Path, camera: str | None = None, crop: bool = True) -> Any:
+    """Open a sequence for ``ddso run``."""
+    from ddso.datasets import open_sequence
+
+    kwargs: dict[str, Any] = {"crop": crop}
+    if camera is not None:
+        kwargs["camera"] = camera
+    return open_sequence(path, **kwargs)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``ddso run``: track a sequence, write the outputs, print a short summary."""
+    from ddso.runner import make_prior, run_sequence
+
+    dataset = open_input_sequence(args.sequence, args.camera, crop=not args.no_crop)
+    prior = make_prior(args.prior, dataset.camera, args.model)
+    summary = run_sequence(
+        dataset,
+        args.out,
+        prior=prior,
+        prior_name=args.prior,
+        settings=parse_settings(args.set),
+        format=args.format,
+        max_frames=args.max_frames,
+        progress=not args.no_progress,
+    )
+    run = summary.run
+    print(
+        f"{run['frames']} frames, {run['frames_with_pose']} with a pose, initialized at frame "
+        f"{run['initialized_at_frame']}, {run['lost_events']} tracking losses, {run['keyframes']} keyframes, "
+        f"{run['fps']:.1f} frames/s"
+    )
+    if summary.metrics is not None and "t_err" in summary.metrics:
+        m = summary.metrics
+        t_err = "-" if m.get("t_err") is None else f"{m['t_err']:.3f} %"
+        print(f"t_err {t_err}, APE rmse {m['ape']['rmse']:.4g} (Sim(3) aligned)")
+    print(f"outputs in {args.out}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # Entry point
 # --------------------------------------------------------------------------------------------
 
@@ -252,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ddso {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     # Further subcommands (run, demo, bench, export-onnx) register here the same way.
+    add_run_parser(subparsers)
     add_eval_parser(subparsers)
     return parser
 

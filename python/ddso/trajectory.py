@@ -28,6 +28,11 @@ class Trajectory:
     frame_indices: np.ndarray | None = None
     segments: np.ndarray | None = None
     name: str = ""
+    #: Per-row tracking status (``"initializing"``, ``"tracking"``, ``"lost"``,
+    #: ``"reinitialized"``) when the trajectory comes from a tracker.
+    status: np.ndarray | None = None
+    #: Per-row keyframe flag when the trajectory comes from a tracker.
+    is_keyframe: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -51,6 +56,14 @@ class Trajectory:
             self.segments = np.asarray(self.segments, dtype=np.int64).reshape(-1)
             if len(self.segments) != n:
                 raise InvalidInput("trajectory segments must have one entry per pose")
+        if self.status is not None:
+            self.status = np.asarray(self.status, dtype=object).reshape(-1)
+            if len(self.status) != n:
+                raise InvalidInput("trajectory status must have one entry per pose")
+        if self.is_keyframe is not None:
+            self.is_keyframe = np.asarray(self.is_keyframe, dtype=bool).reshape(-1)
+            if len(self.is_keyframe) != n:
+                raise InvalidInput("trajectory is_keyframe must have one entry per pose")
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -85,6 +98,8 @@ class Trajectory:
             self.frame_indices[mask],
             self.segments[mask],
             name=self.name,
+            status=None if self.status is None else self.status[mask],
+            is_keyframe=None if self.is_keyframe is None else self.is_keyframe[mask],
         )
 
     def only_valid(self) -> "Trajectory":
@@ -104,7 +119,15 @@ class Trajectory:
         out = self.poses.copy()
         out[:, :3, :3] = r @ self.poses[:, :3, :3]
         out[:, :3, 3] = (s * (r @ self.poses[:, :3, 3].T)).T + t[:3, 3]
-        return Trajectory(self.timestamps.copy(), out, self.frame_indices.copy(), self.segments.copy(), self.name)
+        return Trajectory(
+            self.timestamps.copy(),
+            out,
+            self.frame_indices.copy(),
+            self.segments.copy(),
+            self.name,
+            status=None if self.status is None else self.status.copy(),
+            is_keyframe=None if self.is_keyframe is None else self.is_keyframe.copy(),
+        )
 
     def save(self, path: str | Path, format: TrajectoryFormat = "tum") -> None:
         """Write to a text file: ``"tum"`` (``t tx ty tz qx qy qz qw``, valid rows only) or

@@ -1057,14 +1057,20 @@ def _driving_scene(rng: np.random.Generator, road: Road, s_min: float, s_max: fl
 
 
 def _driving_trajectory(rng: np.random.Generator, road: Road, n: int, step: float, fps: float,
-                        jitter_deg: float) -> tuple[np.ndarray, np.ndarray]:
+                        jitter_deg: float, ramp_frames: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Scene-frame camera rotations (camera-to-scene) and centres, driving in the right lane at
-    ``step`` metres per frame, 1.5 m above the road, with smooth pitch/roll/yaw and height jitter."""
+    ``step`` metres per frame, 1.5 m above the road, with smooth pitch/roll/yaw and height jitter.
+    With ``ramp_frames``, the car starts at a tenth of that speed and accelerates linearly to it
+    over that many frames (a gentle start)."""
     lane = Road.LANE_HALF_WIDTH / 2
     lx, lz = road.offset_point(road.s, lane)
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(lx), np.diff(lz)))])
     arc -= np.interp(0.0, road.s, arc)
-    target = np.arange(n) * step
+    if ramp_frames > 0:
+        factor = np.minimum(1.0, 0.1 + 0.9 * np.arange(1, n) / ramp_frames)
+        target = np.concatenate([[0.0], np.cumsum(step * factor)])
+    else:
+        target = np.arange(n) * step
     x = np.interp(target, arc, lx)
     z = np.interp(target, arc, lz)
     heading = np.interp(target, arc, road.heading)
@@ -1443,6 +1449,7 @@ def render_sequence(
     rotation_speed: float | None = None,
     winding: bool = False,
     turn_angle_deg: float = 60.0,
+    ramp_frames: int = 0,
     jitter_deg: float = 0.4,
     sky: bool = True,
     exposure_drift: float = 0.0,
@@ -1479,6 +1486,8 @@ def render_sequence(
         winding: driving only: the road makes a ``turn_angle_deg`` turn (left or right, by seed)
             starting 8–15 m ahead and further random turns every 60–140 m; otherwise it is
             nearly straight.
+        ramp_frames: driving only: a gentle start — the car starts at a tenth of ``speed`` and
+            reaches it after this many frames (0: full speed from the first frame).
         jitter_deg: driving only: RMS of the camera's pitch wobble (roll half, yaw 0.3×).
         sky: driving only: the background is a smooth sky gradient (depth ``inf``).
 
@@ -1521,6 +1530,7 @@ def render_sequence(
     checks = [
         (fps > 0 and math.isfinite(fps), f"fps must be positive, got {fps}"),
         (speed >= 0 and math.isfinite(speed), f"speed must be non-negative, got {speed}"),
+        (int(ramp_frames) == ramp_frames and ramp_frames >= 0, f"ramp_frames must be a non-negative integer, got {ramp_frames}"),
         (rotation_speed >= 0 and math.isfinite(rotation_speed), f"rotation_speed must be non-negative, got {rotation_speed}"),
         (1.0 < fov_deg < 170.0, f"fov_deg must be in (1, 170), got {fov_deg}"),
         (0.0 <= vignetting < 1.0, f"vignetting must be in [0, 1), got {vignetting}"),
@@ -1561,7 +1571,7 @@ def render_sequence(
         travel = (n_frames - 1) * step
         road = _make_road(scene_rng, travel + 200.0, winding, turn_angle_deg)
         scene = _driving_scene(scene_rng, road, -40.0, travel + 160.0, sky)
-        rot_sc, centres = _driving_trajectory(path_rng, road, n_frames, step, fps, jitter_deg)
+        rot_sc, centres = _driving_trajectory(path_rng, road, n_frames, step, fps, jitter_deg, ramp_frames)
     else:
         scene, region = _room_scene(scene_rng)
         rot_sc, centres = _room_trajectory(path_rng, region, n_frames, step, fps, rotation_speed)
@@ -1610,7 +1620,7 @@ def render_sequence(
     metadata = {
         "kind": kind, "seed": seed, "n_frames": n_frames, "width": width, "height": height,
         "fx": fx, "fy": fy, "cx": cx, "cy": cy, "fps": fps, "speed": speed, "step": step,
-        "rotation_speed": rotation_speed, "winding": winding, "turn_angle_deg": turn_angle_deg,
+        "rotation_speed": rotation_speed, "winding": winding, "turn_angle_deg": turn_angle_deg, "ramp_frames": int(ramp_frames),
         "jitter_deg": jitter_deg, "sky": sky, "exposure_drift": exposure_drift, "exposure_jumps": jumps,
         "vignetting": vignetting, "gamma": gamma, "noise_sigma": noise_sigma, "quantize": quantize, "blur_sigma": blur_sigma,
         "samples": samples, "anisotropy": anisotropy,

@@ -129,8 +129,11 @@ impl So3 {
 
 impl std::ops::Mul for So3 {
     type Output = So3;
+    /// Composition, renormalized: the inverse of a unit quaternion is its conjugate, which
+    /// only holds at unit norm, so a rounding error in the norm would otherwise compound through
+    /// `A · B⁻¹ · C …` chains (it grew fourfold per keyframe in the odometry before this).
     fn mul(self, rhs: So3) -> So3 {
-        So3 { q: self.q * rhs.q }
+        So3 { q: UnitQuaternion::new_normalize(self.q.into_inner() * rhs.q.into_inner()) }
     }
 }
 
@@ -640,6 +643,19 @@ mod tests {
             );
             assert!((num + t_th.adjoint()).abs().max() < 1e-7);
         }
+    }
+
+    #[test]
+    fn long_composition_chains_stay_unit() {
+        let mut rng = TestRng::new(10);
+        let mut t = random_se3(&mut rng, 1.0, 1.0);
+        for _ in 0..10_000 {
+            let a = random_se3(&mut rng, 0.1, 0.1);
+            t = a * t * a.inverse() * a;
+        }
+        assert!((t.rotation.quaternion().norm() - 1.0).abs() < 1e-14);
+        let r = t.rotation.matrix();
+        assert!((r.determinant() - 1.0).abs() < 1e-12);
     }
 
     #[test]

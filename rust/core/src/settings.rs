@@ -193,6 +193,119 @@ define_settings! {
     /// Weight of the prior pulling the tracker's affine b toward its initial value.
     tracker_affine_prior_b: f64 = 0.0,
 
+    // --- initialization ---
+    /// Points of the initializer's first frame (level 0; coarser levels get fewer).
+    init_points: usize = 2000,
+    /// Gauss-Newton iterations per level of the initializer (finest → coarsest).
+    init_iterations: [usize; 5] = [5, 5, 10, 30, 50],
+    /// The initializer has enough parallax ("snaps") when its regularizer
+    /// `α_w (Σ(ρ − 1)² + N|t|²)` would exceed this times N (DSO's α_k = 2.5²).
+    init_snap_energy: f64 = 6.25,
+    /// … and it keeps its depths from then on once the median translational flow (pixels, at
+    /// the 640×480 scale) reaches this; before, each frame starts again from flat depth.
+    init_snap_flow: f64 = 8.0,
+    /// Frames tracked after snapping before the window is started …
+    init_frames_after_snap: usize = 5,
+    /// … and the median translational flow (pixels, at the 640×480 scale) the depths must be
+    /// triangulated from by then.
+    init_min_flow: f64 = 20.0,
+    /// Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w).
+    init_regularization_unsnapped: f64 = 22500.0,
+    /// Weight pulling inverse depths toward their neighbours' after snapping.
+    init_regularization_snapped: f64 = 100.0,
+    /// Pattern energy above which an initializer point is an outlier.
+    init_outlier_energy: f64 = 1152.0,
+    /// The initializer restarts when its finest-level RMSE exceeds this.
+    init_max_rmse: f64 = 30.0,
+    /// The map restarts when the window RMSE after the 2nd keyframe exceeds this …
+    init_rmse_keyframe2: f64 = 20.0,
+    /// … after the 3rd …
+    init_rmse_keyframe3: f64 = 13.0,
+    /// … after the 4th.
+    init_rmse_keyframe4: f64 = 9.0,
+    /// Weight of the prior holding the initializer's inverse depths in the first window
+    /// optimizations.
+    init_depth_prior: f64 = 2500.0,
+    /// Weight of the priors on the keyframes' affine brightness toward 0 while the map is
+    /// young (the first 4 keyframes): keeps it from running away on hard starts.
+    init_affine_prior_a: f64 = 1e5,
+    /// Same for the offset b.
+    init_affine_prior_b: f64 = 100.0,
+
+    // --- keyframes and window ---
+    /// Fewest keyframes kept in the window.
+    window_min_keyframes: usize = 5,
+    /// Most keyframes in the window.
+    window_max_keyframes: usize = 7,
+    /// Keyframe weight of the translational optical flow, × (w + h) of 640×480 over the
+    /// image's (w + h).
+    keyframe_translation_weight: f64 = 0.04,
+    /// Keyframe weight of the full optical flow (same scaling).
+    keyframe_flow_weight: f64 = 0.02,
+    /// Keyframe weight of |log| of the brightness ratio to the reference.
+    keyframe_affine_weight: f64 = 2.0,
+    /// Multiplies the three weights above (more keyframes when larger).
+    keyframe_density: f64 = 1.0,
+    /// A keyframe also when the tracking RMSE exceeds this factor times the first RMSE
+    /// against the reference.
+    keyframe_rmse_factor: f64 = 2.0,
+    /// Marginalize a keyframe when fewer than this fraction of its points remain.
+    marginalize_min_points_fraction: f64 = 0.05,
+    /// … or when its brightness differs from the newest keyframe's by more than this |log|.
+    marginalize_max_log_affine: f64 = 0.7,
+    /// Gauss-Newton iterations of the window optimization per keyframe.
+    window_iterations: usize = 6,
+    /// Initial Levenberg-Marquardt λ of the window optimization.
+    window_lambda: f64 = 1e-4,
+    /// Weight of the prior pulling each keyframe's affine a toward 0.
+    affine_prior_a: f64 = 1e3,
+    /// Weight of the prior pulling each keyframe's affine b toward 0.
+    affine_prior_b: f64 = 1.0,
+    /// Weight holding the first keyframe of a map at its pose (fixes the world frame).
+    anchor_prior: f64 = 1e8,
+    /// Use faer's sparse Cholesky for the reduced system from this many keyframes on.
+    sparse_min_keyframes: usize = 24,
+    /// Optimize fx, fy, cx, cy in the window as well.
+    optimize_intrinsics: bool = false,
+
+    // --- points ---
+    /// Active points kept in the window.
+    active_points: usize = 2000,
+    /// Epipolar search step in pixels.
+    trace_step: f64 = 1.0,
+    /// Most steps of the epipolar search.
+    trace_max_steps: usize = 99,
+    /// Longest epipolar search, as a fraction of (w + h), while the depth is unknown.
+    trace_max_search: f64 = 0.027,
+    /// Intervals shorter than this (pixels) are not searched again.
+    trace_slack_interval: f64 = 1.5,
+    /// A search must promise to shrink the interval by this factor.
+    trace_min_improvement: f64 = 2.0,
+    /// Gauss-Newton steps along the epipolar line.
+    trace_gauss_newton_steps: usize = 3,
+    /// Energy per pattern pixel above which a trace is an outlier (DSO: 12²).
+    trace_outlier_energy: f64 = 144.0,
+    /// Activation needs a match quality (second-best / best energy) above this.
+    activation_min_quality: f64 = 3.0,
+    /// … and an epipolar uncertainty below this many pixels.
+    activation_max_pixel_interval: f64 = 8.0,
+    /// Gauss-Newton iterations on a candidate's depth at activation.
+    activation_iterations: usize = 3,
+    /// Activation needs at least this inverse-depth Hessian.
+    activation_min_idepth_hessian: f64 = 100.0,
+    /// Marginalized points need at least this inverse-depth Hessian to enter the map.
+    map_min_idepth_hessian: f64 = 50.0,
+    /// Quantile of a new keyframe's residual energies that sets its outlier threshold.
+    outlier_quantile: f64 = 0.7,
+    /// Factor on that quantile's RMS.
+    outlier_factor: f64 = 1.5,
+    /// Constant mixed half-half with it (RMS units).
+    outlier_constant: f64 = 26.0,
+    /// Keep marginalized points as the map (point cloud).
+    keep_map: bool = true,
+    /// Most map points kept (0 = no limit); the oldest are dropped first.
+    map_max_points: usize = 0,
+
     // --- parallelism / determinism ---
     /// Worker threads for residual and Hessian accumulation (0 = one per core).
     threads: usize = 0,
@@ -219,6 +332,25 @@ impl Settings {
             ("lost_rmse_factor", self.lost_rmse_factor),
             ("lost_rmse_floor", self.lost_rmse_floor),
             ("selection_level_downweight", self.selection_level_downweight),
+            ("init_snap_energy", self.init_snap_energy),
+            ("init_snap_flow", self.init_snap_flow),
+            ("init_min_flow", self.init_min_flow),
+            ("init_outlier_energy", self.init_outlier_energy),
+            ("init_max_rmse", self.init_max_rmse),
+            ("init_rmse_keyframe2", self.init_rmse_keyframe2),
+            ("init_rmse_keyframe3", self.init_rmse_keyframe3),
+            ("init_rmse_keyframe4", self.init_rmse_keyframe4),
+            ("keyframe_density", self.keyframe_density),
+            ("keyframe_rmse_factor", self.keyframe_rmse_factor),
+            ("window_lambda", self.window_lambda),
+            ("trace_step", self.trace_step),
+            ("trace_max_search", self.trace_max_search),
+            ("trace_slack_interval", self.trace_slack_interval),
+            ("trace_min_improvement", self.trace_min_improvement),
+            ("trace_outlier_energy", self.trace_outlier_energy),
+            ("activation_max_pixel_interval", self.activation_max_pixel_interval),
+            ("outlier_factor", self.outlier_factor),
+            ("outlier_constant", self.outlier_constant),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -230,6 +362,22 @@ impl Settings {
             ("rotation_hypothesis_delta", self.rotation_hypothesis_delta),
             ("tracker_affine_prior_a", self.tracker_affine_prior_a),
             ("tracker_affine_prior_b", self.tracker_affine_prior_b),
+            ("init_regularization_unsnapped", self.init_regularization_unsnapped),
+            ("init_regularization_snapped", self.init_regularization_snapped),
+            ("init_depth_prior", self.init_depth_prior),
+            ("init_affine_prior_a", self.init_affine_prior_a),
+            ("init_affine_prior_b", self.init_affine_prior_b),
+            ("keyframe_translation_weight", self.keyframe_translation_weight),
+            ("keyframe_flow_weight", self.keyframe_flow_weight),
+            ("keyframe_affine_weight", self.keyframe_affine_weight),
+            ("marginalize_min_points_fraction", self.marginalize_min_points_fraction),
+            ("marginalize_max_log_affine", self.marginalize_max_log_affine),
+            ("affine_prior_a", self.affine_prior_a),
+            ("affine_prior_b", self.affine_prior_b),
+            ("anchor_prior", self.anchor_prior),
+            ("activation_min_quality", self.activation_min_quality),
+            ("activation_min_idepth_hessian", self.activation_min_idepth_hessian),
+            ("map_min_idepth_hessian", self.map_min_idepth_hessian),
         ];
         for (name, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
@@ -259,6 +407,27 @@ impl Settings {
                 "setting candidates_per_keyframe must be 1..100000, got {}",
                 self.candidates_per_keyframe
             )));
+        }
+        if self.window_min_keyframes < 2 || self.window_max_keyframes < self.window_min_keyframes || self.window_max_keyframes > 100 {
+            return Err(Error::input(format!(
+                "settings window_min_keyframes ({}) and window_max_keyframes ({}) need 2 <= min <= max <= 100",
+                self.window_min_keyframes, self.window_max_keyframes
+            )));
+        }
+        if self.active_points == 0 || self.active_points > 100_000 || self.init_points < 50 || self.init_points > 100_000 {
+            return Err(Error::input(format!(
+                "settings active_points ({}) and init_points ({}) must be in 1..100000 (init_points >= 50)",
+                self.active_points, self.init_points
+            )));
+        }
+        if self.init_iterations.iter().any(|&n| n == 0 || n > 1000) {
+            return Err(Error::input("setting init_iterations must be 1..1000 per level"));
+        }
+        if !(self.outlier_quantile > 0.0 && self.outlier_quantile < 1.0) {
+            return Err(Error::input(format!("setting outlier_quantile must be in (0, 1), got {}", self.outlier_quantile)));
+        }
+        if self.trace_max_steps < 2 || self.window_iterations == 0 || self.window_iterations > 1000 {
+            return Err(Error::input("settings trace_max_steps must be >= 2 and window_iterations in 1..1000"));
         }
         if self.threads > 1024 {
             return Err(Error::input(format!("setting threads must be 0..1024, got {}", self.threads)));

@@ -8,6 +8,7 @@ mod camera;
 mod errors;
 mod geometry;
 mod image;
+mod odometry;
 mod settings;
 mod tracking;
 
@@ -20,5 +21,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     image::register(m)?;
     settings::register(m)?;
     tracking::register(m)?;
+    odometry::register(m)?;
     Ok(())
 }

@@ -309,6 +309,11 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
             if !lin.coupling.is_empty() {
                 lin.coupling.push((hi, host_coupling));
             }
+            if let Some((target, weight)) = p.idepth_prior {
+                lin.hpp += weight;
+                lin.gp += weight * (p.idepth - target);
+                acc.energy += p.prior_energy();
+            }
             acc.points.push(lin);
         }
         acc
@@ -390,6 +395,7 @@ pub fn photometric_energy_of(window: &Window, points: &[WindowPoint], options: &
         let mut e = 0.0;
         for p in points {
             let Some(hi) = window.index_of(p.host) else { continue };
+            e += p.prior_energy();
             for res in p.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
                 let Some(ti) = window.index_of(res.target) else { continue };
                 let pair = &pairs[hi * k + ti];

@@ -14,7 +14,7 @@ use nalgebra::{DMatrix, DVector};
 use super::hessian::{linearize_points, FrameSystem};
 use super::optimize::add_frame_priors;
 use super::schur::reduce;
-use super::solve::pseudo_inverse_solve;
+use super::solve::{pseudo_inverse_solve, ConditioningScales};
 use super::{ResidualState, Window, WindowOptions, WindowPoint, FRAME_DIM, INTRINSICS_DIM};
 
 /// The marginalization prior over the keyframes still in the window.
@@ -30,8 +30,85 @@ pub struct MarginalizationPrior {
 }
 
 impl MarginalizationPrior {
+    /// Diagnostics: (min, max) eigenvalue of the conditioned information matrix and the norm
+    /// of the conditioned linear term outside its range.
+    pub fn diagnostics(&self, scales: &ConditioningScales) -> (f64, f64, f64) {
+        let n = self.h.nrows();
+        if n == 0 {
+            return (0.0, 0.0, 0.0);
+        }
+        let s = scales.diagonal(self.ids.len(), self.intrinsics);
+        let h = DMatrix::from_fn(n, n, |i, j| s[i] * self.h[(i, j)] * s[j]);
+        let b = DVector::from_fn(n, |i, _| s[i] * self.b[i]);
+        let eig = nalgebra::SymmetricEigen::new(h);
+        let max = eig.eigenvalues.amax();
+        let mut outside = 0.0;
+        for (k, &l) in eig.eigenvalues.iter().enumerate() {
+            if l.abs() < 1e-9 * max {
+                outside += eig.eigenvectors.column(k).dot(&b).powi(2);
+            }
+        }
+        (eig.eigenvalues.min(), max, outside.sqrt())
+    }
+
     pub fn is_empty(&self) -> bool {
         self.h.nrows() == 0 || self.h.iter().all(|v| *v == 0.0)
+    }
+
+    /// Keep the prior exactly gauge-free and positive semidefinite. With First-Estimate
+    /// Jacobians it is so in exact arithmetic; in floating point, thousands of Schur updates
+    /// whose entries span twelve orders of magnitude leave small components along the gauge and
+    /// tiny negative eigenvalues — and a linear term along a direction without curvature makes
+    /// the energy unbounded below, which the optimizer would then chase. So, in conditioned
+    /// coordinates: project `H` and `b` off the gauge directions of the window's linearization
+    /// points, clamp negative eigenvalues to zero, and drop `b` where `H` has no curvature.
+    pub fn sanitize(&mut self, window: &Window, scales: &ConditioningScales) {
+        let n = self.h.nrows();
+        if n == 0 {
+            return;
+        }
+        let s = scales.diagonal(self.ids.len(), self.intrinsics);
+        let mut h = DMatrix::from_fn(n, n, |i, j| s[i] * self.h[(i, j)] * s[j]);
+        let mut b = DVector::from_fn(n, |i, _| s[i] * self.b[i]);
+        // Gauge directions in the prior's layout, conditioned.
+        let mut basis = DMatrix::zeros(n, 7);
+        for (p, id) in self.ids.iter().enumerate() {
+            let Some(kf) = window.keyframe(*id) else { continue };
+            let ad = kf.pose_fej.adjoint();
+            let t = kf.pose_fej.translation;
+            let o = p * FRAME_DIM;
+            for r in 0..6 {
+                for c in 0..6 {
+                    basis[(o + r, c)] = -ad[(r, c)] / s[o + r];
+                }
+            }
+            for r in 0..3 {
+                basis[(o + r, 6)] = t[r] / s[o + r];
+            }
+        }
+        let qr = basis.clone().qr();
+        let q = qr.q();
+        // Keep only well-defined directions (a frame without translation has no scale part).
+        let rdiag = qr.r().diagonal();
+        let rmax = rdiag.amax().max(1e-300);
+        let cols: Vec<usize> = (0..7).filter(|&c| rdiag[c].abs() > 1e-9 * rmax).collect();
+        let q = q.select_columns(&cols);
+        let proj = DMatrix::identity(n, n) - &q * q.transpose();
+        h = &proj * h * &proj;
+        b = &proj * b;
+        let eig = nalgebra::SymmetricEigen::new((&h + h.transpose()) * 0.5);
+        let max = eig.eigenvalues.amax().max(1e-300);
+        let mut hc = DMatrix::zeros(n, n);
+        let mut bc = DVector::zeros(n);
+        for (k, &l) in eig.eigenvalues.iter().enumerate() {
+            let v = eig.eigenvectors.column(k);
+            if l > 1e-12 * max {
+                hc += v * v.transpose() * l;
+                bc += v * v.dot(&b);
+            }
+        }
+        self.h = DMatrix::from_fn(n, n, |i, j| hc[(i, j)] / (s[i] * s[j]));
+        self.b = DVector::from_fn(n, |i, _| bc[i] / s[i]);
     }
 
     fn frame_dim(&self) -> usize {
@@ -181,8 +258,11 @@ impl MarginalizationPrior {
         }
     }
 
-    /// Eliminate keyframe `id` from the prior by the Schur complement.
-    pub fn marginalize_frame(&mut self, id: usize) {
+    /// Eliminate keyframe `id` from the prior by the Schur complement. The frame's block is
+    /// inverted in conditioned coordinates (`scales`): its entries span many orders of magnitude
+    /// (rotations vs. brightness offsets), and a pseudo-inverse in raw units would discard real
+    /// information as if it were numerical noise.
+    pub fn marginalize_frame(&mut self, id: usize, scales: &ConditioningScales) {
         let Some(p) = self.ids.iter().position(|&i| i == id) else { return };
         let n = self.h.nrows();
         let keep: Vec<usize> = (0..n).filter(|&i| i / FRAME_DIM != p || i >= self.frame_dim()).collect();
@@ -196,9 +276,13 @@ impl MarginalizationPrior {
         let mut rhs = DMatrix::zeros(FRAME_DIM, keep.len() + 1);
         rhs.view_mut((0, 0), (FRAME_DIM, keep.len())).copy_from(&hkg.transpose());
         rhs.column_mut(keep.len()).copy_from(&bg);
+        let sg = scales.diagonal(1, false);
+        let hgg_scaled = DMatrix::from_fn(FRAME_DIM, FRAME_DIM, |i, j| sg[i] * hgg[(i, j)] * sg[j]);
         let mut sol = DMatrix::zeros(FRAME_DIM, keep.len() + 1);
         for c in 0..rhs.ncols() {
-            sol.set_column(c, &pseudo_inverse_solve(&hgg, &rhs.column(c).into_owned()));
+            let r = DVector::from_fn(FRAME_DIM, |i, _| sg[i] * rhs[(i, c)]);
+            let y = pseudo_inverse_solve(&hgg_scaled, &r);
+            sol.set_column(c, &y.component_mul(&sg));
         }
         let mut h = hkk - &hkg * sol.view((0, 0), (FRAME_DIM, keep.len()));
         // Keep it exactly symmetric.
@@ -221,6 +305,10 @@ pub fn marginalize_points(window: &mut Window, indices: &[usize], options: &Wind
     let reduced = reduce(&lin, 0.0, options.parallel);
     let mut prior = std::mem::take(&mut window.prior);
     prior.absorb(window, &reduced);
+    prior.sanitize(window, &options.scales);
+    if std::env::var_os("DDSO_DEBUG").is_some() {
+        eprintln!("  marg {} points: prior {:?} |b| {:.3e}", indices.len(), prior.diagnostics(&options.scales), prior.b.norm());
+    }
     window.prior = prior;
     remove_points(window, indices)
 }
@@ -284,9 +372,13 @@ pub fn marginalize_keyframe(window: &mut Window, id: usize, options: &WindowOpti
     add_frame_priors(window, &mut own, options, Some(fi));
     let mut prior = std::mem::take(&mut window.prior);
     prior.absorb(window, &own);
-    prior.marginalize_frame(id);
-    window.prior = prior;
+    prior.marginalize_frame(id, &options.scales);
     window.keyframes.remove(fi);
+    prior.sanitize(window, &options.scales);
+    if std::env::var_os("DDSO_DEBUG").is_some() {
+        eprintln!("  marg frame {id}: prior {:?}", prior.diagnostics(&options.scales));
+    }
+    window.prior = prior;
     MarginalizedKeyframe { points, dropped }
 }
 

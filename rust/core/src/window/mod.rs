@@ -128,11 +128,19 @@ pub struct WindowPoint {
     /// Inverse-depth Hessian (information) at the last linearization.
     pub idepth_hessian: f64,
     pub residuals: Vec<PointResidual>,
+    /// Optional prior `(target, weight)` on the inverse depth (the initializer's depths are
+    /// held this way while the first keyframes arrive).
+    pub idepth_prior: Option<(f64, f64)>,
 }
 
 impl WindowPoint {
     pub fn new(host: usize, patch: HostPatch, idepth: f64) -> Self {
-        WindowPoint { host, patch, idepth, idepth_hessian: 0.0, residuals: Vec::new() }
+        WindowPoint { host, patch, idepth, idepth_hessian: 0.0, residuals: Vec::new(), idepth_prior: None }
+    }
+
+    /// Energy of the inverse-depth prior.
+    pub fn prior_energy(&self) -> f64 {
+        self.idepth_prior.map_or(0.0, |(t, w)| w * (self.idepth - t).powi(2))
     }
 
     /// Number of residuals currently used by the optimizer.

@@ -186,6 +186,19 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
         report.iterations += 1;
         let lin = linearize(window, options);
         report.pixels = lin.pixels;
+        if std::env::var_os("DDSO_DEBUG").is_some() {
+            let bad_kf = window.keyframes.iter().filter(|k| k.pose.matrix().iter().any(|v| !v.is_finite()) || !k.affine.a.is_finite() || !k.affine.b.is_finite()).count();
+            let bad_pts = window.points.iter().filter(|p| !p.idepth.is_finite()).count();
+            let bad_lin = lin.points.iter().filter(|p| !p.hpp.is_finite() || !p.gp.is_finite() || p.coupling.iter().any(|c| c.1.iter().any(|v| !v.is_finite()))).count();
+            let (h, g) = lin.frames.to_dense();
+            let bad_sys = h.iter().chain(g.iter()).filter(|v| !v.is_finite()).count();
+            if bad_kf + bad_pts + bad_lin + bad_sys > 0 {
+                eprintln!("  NaN: kf {bad_kf} pts {bad_pts} lin {bad_lin} sys {bad_sys}; affine {:?}", window.keyframes.iter().map(|k| (k.affine.a, k.affine.b)).collect::<Vec<_>>());
+                for p in window.points.iter().zip(&lin.points).filter(|(_, l)| !l.hpp.is_finite()).take(3) {
+                    eprintln!("    point host {} uv {:.1},{:.1} idepth {} res {:?}", p.0.host, p.0.patch.u, p.0.patch.v, p.0.idepth, p.0.residuals);
+                }
+            }
+        }
         let mut accepted = false;
         let mut small_step = false;
         for _attempt in 0..6 {
@@ -201,12 +214,19 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
                 diag.set_diagonal(&b.diagonal());
                 sys.add_block(i, i, &diag);
             }
-            let mut delta = solver.solve(&sys, &scales)?;
+            let Ok(mut delta) = solver.solve(&sys, &scales) else {
+                lambda *= 10.0;
+                continue;
+            };
             report.used_sparse = solver.last_was_sparse;
             if options.project_gauge {
                 delta = project_out_gauge(&delta, &basis, &scales);
             }
             let depth_steps = back_substitute(&lin, lambda, &delta);
+            if delta.iter().chain(depth_steps.iter()).any(|v| !v.is_finite()) {
+                lambda *= 10.0;
+                continue;
+            }
             let saved = backup(window);
             apply_step(window, &delta, &depth_steps);
             let new_energy = total_energy(window, options);

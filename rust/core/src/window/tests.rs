@@ -217,7 +217,7 @@ fn marginalizing_a_frame_equals_solving_the_full_problem() {
     let mut prior = MarginalizationPrior { ids: vec![10, 11, 12], h: h.clone(), b: b.clone(), intrinsics: false };
     // Minimizer of 2bᵀx + xᵀHx: x = −H⁻¹ b.
     let full = h.clone().cholesky().unwrap().solve(&(-&b));
-    prior.marginalize_frame(11);
+    prior.marginalize_frame(11, &ConditioningScales::default());
     assert_eq!(prior.ids, vec![10, 12]);
     let reduced = prior.h.clone().cholesky().unwrap().solve(&(-&prior.b));
     let expect = DVector::from_iterator(16, full.rows(0, 8).iter().chain(full.rows(16, 8).iter()).copied());

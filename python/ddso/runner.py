@@ -1,0 +1,258 @@
+"""Running the tracker over a whole sequence and writing its outputs.
+
+This is what ``ddso run`` does, as a library function: :func:`run_sequence` tracks every frame
+of a dataset (with a progress bar), writes the trajectory *as it goes* (flushed after every
+frame, so that a killed run keeps what it tracked), and at the end writes the final files
+atomically:
+
+========================  ========================================================================
+``trajectory.txt``        camera-to-world poses, TUM format by default (one row per frame with a
+                          pose); with ``format="kitti"`` one row per input frame, NaN rows for
+                          frames without a pose
+``keyframes.txt``         the keyframes' poses (TUM format)
+``points.ply``            the point cloud (binary PLY, with intensities)
+``run.json``              frames, ``initialized_at_frame``, ``lost_events``, keyframes, the prior,
+                          frames per second and milliseconds per stage
+``metrics.json``          when ground truth is known: t_err, r_err, APE/RPE, ICD
+``trajectory.png``        top view of the estimate (Sim(3)-aligned to the ground truth if known)
+``log.txt``               one line per frame: index, timestamp, status, keyframe flag, RMSE
+========================  ========================================================================
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ddso.datasets.base import Dataset
+from ddso.errors import InvalidInput
+from ddso.io import atomic_write, quaternion_from_rotation, save_trajectory
+from ddso.tracker import Tracker, TrackResult
+from ddso.trajectory import Trajectory
+
+PRIOR_NAMES = ("trajnet", "constant-motion", "none")
+
+
+def make_prior(name: str, camera: Any, model: str | os.PathLike | None = None) -> Any:
+    """The pose prior called ``name``: ``"trajnet"`` (the bundled TrajNet, or ``model``),
+    ``"constant-motion"`` (DSO's motion model as an explicit prior) or ``"none"``."""
+    if name == "none":
+        return None
+    from ddso import priors
+
+    if name == "constant-motion":
+        return priors.ConstantMotion()
+    if name == "trajnet":
+        return priors.TrajNetPrior(model_path=model, camera=camera)
+    raise InvalidInput(f"unknown prior {name!r}; choose one of {', '.join(PRIOR_NAMES)}")
+
+
+class _LiveTrajectory:
+    """The trajectory written while tracking: a TUM line per tracked frame, flushed each time."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = open(path, "w", encoding="utf-8")
+        self._f.write("# ddso live trajectory (replaced by the refined one when the run finishes)\n")
+        self._f.flush()
+
+    def add(self, result: TrackResult) -> None:
+        if result.pose is None:
+            return
+        t = result.pose[:3, 3]
+        q = quaternion_from_rotation(result.pose[:3, :3])
+        self._f.write(" ".join(repr(float(v)) for v in (result.timestamp, *t, *q)) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+@dataclass
+class RunSummary:
+    """What :func:`run_sequence` returns: the tracker (for further queries), the final
+    trajectory, and the contents of ``run.json`` / ``metrics.json``."""
+
+    tracker: Tracker
+    trajectory: Trajectory
+    run: dict[str, Any]
+    metrics: dict[str, Any] | None
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        f = float(o)
+        return f if math.isfinite(f) else None
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def write_json(path: Path, data: Mapping[str, Any]) -> None:
+    with atomic_write(path, "w") as f:
+        f.write(json.dumps(_finite(dict(data)), indent=2, default=_json_default, allow_nan=False) + "\n")
+
+
+def run_sequence(
+    dataset: Dataset,
+    out: str | os.PathLike | None = None,
+    *,
+    prior: Any = None,
+    prior_name: str | None = None,
+    settings: Any = None,
+    format: str = "tum",
+    max_frames: int | None = None,
+    progress: bool = True,
+    evaluate: bool = True,
+    plot: bool = True,
+    on_frame: Callable[[TrackResult], None] | None = None,
+) -> RunSummary:
+    """Track ``dataset`` and (with ``out``) write the outputs listed in the module docstring.
+
+    Args:
+        dataset: any :class:`~ddso.datasets.base.Dataset` (frames, camera, optional ground truth).
+        out: output folder (created); None writes nothing.
+        prior: a pose prior, or None for plain DSO; ``prior_name`` is recorded in ``run.json``.
+        settings: :class:`ddso.Settings` or a dict.
+        format: ``"tum"`` or ``"kitti"`` for ``trajectory.txt``.
+        max_frames: track only the first frames.
+        progress: show a progress bar.
+        evaluate: compute ``metrics.json`` when the dataset has ground truth.
+        plot: draw ``trajectory.png``.
+        on_frame: called with each frame's result.
+    """
+    if format not in ("tum", "kitti"):
+        raise InvalidInput(f"format must be 'tum' or 'kitti', got {format!r}")
+    n = len(dataset) if max_frames is None else min(len(dataset), int(max_frames))
+    if n <= 0:
+        raise InvalidInput("the sequence has no frames to track")
+    out_dir = Path(out) if out is not None else None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    tracker = Tracker(dataset.camera, prior=prior, settings=settings)
+    live = _LiveTrajectory(out_dir / "trajectory.txt") if out_dir is not None else None
+    log = open(out_dir / "log.txt", "w", encoding="utf-8") if out_dir is not None else None
+    if log is not None:
+        log.write("# index timestamp status keyframe rmse hypothesis active_points\n")
+    frames = range(n)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc=f"tracking {getattr(dataset, 'name', '') or 'sequence'}", unit="frame", dynamic_ncols=True)
+    prior_seconds = 0.0
+    read_seconds = 0.0
+    start = time.perf_counter()
+    try:
+        for i in frames:
+            t0 = time.perf_counter()
+            frame = dataset[i]
+            read_seconds += time.perf_counter() - t0
+            t1 = time.perf_counter()
+            result = tracker.track(frame.image, frame.timestamp)
+            elapsed = time.perf_counter() - t1
+            if live is not None:
+                live.add(result)
+            if log is not None:
+                log.write(
+                    f"{result.index} {result.timestamp!r} {result.status} {int(result.is_keyframe)} "
+                    f"{result.rmse:.3f} {result.hypothesis} {result.active_points}\n"
+                )
+                log.flush()
+            if on_frame is not None:
+                on_frame(result)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"{result.status}, {tracker.stats()['keyframes']} kf, {1.0 / max(elapsed, 1e-6):.0f} fps", refresh=False)
+            prior_seconds += getattr(prior, "last_seconds", 0.0) or 0.0
+    finally:
+        if bar is not None:
+            bar.close()
+        if live is not None:
+            live.close()
+        if log is not None:
+            log.close()
+    wall = time.perf_counter() - start
+    trajectory = tracker.trajectory()
+    stats = tracker.stats()
+    tracking_wall = max(wall - read_seconds, 1e-9)
+    stages = {k: 1000.0 * v / n for k, v in stats["seconds"].items()}
+    if prior is not None:
+        stages["prior"] = 1000.0 * prior_seconds / n
+    run: dict[str, Any] = {
+        "sequence": getattr(dataset, "name", ""),
+        "frames": n,
+        "initialized_at_frame": stats["initialized_at_frame"],
+        "lost_events": stats["lost_events"],
+        "keyframes": stats["keyframes"],
+        "frames_with_pose": int(trajectory.valid.sum()),
+        "prior": prior_name or ("none" if prior is None else type(prior).__name__),
+        "fps": n / tracking_wall,
+        "ms_per_frame": 1000.0 * tracking_wall / n,
+        "ms_per_stage": stages,
+        "map_points": stats["map_points"],
+        "camera": {k: getattr(dataset.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")},
+        "settings": tracker.settings.to_dict(),
+        "format": format,
+    }
+    metrics = None
+    gt = getattr(dataset, "groundtruth", None)
+    if evaluate and gt is not None:
+        metrics = _evaluate(trajectory, gt.subset(np.arange(n)), run)
+    if out_dir is not None:
+        save_trajectory(trajectory, out_dir / "trajectory.txt", format=format)
+        save_trajectory(tracker.keyframes(), out_dir / "keyframes.txt", format="tum")
+        tracker.save_point_cloud(str(out_dir / "points.ply"))
+        write_json(out_dir / "run.json", run)
+        if metrics is not None:
+            write_json(out_dir / "metrics.json", metrics)
+        if plot:
+            _plot(trajectory, gt.subset(np.arange(n)) if gt is not None else None, out_dir / "trajectory.png", run)
+    return RunSummary(tracker=tracker, trajectory=trajectory, run=run, metrics=metrics)
+
+
+def _evaluate(trajectory: Trajectory, groundtruth: Trajectory, run: Mapping[str, Any]) -> dict[str, Any]:
+    from ddso import evaluation
+
+    out: dict[str, Any] = {
+        "initialized_at_frame": run["initialized_at_frame"],
+        "icd": evaluation.icd(trajectory.status) if trajectory.status is not None else None,
+        "lost_events": run["lost_events"],
+        "frames_with_pose": run["frames_with_pose"],
+        "frames": run["frames"],
+    }
+    if trajectory.valid.sum() < 3:
+        out["error"] = "fewer than 3 frames have a pose: nothing to evaluate"
+        return out
+    out.update(evaluation.evaluate(trajectory, groundtruth, align="sim3"))
+    return out
+
+
+def _plot(trajectory: Trajectory, groundtruth: Trajectory | None, path: Path, run: Mapping[str, Any]) -> None:
+    from ddso import evaluation
+    from ddso.plot import plot_trajectories
+
+    est = trajectory
+    title = f"{run['sequence'] or 'sequence'}: prior {run['prior']}"
+    if groundtruth is not None and trajectory.valid.sum() >= 3:
+        est = evaluation.align(trajectory, groundtruth, "sim3")
+        title += " (Sim(3) aligned)"
+    plot_trajectories({"ddso": est}, groundtruth, path, title=title)

@@ -1,0 +1,261 @@
+"""The tracker users drive: frames in, poses out.
+
+:class:`Tracker` wraps the Rust odometry (``ddso._core.Odometry``) with what the public API
+adds: the pose prior (asked for ``T_{t,t-1}`` on every frame and handed to the core, which
+rescales its translation into map units), input validation with clear errors, and results as
+numpy arrays and :class:`~ddso.trajectory.Trajectory` objects.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ddso._core import Camera, Odometry, Settings
+from ddso.errors import CalibrationError, InvalidInput
+from ddso.io import PointCloud, save_ply
+from ddso.trajectory import Trajectory
+
+#: What a pose prior is: ``prior(previous_image, current_image) -> 4x4 T_{t,t-1} or None``.
+PriorCallable = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]
+
+STATUSES = ("initializing", "tracking", "lost", "reinitialized")
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """The outcome of :meth:`Tracker.track` for one frame.
+
+    ``pose`` is the camera-to-world pose (4×4 float64) at the time the frame was tracked (later
+    window refinements show up in :meth:`Tracker.trajectory`), or ``None`` while the tracker
+    is initializing or when tracking was lost on this frame.
+    """
+
+    index: int
+    timestamp: float
+    status: str
+    is_keyframe: bool
+    pose: np.ndarray | None
+    #: Finest-level photometric RMSE of the frame's alignment (NaN when not tracked).
+    rmse: float
+    #: Which tracking hypothesis won: 0 is the prior when one was used, else DSO's constant
+    #: motion; higher indices are DSO's fallbacks.
+    hypothesis: int
+    active_points: int
+
+    @property
+    def tracked(self) -> bool:
+        """True when the frame has a pose from the map."""
+        return self.status in ("tracking", "reinitialized")
+
+
+def _check_image(image: Any, camera: Camera, index: int) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise InvalidInput(f"frame {index}: image must be a numpy array, got {type(image).__name__}")
+    if image.ndim == 3 and image.shape[2] in (3, 4):
+        raise InvalidInput(
+            f"frame {index}: image has shape {image.shape}; ddso tracks grayscale images — convert it "
+            "first (e.g. ddso.datasets.images.to_gray)"
+        )
+    if image.ndim != 2:
+        raise InvalidInput(f"frame {index}: image must be 2-D (H, W), got shape {image.shape}")
+    if image.size == 0:
+        raise InvalidInput(f"frame {index}: image is empty")
+    if image.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        raise InvalidInput(
+            f"frame {index}: image dtype {image.dtype} is not supported; use uint8, uint16, float32 or "
+            "float64 (floats in 0..255 intensity units)"
+        )
+    h, w = image.shape
+    if (w, h) != (camera.width, camera.height):
+        raise CalibrationError(
+            f"frame {index}: image is {w}x{h} but the camera is calibrated for {camera.width}x{camera.height}; "
+            "crop or resize the images, or adjust the camera (Camera.cropped / Camera.resized)"
+        )
+    if image.dtype.kind == "f" and not np.isfinite(image).all():
+        raise InvalidInput(f"frame {index}: image contains NaN or infinity")
+    return image
+
+
+def _check_prior_output(value: Any, index: int) -> np.ndarray | None:
+    if value is None:
+        return None
+    try:
+        t = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInput(f"frame {index}: the pose prior returned {type(value).__name__}, not a 4x4 array") from None
+    if t.shape != (4, 4):
+        raise InvalidInput(f"frame {index}: the pose prior must return a 4x4 matrix (T_t,t-1) or None, got shape {t.shape}")
+    if not np.isfinite(t).all():
+        raise InvalidInput(f"frame {index}: the pose prior returned NaN or infinity")
+    r = t[:3, :3]
+    if np.abs(r.T @ r - np.eye(3)).max() > 1e-4 or np.linalg.det(r) <= 0 or np.abs(t[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise InvalidInput(f"frame {index}: the pose prior returned a matrix that is not a rigid transform")
+    return t
+
+
+class Tracker:
+    """Monocular direct sparse odometry: DSO, optionally seeded by a pose prior (DDSO).
+
+    Args:
+        camera: the pinhole camera of the images (after any crop).
+        prior: a pose prior (see :mod:`ddso.priors`): any callable
+            ``prior(previous_image, current_image)`` returning ``T_{t,t-1}`` as a 4×4 array (it
+            maps points from the previous camera's frame into the current one's) or ``None``.
+            Its rotation is used as is; its translation is rescaled into map units by a running
+            median ratio. ``None`` runs plain DSO.
+        settings: a :class:`ddso.Settings` or a dict of setting names to values.
+
+    Example::
+
+        from ddso import Tracker
+        from ddso.datasets import KittiOdometry
+        from ddso.priors import TrajNetPrior
+
+        seq = KittiOdometry("path/to/sequences/07")
+        tracker = Tracker(seq.camera, prior=TrajNetPrior())
+        for frame in seq:
+            result = tracker.track(frame.image, frame.timestamp)
+        tracker.trajectory().save("trajectory.txt", format="kitti")
+    """
+
+    def __init__(self, camera: Camera, prior: PriorCallable | None = None, settings: Settings | Mapping[str, Any] | None = None) -> None:
+        if not isinstance(camera, Camera):
+            raise CalibrationError(f"camera must be a ddso.Camera, got {type(camera).__name__}")
+        if prior is not None and not callable(prior):
+            raise InvalidInput(f"prior must be callable (previous, current) -> 4x4 or None, got {type(prior).__name__}")
+        if isinstance(settings, Mapping):
+            settings = Settings(**dict(settings))
+        self._odometry = Odometry(camera, settings)
+        self._camera = camera
+        self._prior = prior
+        bind = getattr(prior, "bind_camera", None)
+        if callable(bind):
+            bind(camera)
+        self._previous: np.ndarray | None = None
+        self._previous_pose: np.ndarray | None = None
+        self._results: list[TrackResult] = []
+
+    @property
+    def camera(self) -> Camera:
+        return self._camera
+
+    @property
+    def prior(self) -> PriorCallable | None:
+        return self._prior
+
+    @property
+    def settings(self) -> Settings:
+        """A copy of the settings in use."""
+        return self._odometry.settings
+
+    @property
+    def frame_count(self) -> int:
+        return len(self._results)
+
+    @property
+    def initialized_at_frame(self) -> int | None:
+        """Index of the first frame whose status became ``"tracking"`` (None if never)."""
+        return self._odometry.stats()["initialized_at_frame"]
+
+    @property
+    def lost_events(self) -> int:
+        return self._odometry.stats()["lost_events"]
+
+    def stats(self) -> dict[str, Any]:
+        """Counters and cumulative seconds per stage of the core."""
+        return self._odometry.stats()
+
+    def track(self, image: np.ndarray, timestamp: float | None = None, exposure: float | None = None) -> TrackResult:
+        """Track the next frame.
+
+        Args:
+            image: 2-D grayscale image of the camera's size (uint8, uint16, or float in 0..255).
+            timestamp: seconds, strictly increasing (default: the frame index).
+            exposure: the exposure time, when known (improves brightness modelling).
+        """
+        index = len(self._results)
+        image = _check_image(image, self._camera, index)
+        if timestamp is None:
+            timestamp = float(index)
+        try:
+            timestamp = float(timestamp)
+        except (TypeError, ValueError):
+            raise InvalidInput(f"frame {index}: timestamp must be a number, got {timestamp!r}") from None
+        if not math.isfinite(timestamp):
+            raise InvalidInput(f"frame {index}: timestamp must be finite, got {timestamp}")
+        if exposure is not None and not (math.isfinite(exposure) and exposure > 0):
+            raise InvalidInput(f"frame {index}: exposure must be a positive number, got {exposure}")
+        prior = None
+        if self._prior is not None and self._previous is not None:
+            prior = _check_prior_output(self._prior(self._previous, image), index)
+        r = self._odometry.track(image, timestamp, exposure, prior)
+        pose = r["pose"]
+        result = TrackResult(
+            index=index,
+            timestamp=timestamp,
+            status=r["status"],
+            is_keyframe=bool(r["is_keyframe"]),
+            pose=None if pose is None else np.asarray(pose),
+            rmse=float(r["rmse"]),
+            hypothesis=int(r["hypothesis"]),
+            active_points=int(r["active_points"]),
+        )
+        self._results.append(result)
+        observe = getattr(self._prior, "observe", None)
+        if callable(observe) and result.pose is not None and self._previous_pose is not None:
+            # The tracked motion T_{t,t-1} = T_{t,w} · T_{t-1,w}^-1 (poses are camera-to-world).
+            observe(np.linalg.inv(result.pose) @ self._previous_pose)
+        # A copy: callers may reuse one buffer for every frame (video readers do).
+        self._previous = image.copy()
+        self._previous_pose = result.pose
+        return result
+
+    def reset(self) -> None:
+        """Forget everything (map, trajectory, prior state); the next frame starts anew."""
+        self._odometry.reset()
+        self._previous = None
+        self._previous_pose = None
+        self._results.clear()
+        reset = getattr(self._prior, "reset", None)
+        if callable(reset):
+            reset()
+
+    def trajectory(self) -> Trajectory:
+        """Every frame tracked so far with its latest pose estimate (camera-to-world; NaN where
+        the frame has none), statuses, keyframe flags and segments (a new segment starts after
+        each loss of tracking; segments are not in one scale)."""
+        t = self._odometry.trajectory()
+        return Trajectory(
+            t["timestamp"],
+            t["pose"],
+            frame_indices=t["index"],
+            segments=t["segment"],
+            status=np.array(t["status"], dtype=object),
+            is_keyframe=t["is_keyframe"],
+        )
+
+    def keyframes(self) -> Trajectory:
+        """The keyframes with their latest poses."""
+        k = self._odometry.keyframes()
+        idx = np.asarray(k["frame_index"], dtype=np.int64)
+        stamps = np.array([self._results[i].timestamp for i in idx]) if len(idx) else np.zeros(0)
+        return Trajectory(stamps, k["pose"], frame_indices=idx, is_keyframe=np.ones(len(idx), dtype=bool))
+
+    def point_cloud(self, include_active: bool = True) -> PointCloud:
+        """The map: points marginalized from the window (and, with ``include_active``, the
+        window's active points) in world coordinates, with their image intensities."""
+        pts, inten = self._odometry.point_cloud(include_active)
+        return PointCloud(points=np.asarray(pts), intensities=np.clip(np.rint(inten), 0, 255).astype(np.uint8))
+
+    def save_point_cloud(self, path: str, include_active: bool = True) -> None:
+        """Write :meth:`point_cloud` as a binary PLY file."""
+        cloud = self.point_cloud(include_active)
+        save_ply(path, cloud.points, intensities=cloud.intensities)
+
+    def results(self) -> list[TrackResult]:
+        """The :class:`TrackResult` of every frame so far."""
+        return list(self._results)

@@ -1,0 +1,630 @@
+//! The two-frame initializer (DSO paper, section 4.3 "Initialization"; seed paper, section
+//! III-B for the prior).
+//!
+//! Points of the first frame, selected on every pyramid level, start at inverse depth 1. Each
+//! next frame is aligned to the first coarse to fine while the points' inverse depths are
+//! optimized with it (a joint Gauss-Newton problem, the depths eliminated by the Schur
+//! complement). Until the camera has translated enough the depths are held near 1 by a strong
+//! regularizer — without parallax they are unobservable and would only absorb noise. Once the
+//! translational flow is large enough the regularizer switches to a weak smoothness term toward
+//! each point's neighbours, and a few frames later the first frame and its depths (normalized to
+//! a mean inverse depth of 1) seed the window.
+//!
+//! DSO starts every frame from the previous frame's estimate; with a pose prior (DDSO), the start
+//! is the prior's relative motion composed onto it, which keeps the alignment in its basin on
+//! winding or fast starts where the zero-motion guess fails.
+
+use std::sync::Arc;
+
+use nalgebra::{SMatrix, SVector, Vector6};
+
+use crate::camera::PinholeCamera;
+use crate::geometry::Se3;
+use crate::image::Pyramid;
+use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
+use crate::select::{select_pixels, SelectionSettings};
+use crate::settings::Settings;
+
+/// Neighbours per point for the smoothness regularizer.
+const NEIGHBOURS: usize = 10;
+/// Margin kept from the border by projected pattern pixels.
+const MARGIN: f64 = 2.0;
+
+#[derive(Debug, Clone)]
+struct InitPoint {
+    patch: HostPatch,
+    idepth: f64,
+    /// Depth information of the last accumulation (for blending across levels).
+    hessian: f64,
+    /// Used in the current level's optimization.
+    active: bool,
+    neighbours: Vec<usize>,
+    parent: Option<usize>,
+}
+
+#[derive(Debug, Clone)]
+struct InitLevel {
+    camera: PinholeCamera,
+    points: Vec<InitPoint>,
+}
+
+/// One level's linear system: pose + affine (8) with the depths eliminated.
+struct LevelSystem {
+    h: SMatrix<f64, 8, 8>,
+    g: SVector<f64, 8>,
+    /// Per point: (h_pp, g_p, h_xp) for back-substitution (h_pp = 0: not used).
+    points: Vec<(f64, f64, SVector<f64, 8>)>,
+    energy: f64,
+    pixels: usize,
+    /// The unsnapped regularizer hit its cap (enough parallax).
+    capped: bool,
+}
+
+/// Where the initializer stands after a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InitStatus {
+    /// Still waiting for enough parallax (or for the frames after snapping).
+    Initializing,
+    /// Ready: [`Initializer::result`] gives the first keyframe's points and the pose.
+    Done,
+    /// The alignment broke down; start again from the current frame.
+    Failed,
+}
+
+/// The first frame of an initialization attempt.
+#[derive(Debug, Clone)]
+pub struct InitFrame {
+    pub index: usize,
+    pub timestamp: f64,
+    pub pyramid: Arc<Pyramid>,
+    pub exposure: f64,
+}
+
+/// Depths and poses handed to the window when initialization is done.
+#[derive(Debug, Clone)]
+pub struct InitResult {
+    /// `(u, v, inverse depth, depth information)` of the first frame's points, level 0, scaled
+    /// so that the mean inverse depth is 1.
+    pub points: Vec<(f64, f64, f64, f64)>,
+    /// `T_last_first` of the frame that completed initialization (scaled like the points).
+    pub pose: Se3,
+    pub affine: AffineBrightness,
+    /// `T_frame_first` of every frame the initializer consumed (scaled).
+    pub frame_poses: Vec<(usize, Se3)>,
+    /// The factor inverse depths were multiplied by.
+    pub scale: f64,
+}
+
+/// The DSO-style initializer.
+pub struct Initializer {
+    pub first: InitFrame,
+    levels: Vec<InitLevel>,
+    /// `T_current_first`.
+    pub pose: Se3,
+    pub affine: AffineBrightness,
+    pub snapped: bool,
+    /// The unsnapped regularizer was capped in the current frame.
+    capped: bool,
+    frames_since_snap: usize,
+    history: Vec<(usize, Se3)>,
+    /// Median translational flow (px, level 0) of the last frame.
+    pub last_flow: f64,
+    /// RMSE of the last frame's finest level.
+    pub last_rmse: f64,
+    settings: Settings,
+    cost: RobustCost,
+}
+
+impl Initializer {
+    /// Start from a first frame. `None` when it has too little texture for an initialization.
+    pub fn new(first: InitFrame, camera: &PinholeCamera, settings: &Settings) -> Option<Self> {
+        let cost = RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c };
+        let n_levels = first.pyramid.len().min(settings.pyramid_levels);
+        let sel_settings = SelectionSettings {
+            gradient_threshold_add: settings.selection_gradient_add as f32,
+            coarse_level_downweight: settings.selection_level_downweight as f32,
+            ..SelectionSettings::default()
+        };
+        let mut levels: Vec<InitLevel> = Vec::with_capacity(n_levels);
+        for l in 0..n_levels {
+            let lvl = first.pyramid.level(l);
+            let wanted = ((settings.init_points as f64) / 2f64.powi(l as i32)).max(150.0) as usize;
+            let wanted = wanted.min(lvl.width * lvl.height / 12);
+            let sel = select_pixels(&first.pyramid, l, wanted, sel_settings, settings.seed.wrapping_add(l as u64));
+            let points: Vec<InitPoint> = sel
+                .iter()
+                .filter_map(|p| {
+                    HostPatch::new(lvl, p.x as f64, p.y as f64, &PATTERN8, &cost).map(|patch| InitPoint {
+                        patch,
+                        idepth: 1.0,
+                        hessian: 0.0,
+                        active: true,
+                        neighbours: Vec::new(),
+                        parent: None,
+                    })
+                })
+                .collect();
+            levels.push(InitLevel { camera: camera.at_level(l), points });
+        }
+        if levels[0].points.len() < 50 {
+            return None;
+        }
+        link_levels(&mut levels);
+        Some(Initializer {
+            first,
+            levels,
+            pose: Se3::identity(),
+            affine: AffineBrightness::default(),
+            snapped: false,
+            capped: false,
+            frames_since_snap: 0,
+            history: Vec::new(),
+            last_flow: 0.0,
+            last_rmse: f64::NAN,
+            settings: settings.clone(),
+            cost,
+        })
+    }
+
+    /// Number of frames tracked so far (not counting the first).
+    pub fn frames(&self) -> usize {
+        self.history.len()
+    }
+
+    /// Align a new frame. `initial` is the start pose `T_frame_first` (the prior chain, for
+    /// DDSO); without it the previous frame's estimate is used.
+    pub fn track(&mut self, frame_index: usize, frame: &Pyramid, exposure: f64, initial: Option<Se3>) -> InitStatus {
+        let mut pose = initial.unwrap_or(self.pose);
+        let mut affine = self.affine;
+        if !self.snapped {
+            // Without parallax yet, every frame is solved afresh from flat depth and (unless a
+            // prior says otherwise) no translation, as DSO does: estimates from frames with too
+            // little baseline are not worth keeping.
+            if initial.is_none() {
+                pose.translation = nalgebra::Vector3::zeros();
+            }
+            for lvl in &mut self.levels {
+                for p in &mut lvl.points {
+                    p.idepth = 1.0;
+                    p.hessian = 0.0;
+                }
+            }
+        } else {
+            self.propagate_up();
+        }
+        let n = self.levels.len().min(frame.len());
+        let was_snapped = self.snapped;
+        for l in (0..n).rev() {
+            if l + 1 < n {
+                self.propagate_down(l + 1);
+            }
+            let iters = self.settings.init_iterations[l.min(4)];
+            let (p, a, rmse) = self.optimize_level(l, frame, exposure, pose, affine, iters);
+            pose = p;
+            affine = a;
+            if l == 0 {
+                self.last_rmse = rmse;
+            }
+        }
+        self.pose = pose;
+        self.affine = affine;
+        self.history.push((frame_index, pose));
+        if !(self.last_rmse.is_finite()) || self.last_rmse > self.settings.init_max_rmse {
+            return InitStatus::Failed;
+        }
+        self.last_flow = self.translational_flow();
+        let cam0 = &self.levels[0].camera;
+        let scale = (cam0.width + cam0.height) as f64 / 1120.0;
+        if self.snapped && was_snapped {
+            self.frames_since_snap += 1;
+        } else if self.capped && self.last_flow >= self.settings.init_snap_flow * scale {
+            // Enough parallax: keep this frame's depths and refine them from now on (before,
+            // every frame started again from flat depth, so that poor early estimates from a
+            // tiny baseline could not trap the optimization).
+            self.snapped = true;
+            self.frames_since_snap = 0;
+        }
+        self.capped = false;
+        let min_flow = self.settings.init_min_flow * scale;
+        if self.snapped && self.frames_since_snap >= self.settings.init_frames_after_snap && self.last_flow >= min_flow {
+            InitStatus::Done
+        } else {
+            InitStatus::Initializing
+        }
+    }
+
+    /// Median shift (level-0 pixels) of the points caused by the translation alone: the
+    /// parallax the depths are estimated from (median, so that a few diverging points do not
+    /// count as parallax).
+    fn translational_flow(&self) -> f64 {
+        let lvl = &self.levels[0];
+        let cam = &lvl.camera;
+        let t = self.pose.translation;
+        let mut shifts: Vec<f64> = lvl
+            .points
+            .iter()
+            .filter(|p| p.active)
+            .filter_map(|p| {
+                let ray = cam.ray(p.patch.u, p.patch.v);
+                let q = ray + t * p.idepth;
+                (q.z > 1e-9).then(|| ((cam.fx * q.x / q.z + cam.cx - p.patch.u).powi(2) + (cam.fy * q.y / q.z + cam.cy - p.patch.v).powi(2)).sqrt())
+            })
+            .collect();
+        if shifts.is_empty() {
+            return 0.0;
+        }
+        let mid = shifts.len() / 2;
+        *shifts.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
+    }
+
+    /// Coarse points take the information-weighted mean inverse depth of their children.
+    fn propagate_up(&mut self) {
+        for l in 1..self.levels.len() {
+            let (fine, coarse) = self.levels.split_at_mut(l);
+            let fine = &fine[l - 1];
+            let coarse = &mut coarse[0];
+            let mut sum = vec![(0.0, 0.0); coarse.points.len()];
+            for p in &fine.points {
+                if let Some(par) = p.parent {
+                    let w = p.hessian.max(1e-3);
+                    sum[par].0 += w * p.idepth;
+                    sum[par].1 += w;
+                }
+            }
+            for (p, (s, w)) in coarse.points.iter_mut().zip(sum) {
+                if w > 0.0 {
+                    p.idepth = s / w;
+                }
+            }
+        }
+    }
+
+    /// Fine points of level `l − 1` blend their inverse depth with their parent's on level `l`.
+    fn propagate_down(&mut self, l: usize) {
+        let (fine, coarse) = self.levels.split_at_mut(l);
+        let fine = &mut fine[l - 1];
+        let coarse = &coarse[0];
+        for p in &mut fine.points {
+            let Some(par) = p.parent else { continue };
+            let q = &coarse.points[par];
+            if !q.active {
+                continue;
+            }
+            if !p.active || p.hessian <= 0.0 {
+                p.idepth = q.idepth;
+            } else {
+                let (wp, wq) = (2.0 * p.hessian, q.hessian);
+                p.idepth = (p.idepth * wp + q.idepth * wq) / (wp + wq);
+            }
+        }
+    }
+
+    /// After snapping: each point is pulled (weakly) toward the mean inverse depth of its
+    /// neighbours. `(target, weight)` per point of a level.
+    fn smoothing(&self, l: usize) -> Vec<(f64, f64)> {
+        let pts = &self.levels[l].points;
+        pts.iter()
+            .map(|p| {
+                let (mut s, mut n) = (0.0, 0.0);
+                for &j in &p.neighbours {
+                    if pts[j].active {
+                        s += pts[j].idepth;
+                        n += 1.0;
+                    }
+                }
+                if n > 0.0 { (s / n, self.settings.init_regularization_snapped) } else { (p.idepth, 0.0) }
+            })
+            .collect()
+    }
+
+    /// Normal equations of one level. Before snapping, DSO's regularizer
+    /// `α_w (Σ (ρ − 1)² + N |t|²)` holds depths at 1 and translation at 0 while they are
+    /// unobservable; once it would exceed `α_k N` it is capped (and drops out of the
+    /// derivatives): there is enough parallax, the initializer "snaps".
+    fn accumulate(&self, l: usize, frame: &Pyramid, exposure: f64, pose: &Se3, affine: AffineBrightness, idepths: &[f64], reg: &[(f64, f64)], active: &[bool]) -> LevelSystem {
+        let lvl = &self.levels[l];
+        let n_active = active.iter().filter(|a| **a).count() as f64;
+        let (alpha_w, alpha_k) = (self.settings.init_regularization_unsnapped, self.settings.init_snap_energy);
+        let mut capped = false;
+        let mut alpha_on = false;
+        if !self.snapped {
+            let dev: f64 = idepths.iter().zip(active).filter(|(_, a)| **a).map(|(r, _)| (r - 1.0).powi(2)).sum();
+            let e_alpha = alpha_w * (dev + n_active * pose.translation.norm_squared());
+            if e_alpha > alpha_k * n_active {
+                capped = true;
+            } else {
+                alpha_on = true;
+            }
+        }
+        let geom = PairGeometry::new(pose, &lvl.camera);
+        let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
+        let target = frame.level(l);
+        let s = scales(&self.settings);
+        let mut sys = LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::with_capacity(lvl.points.len()), energy: 0.0, pixels: 0, capped };
+        let cutoff_energy = self.settings.init_outlier_energy;
+        for (i, p) in lvl.points.iter().enumerate() {
+            let rho = idepths[i];
+            let (target_rho, alpha) = if self.snapped { reg[i] } else if alpha_on { (1.0, alpha_w) } else { (1.0, 0.0) };
+            let reg_energy = alpha * (rho - target_rho).powi(2);
+            if !active[i] {
+                sys.points.push((0.0, 0.0, SVector::zeros()));
+                continue;
+            }
+            let Ok(res) = evaluate_patch::<_, true>(&geom, target, &p.patch, rho, &transfer, MARGIN) else {
+                // Out of view: costs the outlier energy, so that leaving the image is no escape.
+                sys.energy += cutoff_energy + reg_energy;
+                sys.pixels += res_len();
+                sys.points.push((0.0, 0.0, SVector::zeros()));
+                continue;
+            };
+            let (mut hpp, mut gp, mut hxp) = (alpha, alpha * (rho - target_rho), SVector::<f64, 8>::zeros());
+            sys.energy += reg_energy;
+            for k in 0..res.len {
+                let px = &res.pixels[k];
+                let (e, w) = self.cost.evaluate(px.residual, px.weight);
+                sys.energy += e;
+                sys.pixels += 1;
+                let j = &res.jacobians[k];
+                let jx: [f64; 8] = [
+                    j.pose[0] * s[0], j.pose[1] * s[1], j.pose[2] * s[2], j.pose[3] * s[3], j.pose[4] * s[4], j.pose[5] * s[5],
+                    j.affine[2] * s[6], j.affine[3] * s[7],
+                ];
+                for a in 0..8 {
+                    let wa = w * jx[a];
+                    sys.g[a] += wa * px.residual;
+                    hxp[a] += wa * j.idepth;
+                    for b in a..8 {
+                        sys.h[(a, b)] += wa * jx[b];
+                    }
+                }
+                hpp += w * j.idepth * j.idepth;
+                gp += w * j.idepth * px.residual;
+            }
+            sys.points.push((hpp, gp, hxp));
+        }
+        for a in 0..8 {
+            for b in 0..a {
+                sys.h[(a, b)] = sys.h[(b, a)];
+            }
+        }
+        if capped {
+            sys.energy += alpha_k * n_active;
+        } else if alpha_on {
+            // The translation part of the regularizer (the depth part went in per point).
+            let st = s[0];
+            let w = alpha_w * n_active;
+            sys.energy += w * pose.translation.norm_squared();
+            for k in 0..3 {
+                sys.h[(k, k)] += w * st * st;
+                sys.g[k] += w * st * pose.translation[k];
+            }
+        }
+        sys
+    }
+
+    fn optimize_level(&mut self, l: usize, frame: &Pyramid, exposure: f64, mut pose: Se3, mut affine: AffineBrightness, iterations: usize) -> (Se3, AffineBrightness, f64) {
+        let s = scales(&self.settings);
+        let reg = if self.snapped { self.smoothing(l) } else { Vec::new() };
+        let mut idepths: Vec<f64> = self.levels[l].points.iter().map(|p| p.idepth).collect();
+        // Active set for this level: points whose energy at the start is not an outlier's.
+        let active = {
+            let geom = PairGeometry::new(&pose, &self.levels[l].camera);
+            let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
+            let target = frame.level(l);
+            self.levels[l]
+                .points
+                .iter()
+                .map(|p| match evaluate_patch::<_, false>(&geom, target, &p.patch, p.idepth, &transfer, MARGIN) {
+                    Ok(r) => r.energy(&self.cost) < self.settings.init_outlier_energy * 2.0,
+                    Err(_) => false,
+                })
+                .collect::<Vec<bool>>()
+        };
+        let mut sys = self.accumulate(l, frame, exposure, &pose, affine, &idepths, &reg, &active);
+        let mut lambda = 0.1;
+        for _ in 0..iterations {
+            let damp = |h: f64| h * (1.0 + lambda) + 1e-9;
+            let mut hr = sys.h;
+            let mut gr = sys.g;
+            for (hpp, gp, hxp) in &sys.points {
+                if *hpp > 0.0 {
+                    let d = damp(*hpp);
+                    hr -= hxp * hxp.transpose() / d;
+                    gr -= hxp * (gp / d);
+                }
+            }
+            for k in 0..8 {
+                hr[(k, k)] *= 1.0 + lambda;
+                hr[(k, k)] += 1e-9;
+            }
+            let Some(chol) = hr.cholesky() else {
+                lambda *= 4.0;
+                continue;
+            };
+            let dx = chol.solve(&(-gr));
+            let inc: [f64; 8] = std::array::from_fn(|k| dx[k] * s[k]);
+            let new_pose = Se3::exp(&Vector6::new(inc[0], inc[1], inc[2], inc[3], inc[4], inc[5])) * pose;
+            let new_affine = AffineBrightness::new(affine.a + inc[6], affine.b + inc[7]);
+            let new_idepths: Vec<f64> = sys
+                .points
+                .iter()
+                .zip(&idepths)
+                .map(|((hpp, gp, hxp), rho)| {
+                    if *hpp > 0.0 {
+                        let step = -(gp + hxp.dot(&dx)) / damp(*hpp);
+                        (rho + step).clamp(1e-3, 50.0)
+                    } else {
+                        *rho
+                    }
+                })
+                .collect();
+            let new_sys = self.accumulate(l, frame, exposure, &new_pose, new_affine, &new_idepths, &reg, &active);
+            if new_sys.energy < sys.energy {
+                pose = new_pose;
+                affine = new_affine;
+                idepths = new_idepths;
+                sys = new_sys;
+                lambda = (lambda * 0.5).max(1e-6);
+                if sys.capped && !self.snapped {
+                    // The regularizer is off from here on for this frame.
+                    self.capped = true;
+                }
+            } else {
+                lambda *= 4.0;
+            }
+            if dx.norm() < 1e-5 {
+                break;
+            }
+        }
+        for (i, p) in self.levels[l].points.iter_mut().enumerate() {
+            p.idepth = idepths[i];
+            p.active = active[i];
+            p.hessian = sys.points[i].0;
+        }
+        let rmse = (sys.energy / sys.pixels.max(1) as f64).sqrt();
+        (pose, affine, rmse)
+    }
+
+    /// The first frame's points and the poses, scaled to a mean inverse depth of 1.
+    pub fn result(&self) -> InitResult {
+        let lvl = &self.levels[0];
+        let good: Vec<&InitPoint> = lvl.points.iter().filter(|p| p.active && p.idepth > 0.0 && p.idepth.is_finite()).collect();
+        let mean = if good.is_empty() { 1.0 } else { good.iter().map(|p| p.idepth).sum::<f64>() / good.len() as f64 };
+        let scale = 1.0 / mean;
+        let points = good.iter().map(|p| (p.patch.u, p.patch.v, p.idepth * scale, p.hessian / (scale * scale))).collect();
+        let rescale = |t: &Se3| Se3::new(t.rotation, t.translation / scale);
+        InitResult {
+            points,
+            pose: rescale(&self.pose),
+            affine: self.affine,
+            frame_poses: self.history.iter().map(|(i, t)| (*i, rescale(t))).collect(),
+            scale,
+        }
+    }
+}
+
+/// The size of the residual pattern.
+const fn res_len() -> usize {
+    PATTERN8.len()
+}
+
+/// Conditioning scales of the pose + affine parameters.
+fn scales(s: &Settings) -> [f64; 8] {
+    let (t, r) = (s.scale_translation, s.scale_rotation);
+    [t, t, t, r, r, r, s.scale_affine_a, s.scale_affine_b]
+}
+
+/// Neighbours on the same level (for smoothness) and the nearest point on the next coarser
+/// level (for propagating depths between levels).
+fn link_levels(levels: &mut [InitLevel]) {
+    for l in 0..levels.len() {
+        let coords: Vec<(f64, f64)> = levels[l].points.iter().map(|p| (p.patch.u, p.patch.v)).collect();
+        let neighbours = k_nearest(&coords, &coords, NEIGHBOURS, true);
+        let parents = if l + 1 < levels.len() {
+            let coarse: Vec<(f64, f64)> = levels[l + 1].points.iter().map(|p| (p.patch.u, p.patch.v)).collect();
+            let query: Vec<(f64, f64)> = coords.iter().map(|&(u, v)| ((u + 0.5) * 0.5 - 0.5, (v + 0.5) * 0.5 - 0.5)).collect();
+            k_nearest(&query, &coarse, 1, false).into_iter().map(|n| n.first().copied()).collect()
+        } else {
+            vec![None; coords.len()]
+        };
+        for (i, p) in levels[l].points.iter_mut().enumerate() {
+            p.neighbours = neighbours[i].clone();
+            p.parent = parents[i];
+        }
+    }
+}
+
+/// For each query, the indices of the `k` nearest `points` (a uniform grid keeps it fast).
+fn k_nearest(query: &[(f64, f64)], points: &[(f64, f64)], k: usize, skip_self: bool) -> Vec<Vec<usize>> {
+    if points.is_empty() {
+        return vec![Vec::new(); query.len()];
+    }
+    let cell = 16.0;
+    let (mut max_x, mut max_y) = (0.0f64, 0.0f64);
+    for &(x, y) in points.iter().chain(query) {
+        max_x = max_x.max(x);
+        max_y = max_y.max(y);
+    }
+    let gw = (max_x / cell) as usize + 1;
+    let gh = (max_y / cell) as usize + 1;
+    let mut grid: Vec<Vec<usize>> = vec![Vec::new(); gw * gh];
+    for (i, &(x, y)) in points.iter().enumerate() {
+        grid[(y.max(0.0) / cell) as usize * gw + (x.max(0.0) / cell) as usize].push(i);
+    }
+    query
+        .iter()
+        .enumerate()
+        .map(|(qi, &(x, y))| {
+            let (cx, cy) = ((x.max(0.0) / cell) as isize, (y.max(0.0) / cell) as isize);
+            let mut radius = 1isize;
+            loop {
+                let mut cand: Vec<(f64, usize)> = Vec::new();
+                for gy in (cy - radius).max(0)..=(cy + radius).min(gh as isize - 1) {
+                    for gx in (cx - radius).max(0)..=(cx + radius).min(gw as isize - 1) {
+                        for &i in &grid[gy as usize * gw + gx as usize] {
+                            if skip_self && i == qi {
+                                continue;
+                            }
+                            let (px, py) = points[i];
+                            cand.push(((px - x).powi(2) + (py - y).powi(2), i));
+                        }
+                    }
+                }
+                let enough = cand.len() >= k || radius as usize > gw.max(gh);
+                if enough {
+                    cand.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    return cand.into_iter().take(k).map(|c| c.1).collect();
+                }
+                radius *= 2;
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::So3;
+    use crate::test_support::render_corridor;
+    use nalgebra::Vector3;
+
+    #[test]
+    fn initializes_on_forward_motion_and_recovers_relative_depths() {
+        let cam = PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap();
+        let settings = Settings::default();
+        let (img0, depth0) = render_corridor(&cam, &Se3::identity(), 1.0);
+        let first = InitFrame { index: 0, timestamp: 0.0, pyramid: Arc::new(Pyramid::new(&img0, 5)), exposure: 1.0 };
+        let mut init = Initializer::new(first, &cam, &settings).expect("textured");
+        let mut status = InitStatus::Initializing;
+        let mut frames = 0;
+        let mut gt = Se3::identity();
+        while status == InitStatus::Initializing && frames < 30 {
+            frames += 1;
+            let f = frames as f64;
+            let t_wc = Se3::new(So3::exp(&Vector3::new(0.0, 0.004 * f, 0.0)), Vector3::new(0.03 * f, 0.0, 0.12 * f));
+            gt = t_wc.inverse();
+            let (img, _) = render_corridor(&cam, &gt, 1.0);
+            status = init.track(frames, &Pyramid::new(&img, 5), 1.0, None);
+            assert_ne!(status, InitStatus::Failed, "failed at frame {frames} (rmse {})", init.last_rmse);
+        }
+        assert_eq!(status, InitStatus::Done, "not initialized after {frames} frames");
+        let res = init.result();
+        // Up to the unobservable scale: rotation exact, translation direction, relative depths.
+        let rot_err = (res.pose.rotation * gt.rotation.inverse()).angle().to_degrees();
+        assert!(rot_err < 0.2, "rotation error {rot_err}°");
+        let dir_err = res.pose.translation.normalize().dot(&gt.translation.normalize()).clamp(-1.0, 1.0).acos().to_degrees();
+        assert!(dir_err < 2.0, "translation direction error {dir_err}°");
+        let scale = gt.translation.norm() / res.pose.translation.norm();
+        let mut errs: Vec<f64> = res
+            .points
+            .iter()
+            .map(|&(u, v, rho, _)| {
+                let truth = 1.0 / depth0[v as usize * cam.width + u as usize];
+                ((rho / scale - truth) / truth).abs()
+            })
+            .collect();
+        errs.sort_by(|a, b| a.total_cmp(b));
+        let median = errs[errs.len() / 2];
+        assert!(median < 0.1, "median relative inverse-depth error {median}");
+    }
+}

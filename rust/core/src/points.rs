@@ -1,0 +1,484 @@
+//! Immature points: depth candidates traced along epipolar lines until they are ready to become
+//! active points of the window (DSO paper, section 3.2 "Candidate Point Tracking" and
+//! "Candidate Point Activation").
+//!
+//! A candidate starts with an unknown inverse depth, an interval `[ρ_min, ρ_max]` that begins as
+//! `[0, ∞)`. Every new frame is searched along the segment of the epipolar line that the interval
+//! maps to: a discrete search in one-pixel steps for the position of least photometric energy
+//! (the 8-pixel pattern, rotated into the target), then a few Gauss-Newton steps along the line.
+//! The match is accepted when it is distinctive (the second-best energy, away from the best, is
+//! several times larger), and the interval shrinks to the positions within the match's expected
+//! error. Once the interval is small, the point is *activated*: its inverse depth is optimized
+//! against every keyframe of the window and it joins the bundle adjustment.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::camera::PinholeCamera;
+use crate::geometry::Se3;
+use crate::image::ImageLevel;
+use crate::residual::{evaluate_patch, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
+
+/// Margin in pixels that traced positions keep from the border.
+const TRACE_MARGIN: f64 = 4.0;
+
+/// Outcome of the last trace of a candidate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TraceStatus {
+    /// Never traced.
+    Uninitialized,
+    /// Found a distinctive match; the interval was updated.
+    Good,
+    /// The interval already maps to less than the slack: nothing to gain.
+    Skipped,
+    /// The epipolar line runs along an edge: a match would not shrink the interval.
+    BadCondition,
+    /// The search segment left the image.
+    OutOfBounds,
+    /// No position matched well enough.
+    Outlier,
+}
+
+/// Tracing parameters (DSO's defaults).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceSettings {
+    /// Discrete search step in pixels.
+    pub step: f64,
+    /// Most steps of the discrete search (longer segments are sampled more coarsely).
+    pub max_steps: usize,
+    /// Longest search segment when ρ_max is unknown, as a fraction of (width + height).
+    pub max_search_fraction: f64,
+    /// Intervals mapping to less than this many pixels are not searched again.
+    pub slack_interval: f64,
+    /// A search must promise to shrink the interval by this factor.
+    pub min_improvement: f64,
+    /// Gauss-Newton refinements along the line after the discrete search.
+    pub gauss_newton_steps: usize,
+    /// Positions within this many steps of the best do not count as second best.
+    pub second_best_radius: usize,
+    /// Energy per pattern pixel above which a match is an outlier (DSO: 12²).
+    pub outlier_energy_per_pixel: f64,
+}
+
+impl Default for TraceSettings {
+    fn default() -> Self {
+        TraceSettings {
+            step: 1.0,
+            max_steps: 99,
+            max_search_fraction: 0.027,
+            slack_interval: 1.5,
+            min_improvement: 2.0,
+            gauss_newton_steps: 3,
+            second_best_radius: 2,
+            outlier_energy_per_pixel: 144.0,
+        }
+    }
+}
+
+/// A candidate point hosted in a keyframe.
+#[derive(Debug, Clone)]
+pub struct ImmaturePoint {
+    /// Host keyframe id.
+    pub host: usize,
+    pub u: f64,
+    pub v: f64,
+    /// Block size that selected it (1, 2 or 4): coarser picks are spread more widely on
+    /// activation.
+    pub kind: u8,
+    pub patch: HostPatch,
+    /// Structure tensor of the host pattern's gradients, `[Σgx², Σgxgy, Σgy²]`, which predicts
+    /// how well a match along a direction is determined.
+    pub gradient_tensor: [f64; 3],
+    pub idepth_min: f64,
+    /// `f64::INFINITY` until the first successful trace.
+    pub idepth_max: f64,
+    /// Second-best over best energy of the last good trace.
+    pub quality: f64,
+    pub status: TraceStatus,
+    /// Pixel length of the last good trace's uncertainty.
+    pub pixel_interval: f64,
+    /// Consecutive outlier traces; two mean the candidate is dropped.
+    pub outlier_count: u32,
+}
+
+impl ImmaturePoint {
+    /// A candidate at host pixel (u, v), or `None` if its pattern does not fit in the image.
+    pub fn new(host: usize, host_image: &ImageLevel, u: f64, v: f64, kind: u8, cost: &RobustCost) -> Option<Self> {
+        let patch = HostPatch::new(host_image, u, v, &PATTERN8, cost)?;
+        let mut tensor = [0.0; 3];
+        for o in &PATTERN8 {
+            let s = host_image.sample(u + o[0] as f64, v + o[1] as f64)?;
+            tensor[0] += s[1] * s[1];
+            tensor[1] += s[1] * s[2];
+            tensor[2] += s[2] * s[2];
+        }
+        Some(ImmaturePoint {
+            host,
+            u,
+            v,
+            kind,
+            patch,
+            gradient_tensor: tensor,
+            idepth_min: 0.0,
+            idepth_max: f64::INFINITY,
+            quality: 10_000.0,
+            status: TraceStatus::Uninitialized,
+            pixel_interval: f64::INFINITY,
+            outlier_count: 0,
+        })
+    }
+
+    /// The middle of the interval (a usable estimate once traced).
+    pub fn idepth_estimate(&self) -> f64 {
+        if self.idepth_max.is_finite() {
+            0.5 * (self.idepth_min + self.idepth_max)
+        } else {
+            f64::NAN
+        }
+    }
+
+    /// Dropped: two outlier traces in a row, or out of bounds.
+    pub fn is_dead(&self) -> bool {
+        self.outlier_count >= 2 || self.status == TraceStatus::OutOfBounds
+    }
+
+    /// Ready for activation (DSO: a good or skipped last trace, a short pixel interval and a
+    /// distinctive match).
+    pub fn can_activate(&self, max_pixel_interval: f64, min_quality: f64) -> bool {
+        matches!(self.status, TraceStatus::Good | TraceStatus::Skipped)
+            && self.pixel_interval < max_pixel_interval
+            && self.quality > min_quality
+            && self.idepth_max.is_finite()
+            && self.idepth_min + self.idepth_max > 0.0
+    }
+
+    /// Search the epipolar segment in a target frame. `t_th` maps host into target coordinates.
+    pub fn trace(&mut self, target: &ImageLevel, t_th: &Se3, camera: &PinholeCamera, transfer: &BrightnessTransfer, cost: &RobustCost, s: &TraceSettings) -> TraceStatus {
+        let status = self.trace_inner(target, t_th, camera, transfer, cost, s);
+        if status != TraceStatus::Skipped && status != TraceStatus::BadCondition {
+            self.status = status;
+        }
+        if status == TraceStatus::Outlier {
+            self.outlier_count += 1;
+        } else if status == TraceStatus::Good {
+            self.outlier_count = 0;
+        }
+        status
+    }
+
+    fn trace_inner(&mut self, target: &ImageLevel, t_th: &Se3, cam: &PinholeCamera, transfer: &BrightnessTransfer, cost: &RobustCost, s: &TraceSettings) -> TraceStatus {
+        let k = cam.k();
+        let r = t_th.rotation.matrix();
+        let ray = cam.ray(self.u, self.v);
+        // Homogeneous target pixel of depth ρ: (pr + kt·ρ), dehomogenized.
+        let pr: Vector3<f64> = k * r * ray;
+        let kt: Vector3<f64> = k * t_th.translation;
+        let project = |rho: f64| -> Option<(f64, f64)> {
+            let h = pr + kt * rho;
+            (h.z > 1e-9).then(|| (h.x / h.z, h.y / h.z))
+        };
+        let Some(p_min) = project(self.idepth_min) else { return TraceStatus::OutOfBounds };
+        if !cam.contains(p_min.0, p_min.1, TRACE_MARGIN) {
+            return TraceStatus::OutOfBounds;
+        }
+        let p_max = if self.idepth_max.is_finite() {
+            match project(self.idepth_max) {
+                Some(p) if cam.contains(p.0, p.1, TRACE_MARGIN) => p,
+                // The near end left the image or crossed the camera: search as far as allowed.
+                _ => match self.open_end(&project, p_min, cam, s) {
+                    Some(p) => p,
+                    None => return TraceStatus::OutOfBounds,
+                },
+            }
+        } else {
+            match self.open_end(&project, p_min, cam, s) {
+                Some(p) => p,
+                None => return TraceStatus::OutOfBounds,
+            }
+        };
+        let (dx, dy) = (p_max.0 - p_min.0, p_max.1 - p_min.1);
+        let dist = (dx * dx + dy * dy).sqrt();
+        if dist < s.slack_interval && self.idepth_max.is_finite() {
+            return TraceStatus::Skipped;
+        }
+        let (dirx, diry) = if dist > 1e-9 { (dx / dist, dy / dist) } else { (1.0, 0.0) };
+        // Expected matching error from the gradient along vs. across the line (DSO eq. (10)-ish:
+        // a line along an edge cannot be matched precisely).
+        let g = &self.gradient_tensor;
+        let along = dirx * dirx * g[0] + 2.0 * dirx * diry * g[1] + diry * diry * g[2];
+        let across = diry * diry * g[0] - 2.0 * dirx * diry * g[1] + dirx * dirx * g[2];
+        let mut error_px = 0.2 + 0.2 * (along + across) / along.max(1e-9);
+        if error_px * s.min_improvement > dist && self.idepth_max.is_finite() {
+            return TraceStatus::BadCondition;
+        }
+        error_px = error_px.min(10.0);
+        // The pattern as it appears in the target: rotated by the in-plane part of K R K⁻¹.
+        let krki: Matrix3<f64> = k * r * cam.k().try_inverse().unwrap_or_else(Matrix3::identity);
+        let mut offsets = [[0.0f64; 2]; 8];
+        for (i, o) in PATTERN8.iter().enumerate() {
+            let (ox, oy) = (o[0] as f64, o[1] as f64);
+            offsets[i] = [krki[(0, 0)] * ox + krki[(0, 1)] * oy, krki[(1, 0)] * ox + krki[(1, 1)] * oy];
+        }
+        let predicted: [f64; 8] = std::array::from_fn(|i| transfer.apply(self.patch.intensity[i]));
+        let energy_at = |x: f64, y: f64| -> f64 {
+            let mut e = 0.0;
+            for i in 0..8 {
+                match target.sample(x + offsets[i][0], y + offsets[i][1]) {
+                    Some(v) => e += cost.evaluate(v[0] - predicted[i], self.patch.weight[i]).0,
+                    None => return 1e10,
+                }
+            }
+            e
+        };
+        // Discrete search.
+        let mut n_steps = (dist / s.step).floor() as usize + 2;
+        let mut step = s.step;
+        if n_steps > s.max_steps {
+            n_steps = s.max_steps;
+            step = dist / (n_steps - 1) as f64;
+        }
+        let mut energies = Vec::with_capacity(n_steps);
+        for i in 0..n_steps {
+            let t = (i as f64 * step).min(dist + s.step);
+            energies.push(energy_at(p_min.0 + dirx * t, p_min.1 + diry * t));
+        }
+        let (best_i, best_e) = energies.iter().enumerate().fold((0, f64::INFINITY), |b, (i, &e)| if e < b.1 { (i, e) } else { b });
+        let second = energies
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i.abs_diff(best_i) > s.second_best_radius)
+            .map(|(_, &e)| e)
+            .fold(f64::INFINITY, f64::min);
+        let threshold = s.outlier_energy_per_pixel * 8.0;
+        if best_e > threshold {
+            return TraceStatus::Outlier;
+        }
+        self.quality = if second.is_finite() { second / best_e.max(1e-9) } else { 10_000.0 };
+        // Gauss-Newton along the line.
+        let mut t_best = best_i as f64 * step;
+        let mut e_best = best_e;
+        for _ in 0..s.gauss_newton_steps {
+            let (x, y) = (p_min.0 + dirx * t_best, p_min.1 + diry * t_best);
+            let (mut h, mut b) = (0.0, 0.0);
+            let mut ok = true;
+            for i in 0..8 {
+                let Some(v) = target.sample(x + offsets[i][0], y + offsets[i][1]) else {
+                    ok = false;
+                    break;
+                };
+                let r = v[0] - predicted[i];
+                let j = v[1] * dirx + v[2] * diry;
+                let (_, w) = cost.evaluate(r, self.patch.weight[i]);
+                h += w * j * j;
+                b += w * j * r;
+            }
+            if !ok || h <= 1e-12 {
+                break;
+            }
+            let delta = (-b / h).clamp(-0.5 * step.max(1.0), 0.5 * step.max(1.0));
+            let t_new = t_best + delta;
+            let e_new = energy_at(p_min.0 + dirx * t_new, p_min.1 + diry * t_new);
+            if e_new < e_best {
+                t_best = t_new;
+                e_best = e_new;
+            } else {
+                break;
+            }
+            if delta.abs() < 0.1 {
+                break;
+            }
+        }
+        if e_best > threshold {
+            return TraceStatus::Outlier;
+        }
+        // Interval from the positions within the expected error.
+        let best = (p_min.0 + dirx * t_best, p_min.1 + diry * t_best);
+        let idepth_at = |x: f64, y: f64| -> f64 {
+            if dirx.abs() > diry.abs() {
+                (x * pr.z - pr.x) / (kt.x - x * kt.z)
+            } else {
+                (y * pr.z - pr.y) / (kt.y - y * kt.z)
+            }
+        };
+        let a = idepth_at(best.0 - error_px * dirx, best.1 - error_px * diry);
+        let b = idepth_at(best.0 + error_px * dirx, best.1 + error_px * diry);
+        let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+        if !(lo.is_finite() && hi.is_finite()) || hi <= 0.0 {
+            return TraceStatus::Outlier;
+        }
+        self.idepth_min = lo.max(0.0);
+        self.idepth_max = hi;
+        self.pixel_interval = 2.0 * error_px;
+        TraceStatus::Good
+    }
+
+    /// The far end of an open search segment: from `p_min` along the epipolar direction by the
+    /// maximum search length, clipped to the image.
+    fn open_end(&self, project: &dyn Fn(f64) -> Option<(f64, f64)>, p_min: (f64, f64), cam: &PinholeCamera, s: &TraceSettings) -> Option<(f64, f64)> {
+        // Direction of growing inverse depth.
+        let probe = self.idepth_min + 0.01;
+        let p = project(probe)?;
+        let (dx, dy) = (p.0 - p_min.0, p.1 - p_min.1);
+        let n = (dx * dx + dy * dy).sqrt();
+        if n < 1e-12 {
+            return None; // no translation: the line is a point
+        }
+        let max_len = s.max_search_fraction * (cam.width + cam.height) as f64;
+        let (ux, uy) = (dx / n, dy / n);
+        // Clip to the image.
+        let mut len = max_len;
+        for (c, d, lo, hi) in [(p_min.0, ux, TRACE_MARGIN, cam.width as f64 - 1.0 - TRACE_MARGIN), (p_min.1, uy, TRACE_MARGIN, cam.height as f64 - 1.0 - TRACE_MARGIN)] {
+            if d > 1e-12 {
+                len = len.min((hi - c) / d);
+            } else if d < -1e-12 {
+                len = len.min((lo - c) / d);
+            }
+        }
+        (len > 0.0).then(|| (p_min.0 + ux * len, p_min.1 + uy * len))
+    }
+}
+
+/// One keyframe's view for activation: its image, the relative pose host→target and the
+/// brightness transfer.
+pub struct ActivationTarget<'a> {
+    pub id: usize,
+    pub image: &'a ImageLevel,
+    pub t_th: Se3,
+    pub transfer: BrightnessTransfer,
+    pub energy_threshold: f64,
+}
+
+/// Result of optimizing a candidate's inverse depth before activation.
+#[derive(Debug, Clone)]
+pub struct ActivationResult {
+    pub idepth: f64,
+    pub hessian: f64,
+    /// Ids of the keyframes where the point's residual was an inlier.
+    pub inlier_targets: Vec<usize>,
+    /// Ids where it projected inside but was an outlier.
+    pub outlier_targets: Vec<usize>,
+}
+
+/// Gauss-Newton on a candidate's inverse depth against every other keyframe (DSO:
+/// `optimizeImmaturePoint`). `None` if it ends up behind a camera, unconstrained, or without any
+/// inlier residual.
+pub fn optimize_candidate(point: &ImmaturePoint, camera: &PinholeCamera, targets: &[ActivationTarget], cost: &RobustCost, iterations: usize, min_hessian: f64) -> Option<ActivationResult> {
+    let mut idepth = point.idepth_estimate();
+    if !(idepth.is_finite() && idepth > 0.0) {
+        return None;
+    }
+    let geoms: Vec<PairGeometry> = targets.iter().map(|t| PairGeometry::new(&t.t_th, camera)).collect();
+    let evaluate = |rho: f64| -> (f64, f64, f64, usize) {
+        let (mut e, mut h, mut b, mut n) = (0.0, 0.0, 0.0, 0);
+        for (t, g) in targets.iter().zip(&geoms) {
+            let Ok(res) = evaluate_patch::<_, true>(g, t.image, &point.patch, rho, &t.transfer, 2.0) else { continue };
+            let energy = res.energy(cost);
+            if energy > t.energy_threshold {
+                // An outlier counts at the threshold, without gradient.
+                e += t.energy_threshold;
+                continue;
+            }
+            n += 1;
+            for k in 0..res.len {
+                let px = &res.pixels[k];
+                let (ek, w) = cost.evaluate(px.residual, px.weight);
+                e += ek;
+                let j = res.jacobians[k].idepth;
+                h += w * j * j;
+                b += w * j * px.residual;
+            }
+        }
+        (e, h, b, n)
+    };
+    let (mut energy, mut h, mut b, _) = evaluate(idepth);
+    let mut lambda = 0.1;
+    for _ in 0..iterations {
+        if h <= 1e-12 {
+            break;
+        }
+        let step = -b / (h * (1.0 + lambda));
+        let new_idepth = idepth + step;
+        if !(new_idepth > 0.0) {
+            lambda *= 5.0;
+            continue;
+        }
+        let (e2, h2, b2, _) = evaluate(new_idepth);
+        if e2 < energy {
+            idepth = new_idepth;
+            energy = e2;
+            h = h2;
+            b = b2;
+            lambda *= 0.5;
+        } else {
+            lambda *= 5.0;
+        }
+        if step.abs() < 1e-4 * idepth {
+            break;
+        }
+    }
+    if !(idepth.is_finite() && idepth > 0.0) || !(h >= min_hessian) {
+        return None;
+    }
+    let mut inlier_targets = Vec::new();
+    let mut outlier_targets = Vec::new();
+    for (t, g) in targets.iter().zip(&geoms) {
+        if let Ok(res) = evaluate_patch::<_, false>(g, t.image, &point.patch, idepth, &t.transfer, 2.0) {
+            if res.energy(cost) <= t.energy_threshold {
+                inlier_targets.push(t.id);
+            } else {
+                outlier_targets.push(t.id);
+            }
+        }
+    }
+    if inlier_targets.is_empty() {
+        return None;
+    }
+    Some(ActivationResult { idepth, hessian: h, inlier_targets, outlier_targets })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::So3;
+    use crate::image::Pyramid;
+    use crate::select::{select_pixels, SelectionSettings};
+    use crate::test_support::render_corridor;
+
+    #[test]
+    fn tracing_recovers_depth_and_shrinks_the_interval() {
+        let cam = PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap();
+        let host_pose = Se3::identity();
+        let (host_img, depth) = render_corridor(&cam, &host_pose, 1.0);
+        let host = Pyramid::new(&host_img, 5);
+        let cost = RobustCost::default();
+        let sel = select_pixels(&host, 0, 300, SelectionSettings::default(), 4);
+        let mut points: Vec<ImmaturePoint> =
+            sel.iter().filter_map(|p| ImmaturePoint::new(0, host.level(0), p.x as f64, p.y as f64, p.kind, &cost)).collect();
+        let s = TraceSettings::default();
+        // Three frames moving sideways and forward, traced in turn.
+        let mut good_last = 0;
+        for i in 1..=3 {
+            let t_wc = Se3::new(So3::exp(&Vector3::new(0.0, 0.01 * i as f64, 0.0)), Vector3::new(0.08 * i as f64, 0.0, 0.15 * i as f64));
+            let t_cw = t_wc.inverse();
+            let (img, _) = render_corridor(&cam, &t_cw, 1.0);
+            let target = Pyramid::new(&img, 5);
+            good_last = 0;
+            for p in points.iter_mut() {
+                if p.trace(target.level(0), &(t_cw * host_pose.inverse()), &cam, &BrightnessTransfer::identity(), &cost, &s) == TraceStatus::Good {
+                    good_last += 1;
+                }
+            }
+        }
+        assert!(good_last > points.len() / 3, "only {good_last} good traces of {}", points.len());
+        let mut errors = Vec::new();
+        for p in &points {
+            if p.status == TraceStatus::Good && p.idepth_max.is_finite() {
+                let truth = 1.0 / depth[p.v as usize * cam.width + p.u as usize];
+                assert!(p.idepth_min <= p.idepth_max);
+                errors.push(((p.idepth_estimate() - truth) / truth).abs());
+            }
+        }
+        errors.sort_by(|a, b| a.total_cmp(b));
+        let median = errors[errors.len() / 2];
+        assert!(median < 0.05, "median relative inverse-depth error {median}");
+    }
+}

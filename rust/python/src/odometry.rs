@@ -1,0 +1,213 @@
+//! `ddso._core.Odometry`: the full tracker. The Python `ddso.Tracker` wraps it with the pose
+//! prior and the trajectory bookkeeping of the public API.
+use std::panic::AssertUnwindSafe;
+
+use ddso_core::geometry::Se3;
+use ddso_core::odometry::{FrameResult, Odometry};
+use nalgebra::Matrix4;
+use numpy::ndarray::{Array1, Array2, Array3};
+use numpy::IntoPyArray;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::arrays::{image_from_py, matrix_from_py, matrix_to_py};
+use crate::camera::PyCamera;
+use crate::errors::{guarded, InternalError, InvalidInput, TrackerStateError};
+use crate::settings::PySettings;
+
+/// Monocular direct sparse odometry (DSO) with optional relative-pose priors.
+///
+/// Feed frames in order with :meth:`track`; read every frame's latest pose with
+/// :meth:`trajectory`. After an internal error the odometry must be reset (:meth:`reset`).
+#[pyclass(name = "Odometry", module = "ddso._core")]
+pub struct PyOdometry {
+    inner: Odometry,
+    camera: PyCamera,
+    broken: bool,
+}
+
+fn frame_result<'py>(py: Python<'py>, r: &FrameResult) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("index", r.index)?;
+    d.set_item("status", r.status.as_str())?;
+    d.set_item("is_keyframe", r.is_keyframe)?;
+    match &r.pose {
+        Some(p) => d.set_item("pose", matrix_to_py(py, &p.matrix()))?,
+        None => d.set_item("pose", py.None())?,
+    }
+    d.set_item("rmse", r.rmse)?;
+    d.set_item("hypothesis", r.hypothesis)?;
+    d.set_item("tried", r.tried)?;
+    d.set_item("active_points", r.active_points)?;
+    d.set_item("keyframes_in_window", r.keyframes_in_window)?;
+    Ok(d)
+}
+
+impl PyOdometry {
+    fn check_usable(&self) -> PyResult<()> {
+        if self.broken {
+            return Err(TrackerStateError::new_err(
+                "the tracker hit an internal error earlier and must be reset (call reset())",
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[pymethods]
+impl PyOdometry {
+    #[new]
+    #[pyo3(signature = (camera, settings = None))]
+    fn new(camera: &PyCamera, settings: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
+        let s = PySettings::from_any(settings)?;
+        let inner = guarded(|| Odometry::new(camera.inner, s))?;
+        Ok(PyOdometry { inner, camera: camera.clone(), broken: false })
+    }
+
+    /// The camera.
+    #[getter]
+    fn camera(&self) -> PyCamera {
+        self.camera.clone()
+    }
+
+    /// A copy of the settings in use.
+    #[getter]
+    fn settings(&self) -> PySettings {
+        PySettings { inner: self.inner.settings().clone() }
+    }
+
+    /// Track the next frame: a 2-D grayscale image (uint8, uint16, or float in 0..255 units),
+    /// its timestamp (seconds, increasing), optionally its exposure time and a prior relative
+    /// pose ``T_{t,t-1}`` (4×4). Returns a dict with ``index``, ``status``, ``is_keyframe``,
+    /// ``pose`` (4×4 camera-to-world or None), ``rmse``, ``hypothesis``, ``tried``,
+    /// ``active_points`` and ``keyframes_in_window``.
+    #[pyo3(signature = (image, timestamp, exposure = None, prior = None))]
+    fn track<'py>(
+        &mut self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+        timestamp: f64,
+        exposure: Option<f64>,
+        prior: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        self.check_usable()?;
+        let img = image_from_py(image, "image")?;
+        let prior = match prior {
+            Some(p) if !p.is_none() => {
+                let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
+                Some(guarded(|| Se3::from_matrix(&m)).map_err(|e| InvalidInput::new_err(format!("prior: {e}")))?)
+            }
+            _ => None,
+        };
+        let inner = AssertUnwindSafe(&mut self.inner);
+        let result = py.detach(move || {
+            let inner = inner;
+            guarded(|| inner.0.track(&img, timestamp, exposure, prior))
+        });
+        match result {
+            Ok(r) => frame_result(py, &r),
+            Err(e) => {
+                if e.is_instance_of::<InternalError>(py) {
+                    self.broken = true;
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// Forget everything and start again with the next frame.
+    fn reset(&mut self) {
+        self.inner.reset();
+        self.broken = false;
+    }
+
+    /// Every frame so far: a dict of arrays ``index`` (N,), ``timestamp`` (N,), ``pose``
+    /// (N, 4, 4; camera-to-world, NaN where unknown), ``status`` (list of str),
+    /// ``is_keyframe``, ``segment``, ``from_initializer``.
+    fn trajectory<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let t = self.inner.trajectory();
+        let n = t.len();
+        let mut poses = Array3::<f64>::from_elem((n, 4, 4), f64::NAN);
+        for (i, e) in t.iter().enumerate() {
+            if let Some(p) = &e.pose {
+                let m = p.matrix();
+                for r in 0..4 {
+                    for c in 0..4 {
+                        poses[[i, r, c]] = m[(r, c)];
+                    }
+                }
+            }
+        }
+        let d = PyDict::new(py);
+        d.set_item("index", Array1::from_iter(t.iter().map(|e| e.index as i64)).into_pyarray(py))?;
+        d.set_item("timestamp", Array1::from_iter(t.iter().map(|e| e.timestamp)).into_pyarray(py))?;
+        d.set_item("pose", poses.into_pyarray(py))?;
+        d.set_item("status", t.iter().map(|e| e.status.as_str()).collect::<Vec<_>>())?;
+        d.set_item("is_keyframe", Array1::from_iter(t.iter().map(|e| e.is_keyframe)).into_pyarray(py))?;
+        d.set_item("segment", Array1::from_iter(t.iter().map(|e| e.segment as i64)).into_pyarray(py))?;
+        d.set_item("from_initializer", Array1::from_iter(t.iter().map(|e| e.from_initializer)).into_pyarray(py))?;
+        Ok(d)
+    }
+
+    /// Keyframes: dict with ``id`` (K,), ``frame_index`` (K,), ``pose`` (K, 4, 4 camera-to-world).
+    fn keyframes<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let k = self.inner.keyframes();
+        let mut poses = Array3::<f64>::zeros((k.len(), 4, 4));
+        for (i, (_, _, p)) in k.iter().enumerate() {
+            let m = p.matrix();
+            for r in 0..4 {
+                for c in 0..4 {
+                    poses[[i, r, c]] = m[(r, c)];
+                }
+            }
+        }
+        let d = PyDict::new(py);
+        d.set_item("id", Array1::from_iter(k.iter().map(|e| e.0 as i64)).into_pyarray(py))?;
+        d.set_item("frame_index", Array1::from_iter(k.iter().map(|e| e.1 as i64)).into_pyarray(py))?;
+        d.set_item("pose", poses.into_pyarray(py))?;
+        Ok(d)
+    }
+
+    /// The point cloud: ``(points (N, 3) float64 world coordinates, intensities (N,) float32)``;
+    /// marginalized points, plus the window's active points with ``include_active``.
+    #[pyo3(signature = (include_active = true))]
+    fn point_cloud<'py>(&self, py: Python<'py>, include_active: bool) -> PyResult<(Bound<'py, numpy::PyArray2<f64>>, Bound<'py, numpy::PyArray1<f32>>)> {
+        let pts = self.inner.point_cloud(include_active);
+        let mut xyz = Array2::<f64>::zeros((pts.len(), 3));
+        for (i, p) in pts.iter().enumerate() {
+            for k in 0..3 {
+                xyz[[i, k]] = p.position[k];
+            }
+        }
+        let inten = Array1::from_iter(pts.iter().map(|p| p.intensity));
+        Ok((xyz.into_pyarray(py), inten.into_pyarray(py)))
+    }
+
+    /// Counters and per-stage timings (seconds, cumulative).
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let t = self.inner.timings();
+        let d = PyDict::new(py);
+        d.set_item("frames", self.inner.frame_count())?;
+        d.set_item("keyframes", self.inner.keyframe_count())?;
+        d.set_item("initialized_at_frame", self.inner.initialized_at())?;
+        d.set_item("lost_events", self.inner.lost_events())?;
+        d.set_item("active_points", self.inner.active_point_count())?;
+        d.set_item("candidates", self.inner.candidate_count())?;
+        d.set_item("map_points", self.inner.map_point_count())?;
+        let s = PyDict::new(py);
+        s.set_item("pyramid", t.pyramid)?;
+        s.set_item("initialization", t.initialization)?;
+        s.set_item("tracking", t.tracking)?;
+        s.set_item("tracing", t.tracing)?;
+        s.set_item("activation", t.activation)?;
+        s.set_item("optimization", t.optimization)?;
+        s.set_item("marginalization", t.marginalization)?;
+        s.set_item("keyframe_other", t.keyframe_other)?;
+        d.set_item("seconds", s)?;
+        Ok(d)
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyOdometry>()
+}
