@@ -429,7 +429,7 @@ mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    use crate::test_support::TestRng;
+    use crate::testing::TestRng;
 
     /// Matrix exponential by scaling and squaring of a Taylor series: an independent reference.
     fn expm(a: &Matrix4<f64>) -> Matrix4<f64> {

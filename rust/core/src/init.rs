@@ -585,7 +585,7 @@ fn k_nearest(query: &[(f64, f64)], points: &[(f64, f64)], k: usize, skip_self: b
 mod tests {
     use super::*;
     use crate::geometry::So3;
-    use crate::test_support::render_corridor;
+    use crate::testing::render_corridor;
     use nalgebra::Vector3;
 
     #[test]

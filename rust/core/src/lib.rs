@@ -23,8 +23,8 @@ pub mod select;
 pub mod settings;
 pub mod track;
 pub mod window;
-#[cfg(test)]
-mod test_support;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
 
 pub use camera::PinholeCamera;
 pub use error::{Error, Result};

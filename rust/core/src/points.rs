@@ -441,7 +441,7 @@ mod tests {
     use crate::geometry::So3;
     use crate::image::Pyramid;
     use crate::select::{select_pixels, SelectionSettings};
-    use crate::test_support::render_corridor;
+    use crate::testing::render_corridor;
 
     #[test]
     fn tracing_recovers_depth_and_shrinks_the_interval() {

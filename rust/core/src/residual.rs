@@ -382,7 +382,7 @@ pub(crate) mod tests {
 
     impl BlobImage {
         pub(crate) fn new(width: usize, height: usize, seed: u64) -> Self {
-            let mut rng = crate::test_support::TestRng::new(seed);
+            let mut rng = crate::testing::TestRng::new(seed);
             let mut blobs = Vec::new();
             let step = 4.0;
             let mut y = -8.0;
@@ -437,7 +437,7 @@ pub(crate) mod tests {
         let target = BlobImage::new(w, h, 12);
         let cam = PinholeCamera::new(140.0, 135.0, 79.3, 60.1, w, h).unwrap();
         let cost = RobustCost::default();
-        let mut rng = crate::test_support::TestRng::new(5);
+        let mut rng = crate::testing::TestRng::new(5);
         let mut checked = 0;
         let mut worst: f64 = 0.0;
         for _ in 0..60 {

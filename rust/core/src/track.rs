@@ -458,7 +458,7 @@ mod tests {
     use super::*;
     use crate::geometry::So3;
     use crate::select::{select_pixels, SelectionSettings};
-    use crate::test_support::{render_corridor, TestRng};
+    use crate::testing::{render_corridor, TestRng};
     use crate::Image;
     use nalgebra::Vector3;
 

@@ -1,92 +1,15 @@
 //! Tests of the window optimizer on windows rendered from the test corridor.
 
-use std::sync::Arc;
-
 use nalgebra::{DMatrix, DVector, Vector3};
 
-use super::hessian::{linearize, FrameSystem};
-use super::marginalize::{marginalize_keyframe, marginalize_points, MarginalizationPrior};
+use super::hessian::{linearize, linearize_points, FrameSystem};
+use super::marginalize::{marginalize_keyframe, remove_points, MarginalizationPrior};
 use super::optimize::{add_frame_priors, total_energy};
 use super::schur::{back_substitute, full_system, reduce};
 use super::solve::{gauge_basis, solve_symmetric, ConditioningScales, ReducedSolver, SolverChoice};
 use super::*;
-use crate::camera::PinholeCamera;
 use crate::geometry::{Se3, So3};
-use crate::image::Pyramid;
-use crate::residual::{evaluate_patch, HostPatch, PATTERN8};
-use crate::select::{select_pixels, SelectionSettings};
-use crate::test_support::{render_corridor, TestRng};
-
-fn camera() -> PinholeCamera {
-    PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap()
-}
-
-/// World-to-camera pose of keyframe i on a gently turning forward path.
-fn gt_pose(i: usize) -> Se3 {
-    let i = i as f64;
-    let t_wc = Se3::new(So3::exp(&Vector3::new(0.0, (0.8 * i).to_radians(), 0.0)), Vector3::new(0.03 * i, -0.01 * i, 0.35 * i));
-    t_wc.inverse()
-}
-
-struct Scene {
-    window: Window,
-    gt: Vec<Se3>,
-}
-
-/// A window of `n` keyframes with `per_frame` points each; depths multiplied by
-/// `1 + depth_noise·u` (u uniform in [−1, 1]), poses after the first perturbed by
-/// `rot_deg` degrees and `trans_frac` of their translation.
-fn scene(n: usize, per_frame: usize, depth_noise: f64, rot_deg: f64, trans_frac: f64, seed: u64) -> Scene {
-    let cam = camera();
-    let cost = crate::residual::RobustCost::default();
-    let mut rng = TestRng::new(seed);
-    let mut window = Window::new(cam);
-    let mut depths = Vec::new();
-    let gt: Vec<Se3> = (0..n).map(gt_pose).collect();
-    for (i, pose) in gt.iter().enumerate() {
-        let (img, depth) = render_corridor(&cam, pose, 1.0);
-        let pyr = Arc::new(Pyramid::new(&img, 5));
-        let mut est = *pose;
-        if i > 0 {
-            let axis = rng.vec3(1.0).normalize();
-            let dir = rng.vec3(1.0).normalize();
-            let t_wc = pose.inverse();
-            let moved = Se3::new(So3::exp(&(axis * rot_deg.to_radians())) * t_wc.rotation, t_wc.translation + dir * (trans_frac * t_wc.translation.norm()));
-            est = moved.inverse();
-        }
-        let mut kf = Keyframe::new(i, i, i as f64 * 0.1, pyr, 1.0, est, AffineBrightness::default());
-        kf.pose_fej = est;
-        kf.anchored = i == 0;
-        window.keyframes.push(kf);
-        depths.push(depth);
-    }
-    for h in 0..n {
-        let pyr = window.keyframes[h].pyramid.clone();
-        let sel = select_pixels(&pyr, 0, per_frame, SelectionSettings::default(), h as u64);
-        for p in sel {
-            let d = depths[h][p.y * cam.width + p.x];
-            let Some(patch) = HostPatch::new(pyr.level(0), p.x as f64, p.y as f64, &PATTERN8, &cost) else { continue };
-            let noisy = d * (1.0 + depth_noise * rng.range(-1.0, 1.0));
-            let mut point = WindowPoint::new(h, patch, 1.0 / noisy);
-            for t in 0..n {
-                if t == h {
-                    continue;
-                }
-                // Visible in the target with the true geometry.
-                let rel = gt[t] * gt[h].inverse();
-                let geom = crate::residual::PairGeometry::new(&rel, &cam);
-                let ok = evaluate_patch::<_, false>(&geom, window.keyframes[t].pyramid.level(0), &point.patch, 1.0 / d, &crate::residual::BrightnessTransfer::identity(), 4.0).is_ok();
-                if ok {
-                    point.residuals.push(PointResidual { target: t, state: ResidualState::Inlier, energy: 0.0 });
-                }
-            }
-            if !point.residuals.is_empty() {
-                window.points.push(point);
-            }
-        }
-    }
-    Scene { window, gt }
-}
+use crate::testing::{corridor_window, TestRng};
 
 fn options() -> WindowOptions {
     WindowOptions { parallel: true, ..WindowOptions::default() }
@@ -120,7 +43,7 @@ fn pose_errors(window: &Window, gt: &[Se3]) -> Vec<(f64, f64)> {
 #[test]
 fn schur_solution_equals_full_dense_solution() {
     for seed in 0..3 {
-        let sc = scene(4, 150, 0.05, 0.3, 0.02, seed);
+        let sc = corridor_window(4, 150, 0.05, 0.3, 0.02, seed);
         let w = &sc.window;
         let opts = options();
         let lin = linearize(w, &opts);
@@ -150,7 +73,7 @@ fn schur_solution_equals_full_dense_solution() {
 
 #[test]
 fn sparse_and_dense_reduced_solves_agree() {
-    let sc = scene(5, 150, 0.05, 0.3, 0.02, 7);
+    let sc = corridor_window(5, 150, 0.05, 0.3, 0.02, 7);
     let w = &sc.window;
     let opts = options();
     let lin = linearize(w, &opts);
@@ -172,7 +95,7 @@ fn sparse_and_dense_reduced_solves_agree() {
 
 #[test]
 fn optimization_recovers_poses_from_perturbed_depths_and_poses() {
-    let mut sc = scene(5, 500, 0.2, 1.0, 0.05, 11);
+    let mut sc = corridor_window(5, 500, 0.2, 1.0, 0.05, 11);
     let opts = WindowOptions { iterations: 30, ..options() };
     let before = pose_errors(&sc.window, &sc.gt);
     let mut solver = ReducedSolver::new(SolverChoice::Dense, 0);
@@ -187,7 +110,7 @@ fn optimization_recovers_poses_from_perturbed_depths_and_poses() {
 #[test]
 fn optimization_is_bit_identical_across_runs_and_threads() {
     let run = |threads: usize| {
-        let mut sc = scene(4, 200, 0.1, 0.5, 0.03, 5);
+        let mut sc = corridor_window(4, 200, 0.1, 0.5, 0.03, 5);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         let mut solver = ReducedSolver::new(SolverChoice::Auto, 24);
         pool.install(|| optimize(&mut sc.window, &options(), &mut solver).unwrap());
@@ -221,12 +144,40 @@ fn marginalizing_a_frame_equals_solving_the_full_problem() {
     assert_eq!(prior.ids, vec![10, 12]);
     let reduced = prior.h.clone().cholesky().unwrap().solve(&(-&prior.b));
     let expect = DVector::from_iterator(16, full.rows(0, 8).iter().chain(full.rows(16, 8).iter()).copied());
-    assert!((reduced - expect).norm() < 1e-10);
+    let err = (&reduced - &expect).norm() / expect.norm();
+    assert!(err < 1e-9, "relative difference {err:e}");
+}
+
+
+/// Marginalize points into the prior exactly as the odometry does, but without the final
+/// numerical clean-up (`MarginalizationPrior::sanitize`), so that tests see what FEJ alone gives.
+fn marginalize_points_raw(window: &mut Window, indices: &[usize], options: &WindowOptions) {
+    let selected: Vec<WindowPoint> = indices.iter().map(|&i| window.points[i].clone()).collect();
+    let lin = linearize_points(window, &selected, options);
+    let reduced = reduce(&lin, 0.0, false);
+    let mut prior = std::mem::take(&mut window.prior);
+    prior.absorb(window, &reduced);
+    window.prior = prior;
+    remove_points(window, indices);
+}
+
+/// Marginalize a keyframe without the clean-up: its points, residuals into it, then the frame.
+fn marginalize_keyframe_raw(window: &mut Window, id: usize, options: &WindowOptions) {
+    let hosted: Vec<usize> = window.points.iter().enumerate().filter(|(_, p)| p.host == id).map(|(i, _)| i).collect();
+    marginalize_points_raw(window, &hosted, options);
+    for p in &mut window.points {
+        p.residuals.retain(|r| r.target != id);
+    }
+    let mut prior = std::mem::take(&mut window.prior);
+    prior.marginalize_frame(id, &options.scales);
+    window.prior = prior;
+    let fi = window.index_of(id).unwrap();
+    window.keyframes.remove(fi);
 }
 
 #[test]
 fn marginalization_prior_is_psd_and_keeps_the_gauge_unobservable() {
-    let mut sc = scene(5, 300, 0.0, 0.0, 0.0, 9);
+    let mut sc = corridor_window(5, 300, 0.0, 0.0, 0.0, 9);
     // No anchor and no affine priors: only photometric information enters the prior.
     for k in &mut sc.window.keyframes {
         k.anchored = false;
@@ -242,11 +193,16 @@ fn marginalization_prior_is_psd_and_keeps_the_gauge_unobservable() {
     }
     // Marginalize a third of the points, then the oldest keyframe.
     let idx: Vec<usize> = (0..sc.window.points.len()).step_by(3).collect();
-    marginalize_points(&mut sc.window, &idx, &opts);
+    marginalize_points_raw(&mut sc.window, &idx, &opts);
     let basis_before = gauge_basis(&sc.window);
     check_prior(&sc.window, &basis_before);
     let first = sc.window.keyframes[0].id;
-    marginalize_keyframe(&mut sc.window, first, &opts, 50.0);
+    marginalize_keyframe_raw(&mut sc.window, first, &opts);
+    let basis = gauge_basis(&sc.window);
+    check_prior(&sc.window, &basis);
+    // The odometry's own path (with the numerical clean-up) keeps the same properties.
+    let second = sc.window.keyframes[0].id;
+    marginalize_keyframe(&mut sc.window, second, &opts, 50.0);
     let basis = gauge_basis(&sc.window);
     check_prior(&sc.window, &basis);
 }
@@ -275,7 +231,7 @@ fn check_prior(w: &Window, basis: &DMatrix<f64>) {
 
 #[test]
 fn energy_is_invariant_along_the_gauge() {
-    let sc = scene(4, 200, 0.05, 0.3, 0.02, 2);
+    let sc = corridor_window(4, 200, 0.05, 0.3, 0.02, 2);
     let opts = WindowOptions { affine_prior_a: 0.0, affine_prior_b: 0.0, anchor_prior: 0.0, ..options() };
     let e0 = total_energy(&sc.window, &opts);
     // A change of world frame and scale: T_kw → T_kw · G⁻¹ with translations scaled, and depths
@@ -299,19 +255,19 @@ fn energy_is_invariant_along_the_gauge() {
 fn without_fej_marginalization_makes_the_gauge_observable() {
     // The negative control of the test above: linearizing later marginalizations at a moved
     // state (instead of each frame's first estimate) leaks information into the gauge.
-    let mut sc = scene(4, 300, 0.0, 0.0, 0.0, 9);
+    let mut sc = corridor_window(4, 300, 0.0, 0.0, 0.0, 9);
     for k in &mut sc.window.keyframes {
         k.anchored = false;
     }
     let opts = WindowOptions { affine_prior_a: 0.0, affine_prior_b: 0.0, ..options() };
     let idx: Vec<usize> = (0..sc.window.points.len()).step_by(3).collect();
-    marginalize_points(&mut sc.window, &idx, &opts);
+    marginalize_points_raw(&mut sc.window, &idx, &opts);
     for k in sc.window.keyframes.iter_mut().skip(1) {
         k.pose = Se3::exp(&nalgebra::Vector6::new(0.05, -0.02, 0.08, 0.02, -0.01, 0.03)) * k.pose;
         k.pose_fej = k.pose; // no FEJ: relinearize at the new state
     }
     let idx: Vec<usize> = (0..sc.window.points.len()).step_by(2).collect();
-    marginalize_points(&mut sc.window, &idx, &opts);
+    marginalize_points_raw(&mut sc.window, &idx, &opts);
     let n = sc.window.keyframes.len() * FRAME_DIM;
     let s = ConditioningScales::default().diagonal(sc.window.keyframes.len(), false);
     let h = DMatrix::from_fn(n, n, |i, j| s[i] * sc.window.prior.h[(i, j)] * s[j]);

@@ -1,5 +1,6 @@
-//! Helpers shared by the unit tests.
-#![cfg(test)]
+//! Test and benchmark support: a deterministic random number generator and a ray-traced
+//! textured corridor with exact depth. Compiled for the unit tests and with the `testing`
+//! feature (the benchmark examples); not part of the stable API.
 
 use nalgebra::Vector3;
 
@@ -101,3 +102,86 @@ pub fn render_corridor(cam: &PinholeCamera, t_cw: &Se3, gain: f64) -> (Image, Ve
     }
     (Image { width: w, height: h, data }, depth)
 }
+
+// --- windows for the optimizer's tests and benchmarks ---
+
+use std::sync::Arc;
+
+use crate::geometry::So3;
+use crate::image::Pyramid;
+use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
+use crate::select::{select_pixels, SelectionSettings};
+use crate::window::{Keyframe, PointResidual, ResidualState, Window, WindowPoint};
+
+fn window_camera() -> PinholeCamera {
+    PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap()
+}
+
+/// World-to-camera pose of keyframe i on a gently turning forward path.
+fn gt_pose(i: usize) -> Se3 {
+    let i = i as f64;
+    let t_wc = Se3::new(So3::exp(&Vector3::new(0.0, (0.8 * i).to_radians(), 0.0)), Vector3::new(0.03 * i, -0.01 * i, 0.35 * i));
+    t_wc.inverse()
+}
+
+/// A window rendered from the corridor, with its ground-truth poses.
+pub struct Scene {
+    pub window: Window,
+    pub gt: Vec<Se3>,
+}
+
+/// A window of `n` keyframes with `per_frame` points each; depths multiplied by
+/// `1 + depth_noise·u` (u uniform in [−1, 1]), poses after the first perturbed by
+/// `rot_deg` degrees and `trans_frac` of their translation.
+pub fn corridor_window(n: usize, per_frame: usize, depth_noise: f64, rot_deg: f64, trans_frac: f64, seed: u64) -> Scene {
+    let cam = window_camera();
+    let cost = RobustCost::default();
+    let mut rng = TestRng::new(seed);
+    let mut window = Window::new(cam);
+    let mut depths = Vec::new();
+    let gt: Vec<Se3> = (0..n).map(gt_pose).collect();
+    for (i, pose) in gt.iter().enumerate() {
+        let (img, depth) = render_corridor(&cam, pose, 1.0);
+        let pyr = Arc::new(Pyramid::new(&img, 5));
+        let mut est = *pose;
+        if i > 0 {
+            let axis = rng.vec3(1.0).normalize();
+            let dir = rng.vec3(1.0).normalize();
+            let t_wc = pose.inverse();
+            let moved = Se3::new(So3::exp(&(axis * rot_deg.to_radians())) * t_wc.rotation, t_wc.translation + dir * (trans_frac * t_wc.translation.norm()));
+            est = moved.inverse();
+        }
+        let mut kf = Keyframe::new(i, i, i as f64 * 0.1, pyr, 1.0, est, AffineBrightness::default());
+        kf.pose_fej = est;
+        kf.anchored = i == 0;
+        window.keyframes.push(kf);
+        depths.push(depth);
+    }
+    for h in 0..n {
+        let pyr = window.keyframes[h].pyramid.clone();
+        let sel = select_pixels(&pyr, 0, per_frame, SelectionSettings::default(), h as u64);
+        for p in sel {
+            let d = depths[h][p.y * cam.width + p.x];
+            let Some(patch) = HostPatch::new(pyr.level(0), p.x as f64, p.y as f64, &PATTERN8, &cost) else { continue };
+            let noisy = d * (1.0 + depth_noise * rng.range(-1.0, 1.0));
+            let mut point = WindowPoint::new(h, patch, 1.0 / noisy);
+            for t in 0..n {
+                if t == h {
+                    continue;
+                }
+                // Visible in the target with the true geometry.
+                let rel = gt[t] * gt[h].inverse();
+                let geom = PairGeometry::new(&rel, &cam);
+                let ok = evaluate_patch::<_, false>(&geom, window.keyframes[t].pyramid.level(0), &point.patch, 1.0 / d, &BrightnessTransfer::identity(), 4.0).is_ok();
+                if ok {
+                    point.residuals.push(PointResidual { target: t, state: ResidualState::Inlier, energy: 0.0 });
+                }
+            }
+            if !point.residuals.is_empty() {
+                window.points.push(point);
+            }
+        }
+    }
+    Scene { window, gt }
+}
+

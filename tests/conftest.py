@@ -1,0 +1,31 @@
+"""Shared fixtures: rendered synthetic sequences (cached for the session: rendering costs about
+0.1 s per frame) and the shared real data beside the checkout."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@lru_cache(maxsize=None)
+def _render(kind: str, n_frames: int, seed: int, items: tuple) -> object:
+    from ddso.datasets.synthetic import render_sequence
+
+    return render_sequence(kind=kind, n_frames=n_frames, seed=seed, **dict(items))
+
+
+def rendered(kind: str, n_frames: int, seed: int, **kwargs: object):
+    """A synthetic sequence, rendered once per test session."""
+    return _render(kind, n_frames, seed, tuple(sorted(kwargs.items())))
+
+
+def shared_sequence(name: str) -> Path:
+    """A folder of ../shared/data, or skip the test when it is absent."""
+    path = SHARED_DATA / name
+    if not path.is_dir():
+        pytest.skip(f"shared data {name} not found at {path}")
+    return path
