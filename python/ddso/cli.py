@@ -119,6 +119,34 @@ def write_json(data: dict[str, Any], path: str | Path) -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# ddso demo
+# --------------------------------------------------------------------------------------------
+
+
+def add_demo_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="run plain DSO and DDSO on the bundled sequence and compare them",
+        description=(
+            "Track the bundled demo sequence (a synthetic street with a hard start: a turn, fast "
+            "driving and exposure jumps right away) with plain DSO and with DDSO (the bundled "
+            "TrajNet prior), print a comparison table and write plots (trajectories, error over "
+            "time, point cloud) and each run's outputs into --out."
+        ),
+    )
+    p.add_argument("--out", metavar="DIR", default="out", help="output folder (default: out)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(handler=cmd_demo)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from ddso.demo import run_demo
+
+    run_demo(args.out, progress=not args.no_progress)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # ddso eval
 # --------------------------------------------------------------------------------------------
 
@@ -355,6 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ddso {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     # Further subcommands (run, demo, bench, export-onnx) register here the same way.
+    add_demo_parser(subparsers)
     add_run_parser(subparsers)
     add_eval_parser(subparsers)
     return parser

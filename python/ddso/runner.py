@@ -158,7 +158,6 @@ def run_sequence(
         from tqdm import tqdm
 
         bar = tqdm(total=n, desc=f"tracking {getattr(dataset, 'name', '') or 'sequence'}", unit="frame", dynamic_ncols=True)
-    prior_seconds = 0.0
     read_seconds = 0.0
     start = time.perf_counter()
     try:
@@ -182,7 +181,6 @@ def run_sequence(
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"{result.status}, {tracker.stats()['keyframes']} kf, {1.0 / max(elapsed, 1e-6):.0f} fps", refresh=False)
-            prior_seconds += getattr(prior, "last_seconds", 0.0) or 0.0
     finally:
         if bar is not None:
             bar.close()
@@ -195,8 +193,6 @@ def run_sequence(
     stats = tracker.stats()
     tracking_wall = max(wall - read_seconds, 1e-9)
     stages = {k: 1000.0 * v / n for k, v in stats["seconds"].items()}
-    if prior is not None:
-        stages["prior"] = 1000.0 * prior_seconds / n
     run: dict[str, Any] = {
         "sequence": getattr(dataset, "name", ""),
         "frames": n,

@@ -9,6 +9,7 @@ numpy arrays and :class:`~ddso.trajectory.Trajectory` objects.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
@@ -132,12 +133,18 @@ class Tracker:
         self._odometry = Odometry(camera, settings)
         self._camera = camera
         self._prior = prior
-        bind = getattr(prior, "bind_camera", None)
-        if callable(bind):
-            bind(camera)
+        # Priors that need the camera (TrajNet warps frames to its canonical camera) get this one
+        # unless they were given another.
+        if prior is not None and hasattr(prior, "camera"):
+            try:
+                if getattr(prior, "camera") is None:
+                    prior.camera = camera
+            except AttributeError:
+                pass
         self._previous: np.ndarray | None = None
         self._previous_pose: np.ndarray | None = None
         self._results: list[TrackResult] = []
+        self._prior_seconds = 0.0
 
     @property
     def camera(self) -> Camera:
@@ -166,8 +173,11 @@ class Tracker:
         return self._odometry.stats()["lost_events"]
 
     def stats(self) -> dict[str, Any]:
-        """Counters and cumulative seconds per stage of the core."""
-        return self._odometry.stats()
+        """Counters and cumulative seconds per stage (the core's stages, and ``prior``: the time
+        spent in the pose prior)."""
+        s = self._odometry.stats()
+        s["seconds"]["prior"] = self._prior_seconds
+        return s
 
     def track(self, image: np.ndarray, timestamp: float | None = None, exposure: float | None = None) -> TrackResult:
         """Track the next frame.
@@ -191,7 +201,10 @@ class Tracker:
             raise InvalidInput(f"frame {index}: exposure must be a positive number, got {exposure}")
         prior = None
         if self._prior is not None and self._previous is not None:
-            prior = _check_prior_output(self._prior(self._previous, image), index)
+            t0 = time.perf_counter()
+            value = self._prior(self._previous, image)
+            self._prior_seconds += time.perf_counter() - t0
+            prior = _check_prior_output(value, index)
         r = self._odometry.track(image, timestamp, exposure, prior)
         pose = r["pose"]
         result = TrackResult(
@@ -220,6 +233,7 @@ class Tracker:
         self._previous = None
         self._previous_pose = None
         self._results.clear()
+        self._prior_seconds = 0.0
         reset = getattr(self._prior, "reset", None)
         if callable(reset):
             reset()
