@@ -281,3 +281,17 @@ def test_invalid_arguments_raise_invalid_input():
         kind = kwargs.pop("kind", "driving")
         with pytest.raises(InvalidInput):
             render_sequence(kind, n_frames=kwargs.pop("n_frames", 3), width=kwargs.pop("width", 32), height=16, **kwargs)
+
+
+def test_kitti_odometry_reads_a_rendered_sequence_back(tmp_path, driving):
+    from ddso.datasets import KittiOdometry
+
+    root = driving.write_kitti(tmp_path / "seq")
+    seq = KittiOdometry(root)
+    assert len(seq) == len(driving)
+    assert seq.camera == driving.camera  # 640x192 is already pyramid-friendly: no crop
+    # Poses as written (17 significant digits); KittiOdometry snaps each rotation to the nearest
+    # exact rotation, which moves nothing beyond rounding.
+    np.testing.assert_allclose(seq.groundtruth.poses, driving.poses, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(seq.timestamps, driving.timestamps)
+    np.testing.assert_array_equal(seq[3].image, driving.images[3])

@@ -147,6 +147,79 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# ddso bench, ddso export-onnx
+# --------------------------------------------------------------------------------------------
+
+
+def add_bench_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "bench",
+        help="compare DSO, DDSO and TrajNet alone on sequences with ground truth (the paper's tables)",
+        description=(
+            "Run plain DSO, DDSO (TrajNet prior) and TrajNet alone on each sequence and print the "
+            "seed paper's comparisons: Table III (APE and RPE max/mean/min/rmse/std and ICD, DSO "
+            "vs DDSO), Table IV (KITTI t_err and r_err of TrajNet, DSO and DDSO) and the speed of "
+            "each run (fps, ms per stage including the prior). Saves bench.md and bench.json."
+        ),
+    )
+    p.add_argument("sequences", nargs="*", help="sequences with ground truth (dataset folders)")
+    p.add_argument(
+        "--synthetic",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also render and benchmark N sequences of the synthetic benchmark (hard starts: winding "
+        "roads, fast driving, exposure jumps; and hand-held rooms; seeds 301+)",
+    )
+    p.add_argument("--frames", type=int, default=150, metavar="N", help="frames per synthetic sequence (default 150)")
+    p.add_argument("--max-frames", type=int, metavar="N", help="benchmark only the first N frames of each sequence")
+    p.add_argument("--model", metavar="ONNX", help="TrajNet model (default: the bundled one)")
+    p.add_argument("--out", metavar="DIR", default="bench", help="output folder (default: bench)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(handler=cmd_bench)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from ddso.bench import run_bench, synthetic_benchmark
+
+    datasets = [open_input_sequence(s) for s in args.sequences]
+    if args.synthetic > 0:
+        datasets += synthetic_benchmark(args.synthetic, args.frames, progress=not args.no_progress)
+    if not datasets:
+        raise InvalidInput("give sequences to benchmark, or --synthetic N")
+    run_bench(datasets, args.out, model=args.model, max_frames=args.max_frames, progress=not args.no_progress)
+    return 0
+
+
+def add_export_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "export-onnx",
+        help="export a trained TrajNet checkpoint to ONNX (needs the train extra and the checkout)",
+        description=(
+            "Export the TrajNet of a training checkpoint (python -m training.train) to a "
+            "self-contained ONNX file usable by ddso.priors.TrajNetPrior. Needs PyTorch "
+            "(pip install -e '.[train]') and the repository's training/ folder (run it from the "
+            "repository root)."
+        ),
+    )
+    p.add_argument("checkpoint", help="checkpoint file (e.g. runs/shipped/checkpoints/last.pt)")
+    p.add_argument("output", help="ONNX file to write")
+    p.set_defaults(handler=cmd_export_onnx)
+
+
+def cmd_export_onnx(args: argparse.Namespace) -> int:
+    try:
+        from training import export
+    except ImportError as e:
+        raise InvalidInput(
+            f"export-onnx needs the training package of the ddso repository and PyTorch ({e}); run it "
+            "from the repository root after pip install -e '.[train]'"
+        ) from e
+    export.main([args.checkpoint, args.output])
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # ddso eval
 # --------------------------------------------------------------------------------------------
 
@@ -386,6 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_demo_parser(subparsers)
     add_run_parser(subparsers)
     add_eval_parser(subparsers)
+    add_bench_parser(subparsers)
+    add_export_parser(subparsers)
     return parser
 
 

@@ -32,7 +32,7 @@ DEMO_RECIPE: dict[str, Any] = dict(
     turn_angle_deg=100.0,
     speed=14.0,
     jitter_deg=1.0,
-    exposure_jumps=((3, 2.0), (40, 0.6)),
+    exposure_jumps=((4, 1.6), (40, 0.65)),
 )
 
 

@@ -176,6 +176,13 @@ impl Initializer {
     pub fn track(&mut self, frame_index: usize, frame: &Pyramid, exposure: f64, initial: Option<Se3>) -> InitStatus {
         let mut pose = initial.unwrap_or(self.pose);
         let mut affine = self.affine;
+        // A large brightness change (an exposure jump) is caught by the image means before the
+        // alignment starts: its basin is narrow in the affine parameters.
+        let ratio = mean_intensity(frame) / mean_intensity(&self.first.pyramid).max(1e-3);
+        let predicted = (affine.a).exp();
+        if ratio.is_finite() && ratio > 0.0 && (ratio / predicted).ln().abs() > 0.15 {
+            affine = AffineBrightness::new(ratio.ln(), 0.0);
+        }
         if !self.snapped {
             // Without parallax yet, every frame is solved afresh from flat depth and (unless a
             // prior says otherwise) no translation, as DSO does: estimates from frames with too
@@ -407,18 +414,27 @@ impl Initializer {
         let reg = if self.snapped { self.smoothing(l) } else { Vec::new() };
         let mut idepths: Vec<f64> = self.levels[l].points.iter().map(|p| p.idepth).collect();
         // Active set for this level: points whose energy at the start is not an outlier's.
+        // Active set for this level: points whose energy at the start is not an outlier's. The
+        // threshold adapts to the median, so that a frame that is all off (a sudden exposure
+        // change before the affine brightness has caught up) keeps its points.
         let active = {
             let geom = PairGeometry::new(&pose, &self.levels[l].camera);
             let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
             let target = frame.level(l);
-            self.levels[l]
+            let energies: Vec<Option<f64>> = self.levels[l]
                 .points
                 .iter()
-                .map(|p| match evaluate_patch::<_, false>(&geom, target, &p.patch, p.idepth, &transfer, MARGIN) {
-                    Ok(r) => r.energy(&self.cost) < self.settings.init_outlier_energy * 2.0,
-                    Err(_) => false,
-                })
-                .collect::<Vec<bool>>()
+                .map(|p| evaluate_patch::<_, false>(&geom, target, &p.patch, p.idepth, &transfer, MARGIN).ok().map(|r| r.energy(&self.cost)))
+                .collect();
+            let mut seen: Vec<f64> = energies.iter().flatten().copied().collect();
+            let median = if seen.is_empty() {
+                0.0
+            } else {
+                let mid = seen.len() / 2;
+                *seen.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
+            };
+            let threshold = (self.settings.init_outlier_energy * 2.0).max(4.0 * median);
+            energies.iter().map(|e| e.is_some_and(|e| e < threshold)).collect::<Vec<bool>>()
         };
         let mut sys = self.accumulate(l, frame, exposure, &pose, affine, &idepths, &reg, &active);
         let mut lambda = 0.1;
@@ -501,6 +517,13 @@ impl Initializer {
             scale,
         }
     }
+}
+
+/// Mean intensity of a pyramid's coarsest level (cheap, and robust enough for a brightness
+/// guess).
+fn mean_intensity(p: &Pyramid) -> f64 {
+    let l = p.level(p.len() - 1);
+    l.data.iter().map(|d| d[0] as f64).sum::<f64>() / l.data.len().max(1) as f64
 }
 
 /// The size of the residual pattern.

@@ -8,6 +8,7 @@
 //! projection, [`image`] holds pyramids.
 
 pub mod camera;
+pub mod diagnostics;
 pub mod error;
 pub mod geometry;
 pub mod image;

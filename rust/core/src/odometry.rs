@@ -139,6 +139,9 @@ pub struct Odometry {
     camera: PinholeCamera,
     pool: Option<rayon::ThreadPool>,
     frames: Vec<FrameRecord>,
+    /// The raw prior `T_{t,t−1}` given with each frame (kept to give poses to frames that
+    /// preceded a successful initialization).
+    priors: Vec<Option<Se3>>,
     /// Latest `T_kw` of every keyframe ever made, by id.
     keyframe_poses: Vec<Se3>,
     keyframe_frames: Vec<usize>,
@@ -198,6 +201,7 @@ impl Odometry {
             camera,
             pool,
             frames: Vec::new(),
+            priors: Vec::new(),
             keyframe_poses: Vec::new(),
             keyframe_frames: Vec::new(),
             keyframe_stats: Vec::new(),
@@ -301,6 +305,7 @@ impl Odometry {
         let pyramid = Arc::new(Pyramid::new(image, self.settings.pyramid_levels));
         self.timings.pyramid += t0.elapsed().as_secs_f64();
         self.timings.frames += 1;
+        self.priors.push(prior);
         self.frames.push(FrameRecord {
             index,
             timestamp,
@@ -361,7 +366,7 @@ impl Odometry {
         let previous = init.pose;
         let guess = prior.map(|p| self.prior_scale.apply(&p) * previous);
         let status = init.track(index, &pyramid, exposure, guess);
-        if std::env::var_os("DDSO_DEBUG").is_some() {
+        if crate::diagnostics::enabled() {
             eprintln!("init frame {index}: {status:?} snapped {} flow {:.1} rmse {:.2}", init.snapped, init.last_flow, init.last_rmse);
         }
         if let Some(p) = &prior {
@@ -416,8 +421,8 @@ impl Odometry {
             },
             solver: SolverChoice::Auto,
             sparse_min_frames: s.sparse_min_keyframes,
-            convergence_frames: 1e-5,
-            convergence_depths: 1e-4,
+            convergence_frames: 1e-4,
+            convergence_depths: 1e-3,
             parallel: s.threads != 1,
         }
     }
@@ -448,6 +453,25 @@ impl Odometry {
                 rec.from_initializer = true;
             }
         }
+        // Frames of this segment before the successful attempt (earlier attempts that failed)
+        // get poses from the prior chain, walking back from the first keyframe.
+        self.prior_scale.rescale(1.0 / res.scale);
+        let mut t_next_first = Se3::identity(); // T_{j+1, first}
+        for j in (0..first.index).rev() {
+            if self.frames[j].segment != self.segment {
+                break;
+            }
+            let Some(p) = self.priors[j + 1] else { break };
+            if self.prior_scale.ratio().is_none() {
+                break;
+            }
+            t_next_first = self.prior_scale.apply(&p).inverse() * t_next_first;
+            let rec = &mut self.frames[j];
+            if rec.link == PoseLink::None {
+                rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: t_next_first };
+                rec.from_initializer = true;
+            }
+        }
         // Points: the initializer's depths, held by a prior during the first optimizations.
         let host = first.pyramid.level(0);
         let wanted = self.settings.active_points;
@@ -462,7 +486,6 @@ impl Odometry {
             self.window.points.push(p);
         }
         self.keyframe_stats[kf0].points_created = self.window.points.len();
-        self.prior_scale.rescale(1.0 / res.scale);
         // The current frame: second keyframe.
         let pose_cw = res.pose * origin;
         let status = if self.reinit_pending { FrameStatus::Reinitialized } else { FrameStatus::Tracking };
@@ -488,7 +511,7 @@ impl Odometry {
         let result = tracker.track_next(&pyramid, &self.motion, scaled_prior.as_ref(), self.last_affine, exposure, self.last_rmse)?;
         self.timings.tracking += t0.elapsed().as_secs_f64();
         let a = &result.alignment;
-        if std::env::var_os("DDSO_DEBUG").is_some() {
+        if crate::diagnostics::enabled() {
             eprintln!(
                 "frame {index}: rmse {:?} hyp {} tried {} sat {:.2} pts {:?} flow {:.1}/{:.1} lost {}",
                 a.rmse.map(|v| (v * 100.0).round() / 100.0), result.hypothesis, result.tried, a.saturated_fraction, a.points, a.flow.translation, a.flow.full, result.lost
@@ -663,7 +686,7 @@ impl Odometry {
             4 => self.settings.init_rmse_keyframe4,
             _ => f64::INFINITY,
         };
-        if std::env::var_os("DDSO_DEBUG").is_some() {
+        if crate::diagnostics::enabled() {
             let (mut inl, mut outl, mut oob) = (0, 0, 0);
             for p in &self.window.points {
                 for r in &p.residuals {
@@ -680,9 +703,6 @@ impl Odometry {
                 let q = |f: f64| ids[((ids.len() - 1) as f64 * f) as usize];
                 eprintln!("  idepth quantiles 0/50/90/99/100: {:.3} {:.3} {:.3} {:.3} {:.3}", q(0.0), q(0.5), q(0.9), q(0.99), q(1.0));
             }
-            let qn = self.window.keyframes.iter().map(|k| (k.pose.rotation.quaternion().norm() - 1.0).abs()).fold(0.0f64, f64::max);
-            let qt = self.tracker.as_ref().map(|_| (self.motion.last_to_ref.rotation.quaternion().norm() - 1.0).abs()).unwrap_or(0.0);
-            eprintln!("  quaternion norm error window {qn:.2e} motion {qt:.2e}");
             eprintln!(
                 "kf {id} frame {index}: window {} kfs, {} pts (+{activated}), {} cands, rmse {:.2}, E {:.0}->{:.0}, it {} acc {}, res in/out/oob {inl}/{outl}/{oob}, th {:.0}",
                 self.window.keyframes.len(), self.window.points.len(), self.candidates.len(), report.rmse,
@@ -862,13 +882,8 @@ impl Odometry {
         }
     }
 
-    /// Drop outlier residuals and points left without observations; record each point's depth
-    /// information for later decisions.
+    /// Drop outlier residuals and points left without observations.
     fn remove_outlier_points(&mut self) {
-        let lin = crate::window::hessian::linearize(&self.window, &self.window_options());
-        for (p, l) in self.window.points.iter_mut().zip(&lin.points) {
-            p.idepth_hessian = l.hpp;
-        }
         let mut dead = Vec::new();
         for (i, p) in self.window.points.iter_mut().enumerate() {
             p.residuals.retain(|r| r.state == ResidualState::Inlier || r.state == ResidualState::OutOfBounds);

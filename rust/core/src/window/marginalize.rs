@@ -306,7 +306,7 @@ pub fn marginalize_points(window: &mut Window, indices: &[usize], options: &Wind
     let mut prior = std::mem::take(&mut window.prior);
     prior.absorb(window, &reduced);
     prior.sanitize(window, &options.scales);
-    if std::env::var_os("DDSO_DEBUG").is_some() {
+    if crate::diagnostics::enabled() {
         eprintln!("  marg {} points: prior {:?} |b| {:.3e}", indices.len(), prior.diagnostics(&options.scales), prior.b.norm());
     }
     window.prior = prior;
@@ -375,7 +375,7 @@ pub fn marginalize_keyframe(window: &mut Window, id: usize, options: &WindowOpti
     prior.marginalize_frame(id, &options.scales);
     window.keyframes.remove(fi);
     prior.sanitize(window, &options.scales);
-    if std::env::var_os("DDSO_DEBUG").is_some() {
+    if crate::diagnostics::enabled() {
         eprintln!("  marg frame {id}: prior {:?}", prior.diagnostics(&options.scales));
     }
     window.prior = prior;

@@ -54,8 +54,8 @@ impl Default for WindowOptions {
             scales: ConditioningScales::default(),
             solver: SolverChoice::Auto,
             sparse_min_frames: 24,
-            convergence_frames: 1e-5,
-            convergence_depths: 1e-4,
+            convergence_frames: 1e-4,
+            convergence_depths: 1e-3,
             parallel: true,
         }
     }
@@ -182,23 +182,12 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
     let mut energy = total_energy(window, options);
     report.initial_energy = energy;
     let mut lambda = options.lambda_initial;
+    let mut hessians: Vec<f64> = Vec::new();
     for _ in 0..options.iterations {
         report.iterations += 1;
         let lin = linearize(window, options);
         report.pixels = lin.pixels;
-        if std::env::var_os("DDSO_DEBUG").is_some() {
-            let bad_kf = window.keyframes.iter().filter(|k| k.pose.matrix().iter().any(|v| !v.is_finite()) || !k.affine.a.is_finite() || !k.affine.b.is_finite()).count();
-            let bad_pts = window.points.iter().filter(|p| !p.idepth.is_finite()).count();
-            let bad_lin = lin.points.iter().filter(|p| !p.hpp.is_finite() || !p.gp.is_finite() || p.coupling.iter().any(|c| c.1.iter().any(|v| !v.is_finite()))).count();
-            let (h, g) = lin.frames.to_dense();
-            let bad_sys = h.iter().chain(g.iter()).filter(|v| !v.is_finite()).count();
-            if bad_kf + bad_pts + bad_lin + bad_sys > 0 {
-                eprintln!("  NaN: kf {bad_kf} pts {bad_pts} lin {bad_lin} sys {bad_sys}; affine {:?}", window.keyframes.iter().map(|k| (k.affine.a, k.affine.b)).collect::<Vec<_>>());
-                for p in window.points.iter().zip(&lin.points).filter(|(_, l)| !l.hpp.is_finite()).take(3) {
-                    eprintln!("    point host {} uv {:.1},{:.1} idepth {} res {:?}", p.0.host, p.0.patch.u, p.0.patch.v, p.0.idepth, p.0.residuals);
-                }
-            }
-        }
+        hessians = lin.points.iter().map(|p| p.hpp).collect();
         let mut accepted = false;
         let mut small_step = false;
         for _attempt in 0..6 {
@@ -261,6 +250,11 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
         }
     }
     report.final_energy = energy;
+    // Each point's depth information at the last linearization: what activation, outlier and
+    // marginalization decisions look at.
+    for (p, h) in window.points.iter_mut().zip(hessians) {
+        p.idepth_hessian = h;
+    }
     let pixels = report.pixels.max(1);
     report.rmse = (photometric_energy(window, options) / pixels as f64).sqrt();
     Ok(report)
