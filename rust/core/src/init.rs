@@ -21,9 +21,17 @@ use nalgebra::{SMatrix, SVector, Vector6};
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::Pyramid;
+use crate::points::{ImmaturePoint, TraceSettings, TraceStatus};
 use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
+
+/// With a prior, this many frames are given to triangulation before the regularized
+/// alignment may snap instead.
+const TRIANGULATION_FRAMES: usize = 6;
+
+/// Frames kept for re-tracking once the map exists.
+const KEPT_FRAMES: usize = 40;
 
 /// Neighbours per point for the smoothness regularizer.
 const NEIGHBOURS: usize = 10;
@@ -89,8 +97,8 @@ pub struct InitResult {
     /// `T_last_first` of the frame that completed initialization (scaled like the points).
     pub pose: Se3,
     pub affine: AffineBrightness,
-    /// `T_frame_first` of every frame the initializer consumed (scaled).
-    pub frame_poses: Vec<(usize, Se3)>,
+    /// `T_frame_first` (scaled) and affine brightness of every frame the initializer consumed.
+    pub frame_poses: Vec<(usize, Se3, AffineBrightness)>,
     /// The factor inverse depths were multiplied by.
     pub scale: f64,
 }
@@ -106,7 +114,19 @@ pub struct Initializer {
     /// The unsnapped regularizer was capped in the current frame.
     capped: bool,
     frames_since_snap: usize,
-    history: Vec<(usize, Se3)>,
+    history: Vec<(usize, Se3, AffineBrightness)>,
+    /// The last frames consumed (pyramid and exposure), so that they can be tracked again
+    /// against the finished map; at most [`KEPT_FRAMES`].
+    kept: std::collections::VecDeque<(usize, Arc<Pyramid>, f64)>,
+    /// The level-0 points as epipolar-search candidates (same order), traced under the pose
+    /// prior's chain to triangulate them (DDSO); empty when not used.
+    candidates: Vec<Option<ImmaturePoint>>,
+    /// Depths came from triangulation under the prior.
+    pub triangulated: bool,
+    /// The prior's relative poses chained, `T_frame_first` in the prior's unit.
+    prior_chain: Se3,
+    /// Tracked over prior translation lengths since a normal snap.
+    ratios: Vec<f64>,
     /// Median translational flow (px, level 0) of the last frame.
     pub last_flow: f64,
     /// RMSE of the last frame's finest level.
@@ -159,6 +179,11 @@ impl Initializer {
             capped: false,
             frames_since_snap: 0,
             history: Vec::new(),
+            kept: std::collections::VecDeque::new(),
+            candidates: Vec::new(),
+            triangulated: false,
+            prior_chain: Se3::identity(),
+            ratios: Vec::new(),
             last_flow: 0.0,
             last_rmse: f64::NAN,
             settings: settings.clone(),
@@ -171,10 +196,26 @@ impl Initializer {
         self.history.len()
     }
 
-    /// Align a new frame. `initial` is the start pose `T_frame_first` (the prior chain, for
-    /// DDSO); without it the previous frame's estimate is used.
-    pub fn track(&mut self, frame_index: usize, frame: &Pyramid, exposure: f64, initial: Option<Se3>) -> InitStatus {
-        let mut pose = initial.unwrap_or(self.pose);
+    /// Align a new frame. `prior` is the pose prior's `T_{t,t−1}` in its own translation unit
+    /// (DDSO); without it the previous frame's estimate is the start.
+    pub fn track(&mut self, frame_index: usize, frame: &Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> InitStatus {
+        self.kept.push_back((frame_index, frame.clone(), exposure));
+        while self.kept.len() > KEPT_FRAMES {
+            self.kept.pop_front();
+        }
+        let previous = self.pose;
+        // The start pose. The prior's translation is in its own unit: usable as is once the
+        // depths were triangulated in that unit; rescaled by the observed ratio after a normal
+        // snap; before that only its rotation counts (translation is held at zero anyway).
+        let mut pose = match prior {
+            None => self.pose,
+            Some(p) if self.triangulated => p * self.pose,
+            Some(p) if self.snapped => Se3::new(p.rotation, p.translation * self.prior_ratio().unwrap_or(0.0)) * self.pose,
+            Some(p) => Se3::new(p.rotation, nalgebra::Vector3::zeros()) * self.pose,
+        };
+        if let Some(p) = prior {
+            self.prior_chain = p * self.prior_chain;
+        }
         let mut affine = self.affine;
         // A large brightness change (an exposure jump) is caught by the image means before the
         // alignment starts: its basin is narrow in the affine parameters.
@@ -183,13 +224,17 @@ impl Initializer {
         if ratio.is_finite() && ratio > 0.0 && (ratio / predicted).ln().abs() > 0.15 {
             affine = AffineBrightness::new(ratio.ln(), 0.0);
         }
-        if !self.snapped {
-            // Without parallax yet, every frame is solved afresh from flat depth and (unless a
-            // prior says otherwise) no translation, as DSO does: estimates from frames with too
-            // little baseline are not worth keeping.
-            if initial.is_none() {
-                pose.translation = nalgebra::Vector3::zeros();
+        if !self.snapped && prior.is_some() && self.settings.init_triangulate_with_prior {
+            let chain = self.prior_chain;
+            if self.triangulate(frame, &chain, affine, exposure) {
+                pose = chain; // the depths are in the prior's unit now
             }
+        }
+        if !self.snapped {
+            // Without parallax yet, every frame is solved afresh from flat depth and no
+            // translation, as DSO does: estimates from frames with too little baseline are not
+            // worth keeping.
+            pose.translation = nalgebra::Vector3::zeros();
             for lvl in &mut self.levels {
                 for p in &mut lvl.points {
                     p.idepth = 1.0;
@@ -215,16 +260,25 @@ impl Initializer {
         }
         self.pose = pose;
         self.affine = affine;
-        self.history.push((frame_index, pose));
+        self.history.push((frame_index, pose, affine));
+        if let (Some(p), true) = (prior, self.snapped && !self.triangulated) {
+            let step = (pose * previous.inverse()).translation.norm();
+            if p.translation.norm() > 1e-9 {
+                self.ratios.push(step / p.translation.norm());
+            }
+        }
         if !(self.last_rmse.is_finite()) || self.last_rmse > self.settings.init_max_rmse {
             return InitStatus::Failed;
         }
         self.last_flow = self.translational_flow();
         let cam0 = &self.levels[0].camera;
         let scale = (cam0.width + cam0.height) as f64 / 1120.0;
-        if self.snapped && was_snapped {
+        if self.triangulated && self.frames_since_snap == 0 && !was_snapped {
+            // Triangulated this frame: count it as the first frame after snapping.
+            self.frames_since_snap = 1;
+        } else if self.snapped && was_snapped {
             self.frames_since_snap += 1;
-        } else if self.capped && self.last_flow >= self.settings.init_snap_flow * scale {
+        } else if self.capped && self.last_flow >= self.settings.init_snap_flow * scale && (prior.is_none() || !self.settings.init_triangulate_with_prior || self.history.len() > TRIANGULATION_FRAMES) {
             // Enough parallax: keep this frame's depths and refine them from now on (before,
             // every frame started again from flat depth, so that poor early estimates from a
             // tiny baseline could not trap the optimization).
@@ -233,11 +287,91 @@ impl Initializer {
         }
         self.capped = false;
         let min_flow = self.settings.init_min_flow * scale;
-        if self.snapped && self.frames_since_snap >= self.settings.init_frames_after_snap && self.last_flow >= min_flow {
+        let after = if self.triangulated { self.settings.init_frames_after_triangulation } else { self.settings.init_frames_after_snap };
+        if self.snapped && self.frames_since_snap >= after && self.last_flow >= min_flow {
             InitStatus::Done
         } else {
             InitStatus::Initializing
         }
+    }
+
+    /// DDSO's alternative to waiting for a "snap": trace the level-0 points along the epipolar
+    /// lines that the prior's pose (`T_frame_first`, in the prior's translation unit) defines,
+    /// as candidate points are traced later, and once enough have a distinctive match with
+    /// enough parallax, take their depths and snap. Returns whether it snapped.
+    fn triangulate(&mut self, frame: &Pyramid, pose: &Se3, affine: AffineBrightness, exposure: f64) -> bool {
+        let cam = self.levels[0].camera;
+        if self.candidates.is_empty() {
+            let host = self.first.pyramid.level(0);
+            self.candidates = self.levels[0].points.iter().map(|p| ImmaturePoint::new(0, host, p.patch.u, p.patch.v, 1, &self.cost)).collect();
+        }
+        let trace = TraceSettings {
+            step: self.settings.trace_step,
+            max_steps: self.settings.trace_max_steps,
+            max_search_fraction: self.settings.trace_max_search,
+            slack_interval: self.settings.trace_slack_interval,
+            min_improvement: self.settings.trace_min_improvement,
+            gauss_newton_steps: self.settings.trace_gauss_newton_steps,
+            second_best_radius: 2,
+            outlier_energy_per_pixel: self.settings.trace_outlier_energy,
+        };
+        let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
+        let target = frame.level(0);
+        let cost = self.cost;
+        for c in self.candidates.iter_mut().flatten() {
+            c.trace(target, pose, &cam, &transfer, &cost, &trace);
+        }
+        let t = pose.translation;
+        let mut flows = Vec::new();
+        let mut good = 0usize;
+        for c in self.candidates.iter().flatten() {
+            if c.status == TraceStatus::Good && c.quality > self.settings.activation_min_quality && c.idepth_max.is_finite() {
+                good += 1;
+                let q = cam.ray(c.u, c.v) + t * c.idepth_estimate();
+                if q.z > 1e-9 {
+                    flows.push(((cam.fx * q.x / q.z + cam.cx - c.u).powi(2) + (cam.fy * q.y / q.z + cam.cy - c.v).powi(2)).sqrt());
+                }
+            }
+        }
+        if crate::diagnostics::enabled() {
+            let statuses = self.candidates.iter().flatten().fold([0usize; 6], |mut acc, c| {
+                acc[c.status as usize] += 1;
+                acc
+            });
+            eprintln!("  triangulation: {good} good of {} (status counts {statuses:?})", self.levels[0].points.len());
+        }
+        // A quarter of the points with a distinctive match is plenty: the joint optimization
+        // that follows fixes or drops the others.
+        if flows.is_empty() || good * 4 < self.levels[0].points.len() {
+            return false;
+        }
+        let mid = flows.len() / 2;
+        let median_flow = *flows.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
+        let scale = (cam.width + cam.height) as f64 / 1120.0;
+        if median_flow < self.settings.init_snap_flow * scale {
+            return false;
+        }
+        let estimates: Vec<Option<f64>> = self
+            .candidates
+            .iter()
+            .map(|c| c.as_ref().filter(|c| c.status == TraceStatus::Good && c.idepth_max.is_finite()).map(|c| c.idepth_estimate()))
+            .collect();
+        let mut known: Vec<f64> = estimates.iter().flatten().copied().collect();
+        let mid = known.len() / 2;
+        let fallback = *known.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
+        for (p, e) in self.levels[0].points.iter_mut().zip(estimates) {
+            p.idepth = e.unwrap_or(fallback).clamp(1e-4, 1e4);
+            p.hessian = if e.is_some() { 1.0 } else { 0.0 };
+        }
+        for lvl in self.levels.iter_mut().skip(1) {
+            for p in &mut lvl.points {
+                p.hessian = 0.0;
+            }
+        }
+        self.snapped = true;
+        self.triangulated = true;
+        self.frames_since_snap = 0;
+        true
     }
 
     /// Median shift (level-0 pixels) of the points caused by the translation alone: the
@@ -501,6 +635,21 @@ impl Initializer {
         (pose, affine, rmse)
     }
 
+    /// Median ratio of the initializer's translations to the prior's since snapping.
+    fn prior_ratio(&self) -> Option<f64> {
+        if self.ratios.is_empty() {
+            return None;
+        }
+        let mut v = self.ratios.clone();
+        let mid = v.len() / 2;
+        Some(*v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1)
+    }
+
+    /// The consumed frames still kept: `(frame index, pyramid, exposure)`.
+    pub fn kept_frames(&self) -> impl Iterator<Item = &(usize, Arc<Pyramid>, f64)> {
+        self.kept.iter()
+    }
+
     /// The first frame's points and the poses, scaled to a mean inverse depth of 1.
     pub fn result(&self) -> InitResult {
         let lvl = &self.levels[0];
@@ -513,7 +662,7 @@ impl Initializer {
             points,
             pose: rescale(&self.pose),
             affine: self.affine,
-            frame_poses: self.history.iter().map(|(i, t)| (*i, rescale(t))).collect(),
+            frame_poses: self.history.iter().map(|(i, t, a)| (*i, rescale(t), *a)).collect(),
             scale,
         }
     }
@@ -627,7 +776,7 @@ mod tests {
             let t_wc = Se3::new(So3::exp(&Vector3::new(0.0, 0.004 * f, 0.0)), Vector3::new(0.03 * f, 0.0, 0.12 * f));
             gt = t_wc.inverse();
             let (img, _) = render_corridor(&cam, &gt, 1.0);
-            status = init.track(frames, &Pyramid::new(&img, 5), 1.0, None);
+            status = init.track(frames, &Arc::new(Pyramid::new(&img, 5)), 1.0, None);
             assert_ne!(status, InitStatus::Failed, "failed at frame {frames} (rmse {})", init.last_rmse);
         }
         assert_eq!(status, InitStatus::Done, "not initialized after {frames} frames");

@@ -364,12 +364,12 @@ impl Odometry {
     fn initialize_frame(&mut self, mut init: Box<Initializer>, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
         let t0 = Instant::now();
         let previous = init.pose;
-        let guess = prior.map(|p| self.prior_scale.apply(&p) * previous);
-        let status = init.track(index, &pyramid, exposure, guess);
+        let status = init.track(index, &pyramid, exposure, prior);
         if crate::diagnostics::enabled() {
             eprintln!("init frame {index}: {status:?} snapped {} flow {:.1} rmse {:.2}", init.snapped, init.last_flow, init.last_rmse);
         }
-        if let Some(p) = &prior {
+        if let (Some(p), true) = (&prior, init.snapped) {
+            // Ratios in the initializer's unit; rescaled with the map when it is made.
             let step = init.pose * previous.inverse();
             self.prior_scale.observe(step.translation.norm(), p.translation.norm());
         }
@@ -446,7 +446,7 @@ impl Odometry {
             rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: Se3::identity() };
             rec.from_initializer = true;
         }
-        for (i, t) in &res.frame_poses {
+        for (i, t, _) in &res.frame_poses {
             if *i != index {
                 let rec = &mut self.frames[*i];
                 rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: *t };
@@ -472,6 +472,33 @@ impl Odometry {
                 rec.from_initializer = true;
             }
         }
+        // Frames the initializer consumed are tracked again against the new map (the first
+        // keyframe and its depths), from the initializer's estimates: their poses then agree
+        // with the map rather than with the initializer's regularized early guesses.
+        let mut last_pose = res.pose;
+        {
+            let samples: Vec<DepthSample> = res.points.iter().map(|&(u, v, rho, _)| DepthSample { u, v, idepth: rho, weight: 1.0 }).collect();
+            if let Ok(reference) = TrackingReference::new(&first.pyramid, &self.camera, &samples, AffineBrightness::default(), first.exposure, &self.cost) {
+                let tracker = FrameTracker::new(&self.settings, reference);
+                let estimates: std::collections::HashMap<usize, (Se3, AffineBrightness)> =
+                    res.frame_poses.iter().map(|(i, t, a)| (*i, (*t, *a))).collect();
+                for (j, pyramid, exposure) in init.kept_frames() {
+                    if *j == first.index {
+                        continue;
+                    }
+                    let Some((start, affine)) = estimates.get(j) else { continue };
+                    if let Ok(r) = tracker.track(pyramid, &[*start], *affine, *exposure, None) {
+                        if !r.lost {
+                            if *j == index {
+                                last_pose = r.alignment.pose; // the second keyframe's start
+                            } else {
+                                self.frames[*j].link = PoseLink::Keyframe { kf: kf0, t_frame_kf: r.alignment.pose };
+                            }
+                        }
+                    }
+                }
+            }
+        }
         // Points: the initializer's depths, held by a prior during the first optimizations.
         let host = first.pyramid.level(0);
         let wanted = self.settings.active_points;
@@ -487,7 +514,7 @@ impl Odometry {
         }
         self.keyframe_stats[kf0].points_created = self.window.points.len();
         // The current frame: second keyframe.
-        let pose_cw = res.pose * origin;
+        let pose_cw = last_pose * origin;
         let status = if self.reinit_pending { FrameStatus::Reinitialized } else { FrameStatus::Tracking };
         self.reinit_pending = false;
         if self.initialized_at.is_none() {
@@ -498,7 +525,10 @@ impl Odometry {
             rec.status = status;
         }
         self.reference = kf0;
-        self.motion = MotionHistory { last_to_ref: res.pose, last_motion: res.frame_poses.len().checked_sub(2).map_or(res.pose, |j| res.pose * res.frame_poses[j].1.inverse()) };
+        self.motion = MotionHistory {
+            last_to_ref: last_pose,
+            last_motion: res.frame_poses.len().checked_sub(2).map_or(last_pose, |j| last_pose * res.frame_poses[j].1.inverse()),
+        };
         self.phase = Phase::Tracking;
         self.make_keyframe(index, timestamp, pyramid, exposure, pose_cw, res.affine)?;
         Ok(())
@@ -703,6 +733,8 @@ impl Odometry {
                 let q = |f: f64| ids[((ids.len() - 1) as f64 * f) as usize];
                 eprintln!("  idepth quantiles 0/50/90/99/100: {:.3} {:.3} {:.3} {:.3} {:.3}", q(0.0), q(0.5), q(0.9), q(0.99), q(1.0));
             }
+            let moved = self.window.keyframes.last().map(|k| ((k.pose * pose_cw.inverse()).rotation.angle().to_degrees(), (k.pose.inverse().translation - pose_cw.inverse().translation).norm())).unwrap_or_default();
+            eprintln!("  newest keyframe moved by the window: {:.2}° / {:.3}", moved.0, moved.1);
             eprintln!(
                 "kf {id} frame {index}: window {} kfs, {} pts (+{activated}), {} cands, rmse {:.2}, E {:.0}->{:.0}, it {} acc {}, res in/out/oob {inl}/{outl}/{oob}, th {:.0}",
                 self.window.keyframes.len(), self.window.points.len(), self.candidates.len(), report.rmse,

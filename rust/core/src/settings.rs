@@ -209,6 +209,11 @@ define_settings! {
     /// … and the median translational flow (pixels, at the 640×480 scale) the depths must be
     /// triangulated from by then.
     init_min_flow: f64 = 20.0,
+    /// With a pose prior, triangulate the first frame's points along the epipolar lines of the
+    /// prior's poses instead of waiting for the regularized alignment to snap (DDSO).
+    init_triangulate_with_prior: bool = true,
+    /// Frames tracked after triangulating before the window is started.
+    init_frames_after_triangulation: usize = 2,
     /// Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w).
     init_regularization_unsnapped: f64 = 22500.0,
     /// Weight pulling inverse depths toward their neighbours' after snapping.

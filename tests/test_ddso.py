@@ -1,0 +1,124 @@
+"""DDSO: pose priors in initialization and tracking, scale bridging, the prior chain.
+
+The mechanism is tested with an *oracle* prior (ground-truth relative poses in an unknown
+translation unit, optionally with rotation noise), so that these tests do not depend on how
+well the shipped TrajNet was trained; tests of the shipped model are in test_trajnet_model.py.
+Seeds 210-219 are reserved for this file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import ddso
+from ddso.evaluation import evaluate
+from tests.conftest import rendered
+
+
+def hard_start(seed: int, frames: int = 80):
+    """A winding road right away, fast driving, camera shake and an exposure jump at frame 4."""
+    return rendered(
+        "driving", frames, seed, winding=True, turn_angle_deg=100.0, speed=14.0, jitter_deg=1.0,
+        exposure_jumps=((4, 1.6),), width=512, height=160,
+    )
+
+
+class OraclePrior:
+    """Ground-truth T_{t,t-1} with the translation in another unit (×unit) and optional
+    rotation noise (degrees, per frame)."""
+
+    def __init__(self, poses: np.ndarray, unit: float = 3.0, rotation_noise: float = 0.0, seed: int = 0) -> None:
+        self.poses = poses
+        self.unit = unit
+        self.noise = rotation_noise
+        self.rng = np.random.default_rng(seed)
+        self.i = 0
+        self.observed: list[np.ndarray] = []
+
+    def __call__(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+        self.i += 1
+        t = np.linalg.inv(self.poses[self.i]) @ self.poses[self.i - 1]
+        if self.noise > 0:
+            axis = self.rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            angle = np.radians(self.noise) * self.rng.normal()
+            k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            t[:3, :3] = (np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k) @ t[:3, :3]
+        t[:3, 3] *= self.unit
+        return t
+
+    def observe(self, motion: np.ndarray) -> None:
+        self.observed.append(motion)
+
+
+def run(seq, prior=None) -> ddso.Tracker:
+    tracker = ddso.Tracker(seq.camera, prior=prior)
+    for f in seq:
+        tracker.track(f.image, f.timestamp)
+    return tracker
+
+
+def test_prior_speeds_up_initialization_and_keeps_accuracy() -> None:
+    seq = hard_start(210)
+    dso = run(seq)
+    oracle = OraclePrior(seq.poses)
+    ddso_ = run(seq, oracle)
+    assert ddso_.initialized_at_frame is not None and ddso_.initialized_at_frame < 20
+    assert ddso_.lost_events == 0
+    traj = ddso_.trajectory()
+    res = evaluate(traj, seq.groundtruth, align="sim3")
+    length = seq.groundtruth.path_length()
+    assert res["ape"]["rmse"] < 0.01 * length
+    # The tracked motions were fed back to the prior (observe), one per frame after the first
+    # with a pose.
+    assert len(oracle.observed) >= len(seq) - ddso_.initialized_at_frame - 1
+    # Every frame has a pose: frames consumed by the initializer get its (prior-seeded)
+    # estimates and are marked "initializing".
+    assert traj.valid.all(), f"{(~traj.valid).sum()} frames without a pose"
+    assert traj.status[0] == "initializing"
+    dso_res = evaluate(dso.trajectory(), seq.groundtruth, align="sim3")
+    assert res["ape"]["rmse"] <= dso_res["ape"]["rmse"] * 1.05 + 0.02
+
+
+@pytest.mark.parametrize("unit", [0.02, 40.0])
+def test_scale_bridging_makes_the_prior_unit_irrelevant(unit: float) -> None:
+    seq = hard_start(211, frames=60)
+    tracker = run(seq, OraclePrior(seq.poses, unit=unit))
+    assert tracker.lost_events == 0 and tracker.initialized_at_frame is not None
+    res = evaluate(tracker.trajectory(), seq.groundtruth, align="sim3")
+    assert res["ape"]["rmse"] < 0.01 * seq.groundtruth.path_length()
+
+
+def test_noisy_prior_is_refined_by_tracking() -> None:
+    seq = hard_start(212, frames=60)
+    tracker = run(seq, OraclePrior(seq.poses, rotation_noise=0.3, seed=1))
+    assert tracker.lost_events == 0
+    res = evaluate(tracker.trajectory(), seq.groundtruth, align="sim3")
+    assert res["ape"]["rmse"] < 0.02 * seq.groundtruth.path_length()
+
+
+def test_any_callable_is_a_prior_and_none_means_no_opinion() -> None:
+    seq = rendered("room", 30, 213)
+    calls = []
+
+    def shrug(previous: np.ndarray, current: np.ndarray) -> None:
+        calls.append(previous.shape)
+        return None
+
+    a = run(seq, shrug)
+    b = run(seq)
+    assert len(calls) == 29
+    # No opinion at all is exactly plain DSO.
+    np.testing.assert_array_equal(a.trajectory().poses, b.trajectory().poses)
+
+
+def test_constant_motion_prior_follows_the_tracker() -> None:
+    from ddso.priors import ConstantMotion
+
+    seq = rendered("room", 40, 214)
+    prior = ConstantMotion()
+    tracker = run(seq, prior)
+    assert tracker.lost_events == 0
+    last = prior(seq.images[-2], seq.images[-1])
+    assert last is not None and last.shape == (4, 4)
