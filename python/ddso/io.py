@@ -206,7 +206,9 @@ def read_number_table(path: str | Path, what: str = "file") -> list[tuple[int, l
         line = line.strip()
         if not line or line.startswith("#"):
             continue
-        rows.append((number, [f for f in _SEPARATORS.split(line) if f]))
+        fields = [f for f in _SEPARATORS.split(line) if f]
+        if fields:  # a line of separators only is blank too
+            rows.append((number, fields))
     return rows
 
 
