@@ -1,0 +1,338 @@
+"""Type stubs for ``ddso._core``, the Rust extension (thin pyo3 bindings over ddso-core).
+
+Hand-written; ``tests/test_stubs.py`` checks that every public name and every ``Settings`` field
+of the compiled module is declared here.
+"""
+
+from typing import Any, TypedDict
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+class DdsoError(Exception):
+    """Base class of every error ddso raises."""
+
+class InvalidInput(DdsoError):
+    """An argument is malformed (shape, dtype, NaN, range)."""
+
+class CalibrationError(DdsoError):
+    """Camera intrinsics are invalid or do not match the images."""
+
+class DatasetError(DdsoError):
+    """A dataset's files are missing, malformed or inconsistent."""
+
+class ModelError(DdsoError):
+    """A learned model cannot be loaded or has the wrong shape."""
+
+class TrackerStateError(DdsoError):
+    """The call is not valid in the object's current state."""
+
+class NumericalError(DdsoError):
+    """A numerical step of the core failed."""
+
+class InternalError(DdsoError):
+    """A bug in ddso (a panic in the core, caught). Please report it."""
+
+Image = npt.NDArray[Any]
+"""A 2-D grayscale image: uint8, uint16 (scaled by 1/257), or float32/float64 in 0..255 units."""
+
+class Camera:
+    """Pinhole camera intrinsics for images of ``width × height`` pixels (pixel centres at integer
+    coordinates; pyramid level l has ``f / 2^l`` and ``(c + 0.5) / 2^l − 0.5``)."""
+
+    def __init__(self, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> None: ...
+    @property
+    def fx(self) -> float: ...
+    @property
+    def fy(self) -> float: ...
+    @property
+    def cx(self) -> float: ...
+    @property
+    def cy(self) -> float: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+    @property
+    def K(self) -> npt.NDArray[np.float64]:
+        """The 3×3 intrinsics matrix."""
+    def at_level(self, level: int) -> Camera:
+        """The camera of pyramid level ``level``."""
+    def cropped(self, x0: int, y0: int, width: int, height: int) -> Camera:
+        """The camera for the crop window at (x0, y0) of size width × height."""
+    def resized(self, width: int, height: int) -> Camera:
+        """The camera for the image resized to width × height."""
+    def project(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """(N, 3) camera-frame points to (N, 2) pixels; NaN behind the camera."""
+    def back_project(self, pixels: npt.NDArray[np.float64], depths: list[float]) -> npt.NDArray[np.float64]:
+        """(N, 2) pixels with (N,) depths along the optical axis to (N, 3) points."""
+    def __eq__(self, other: object) -> bool: ...
+
+class Settings:
+    """Every tunable number of the tracker, with DSO's defaults. Fields are read and written as
+    attributes; assignments are type-checked, ranges are checked when a tracker is built."""
+
+    def __init__(self, **kwargs: Any) -> None: ...
+    huber_threshold: float
+    """Huber threshold of the photometric residual (intensity units)."""
+    gradient_weight_c: float
+    """Constant c of the gradient weight c²/(c² + |∇I|²)."""
+    candidates_per_keyframe: int
+    """Points selected per new keyframe (candidates for activation)."""
+    selection_gradient_add: float
+    """Added to a region's median gradient to form its selection threshold."""
+    selection_level_downweight: float
+    """Selection threshold factor per coarser level."""
+    pyramid_levels: int
+    """Largest number of pyramid levels used (the image size may allow fewer)."""
+    tracker_iterations: list[int]
+    """Gauss-Newton/LM iterations per level of the frame tracker (finest → coarsest)."""
+    tracker_lambda_initial: float
+    """Initial Levenberg-Marquardt damping λ of the tracker."""
+    tracker_lambda_accept: float
+    """λ factor after an accepted step."""
+    tracker_lambda_reject: float
+    """λ factor after a rejected step."""
+    tracker_cutoff: float
+    """Residuals above this (intensity units) count as saturated in the tracker."""
+    tracker_saturation_fraction: float
+    """If more than this fraction saturates, the cutoff is doubled for the level."""
+    tracker_convergence: float
+    """Stop iterating when the (conditioned) increment is smaller than this."""
+    retrack_threshold: float
+    """A hypothesis is accepted when its RMSE is below this factor times the last frame's."""
+    rotation_hypothesis_delta: float
+    """Size of the small rotations among DSO's fallback hypotheses (quaternion components)."""
+    scale_translation: float
+    """Conditioning scale of translations in the solvers."""
+    scale_rotation: float
+    """Conditioning scale of rotations."""
+    scale_affine_a: float
+    """Conditioning scale of the affine brightness a."""
+    scale_affine_b: float
+    """Conditioning scale of the affine brightness b."""
+    lost_saturated_fraction: float
+    """Tracking is lost when more than this fraction of the finest level's residuals saturate at the base cutoff, for the best hypothesis (a frame of noise, a blackout)."""
+    lost_rmse_factor: float
+    """... or when the best RMSE exceeds this factor times the reference RMSE …"""
+    lost_rmse_floor: float
+    """... and this absolute RMSE (intensity units)."""
+    lost_min_points: int
+    """Fewer reference points than this visible in the new frame also means lost."""
+    tracker_affine_prior_a: float
+    """Weight of the prior pulling the tracker's affine a toward its initial value (0 = none)."""
+    tracker_affine_prior_b: float
+    """Weight of the prior pulling the tracker's affine b toward its initial value."""
+    init_points: int
+    """Points of the initializer's first frame (level 0; coarser levels get fewer)."""
+    init_iterations: list[int]
+    """Gauss-Newton iterations per level of the initializer (finest → coarsest)."""
+    init_snap_energy: float
+    """The initializer has enough parallax ("snaps") when its regularizer `α_w (Σ(ρ − 1)² + N|t|²)` would exceed this times N (DSO's α_k = 2.5²)."""
+    init_snap_flow: float
+    """… and it keeps its depths from then on once the median translational flow (pixels, at the 640×480 scale) reaches this; before, each frame starts again from flat depth."""
+    init_frames_after_snap: int
+    """Frames tracked after snapping before the window is started …"""
+    init_min_flow: float
+    """… and the median translational flow (pixels, at the 640×480 scale) the depths must be triangulated from by then."""
+    init_triangulate_with_prior: bool
+    """With a pose prior, triangulate the first frame's points along the epipolar lines of the prior's poses instead of waiting for the regularized alignment to snap (DDSO)."""
+    init_frames_after_triangulation: int
+    """Frames tracked after triangulating before the window is started."""
+    init_regularization_unsnapped: float
+    """Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w)."""
+    init_regularization_snapped: float
+    """Weight pulling inverse depths toward their neighbours' after snapping."""
+    init_outlier_energy: float
+    """Pattern energy above which an initializer point is an outlier."""
+    init_max_rmse: float
+    """The initializer restarts when its finest-level RMSE exceeds this."""
+    init_rmse_keyframe2: float
+    """The map restarts when the window RMSE after the 2nd keyframe exceeds this …"""
+    init_rmse_keyframe3: float
+    """… after the 3rd …"""
+    init_rmse_keyframe4: float
+    """… after the 4th."""
+    init_depth_prior: float
+    """Weight of the prior holding the initializer's inverse depths in the first window optimizations."""
+    init_affine_prior_a: float
+    """Weight of the priors on the keyframes' affine brightness toward 0 while the map is young (the first 4 keyframes): keeps it from running away on hard starts."""
+    init_affine_prior_b: float
+    """Same for the offset b."""
+    window_min_keyframes: int
+    """Fewest keyframes kept in the window."""
+    window_max_keyframes: int
+    """Most keyframes in the window."""
+    keyframe_translation_weight: float
+    """Keyframe weight of the translational optical flow, × (w + h) of 640×480 over the image's (w + h)."""
+    keyframe_flow_weight: float
+    """Keyframe weight of the full optical flow (same scaling)."""
+    keyframe_affine_weight: float
+    """Keyframe weight of |log| of the brightness ratio to the reference."""
+    keyframe_density: float
+    """Multiplies the three weights above (more keyframes when larger)."""
+    keyframe_rmse_factor: float
+    """A keyframe also when the tracking RMSE exceeds this factor times the first RMSE against the reference."""
+    marginalize_min_points_fraction: float
+    """Marginalize a keyframe when fewer than this fraction of its points remain."""
+    marginalize_max_log_affine: float
+    """… or when its brightness differs from the newest keyframe's by more than this |log|."""
+    window_iterations: int
+    """Gauss-Newton iterations of the window optimization per keyframe."""
+    window_lambda: float
+    """Initial Levenberg-Marquardt λ of the window optimization."""
+    affine_prior_a: float
+    """Weight of the prior pulling each keyframe's affine a toward 0."""
+    affine_prior_b: float
+    """Weight of the prior pulling each keyframe's affine b toward 0."""
+    anchor_prior: float
+    """Weight holding the first keyframe of a map at its pose (fixes the world frame)."""
+    sparse_min_keyframes: int
+    """Use faer's sparse Cholesky for the reduced system from this many keyframes on."""
+    optimize_intrinsics: bool
+    """Optimize fx, fy, cx, cy in the window as well."""
+    active_points: int
+    """Active points kept in the window."""
+    trace_step: float
+    """Epipolar search step in pixels."""
+    trace_max_steps: int
+    """Most steps of the epipolar search."""
+    trace_max_search: float
+    """Longest epipolar search, as a fraction of (w + h), while the depth is unknown."""
+    trace_slack_interval: float
+    """Intervals shorter than this (pixels) are not searched again."""
+    trace_min_improvement: float
+    """A search must promise to shrink the interval by this factor."""
+    trace_gauss_newton_steps: int
+    """Gauss-Newton steps along the epipolar line."""
+    trace_outlier_energy: float
+    """Energy per pattern pixel above which a trace is an outlier (DSO: 12²)."""
+    activation_min_quality: float
+    """Activation needs a match quality (second-best / best energy) above this."""
+    activation_max_pixel_interval: float
+    """… and an epipolar uncertainty below this many pixels."""
+    activation_iterations: int
+    """Gauss-Newton iterations on a candidate's depth at activation."""
+    activation_min_idepth_hessian: float
+    """Activation needs at least this inverse-depth Hessian."""
+    map_min_idepth_hessian: float
+    """Marginalized points need at least this inverse-depth Hessian to enter the map."""
+    outlier_quantile: float
+    """Quantile of a new keyframe's residual energies that sets its outlier threshold."""
+    outlier_factor: float
+    """Factor on that quantile's RMS."""
+    outlier_constant: float
+    """Constant mixed half-half with it (RMS units)."""
+    keep_map: bool
+    """Keep marginalized points as the map (point cloud)."""
+    map_max_points: int
+    """Most map points kept (0 = no limit); the oldest are dropped first."""
+    threads: int
+    """Worker threads for residual and Hessian accumulation (0 = one per core)."""
+    seed: int
+    """Seed of the pixel selector's random directions."""
+    def validate(self) -> None:
+        """Check every value's range; raises InvalidInput naming the first bad field."""
+    @staticmethod
+    def fields() -> dict[str, str]:
+        """``{name: documentation}`` of every field."""
+    def to_dict(self) -> dict[str, Any]:
+        """``{name: value}`` of every field."""
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> Settings:
+        """Settings from a ``{name: value}`` mapping (unknown names raise InvalidInput)."""
+    def copy(self) -> Settings: ...
+
+class Pyramid:
+    """An image pyramid with central-difference gradients."""
+
+    def __init__(self, image: Image, max_levels: int = 5) -> None: ...
+    @staticmethod
+    def level_count(width: int, height: int, max_levels: int = 5) -> int:
+        """Number of levels an image of width × height gets."""
+    def __len__(self) -> int: ...
+    def image(self, level: int) -> npt.NDArray[np.float32]:
+        """Intensity of a level, (h, w)."""
+    def level(self, level: int) -> npt.NDArray[np.float32]:
+        """Intensity and gradients of a level, (h, w, 3): [I, dI/dx, dI/dy]."""
+    def sample(self, level: int, points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Bilinear samples of [I, dI/dx, dI/dy] at (N, 2) points; NaN outside."""
+
+def so3_exp(omega: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Rotation matrix of a rotation vector (3,)."""
+def so3_log(rotation: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Rotation vector (angle ≤ π) of a 3×3 rotation."""
+def se3_exp(xi: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """4×4 pose of a twist (ρ, ω) (6,), translation part first."""
+def se3_log(pose: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Twist (ρ, ω) of a 4×4 rigid pose."""
+def se3_adjoint(pose: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """6×6 adjoint of a 4×4 rigid pose."""
+def sim3_exp(x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """4×4 similarity of (ρ, ω, σ) (7,), σ = ln(scale)."""
+def sim3_log(transform: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(ρ, ω, σ) of a 4×4 similarity."""
+def sim3_adjoint(transform: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """7×7 adjoint of a 4×4 similarity."""
+
+def select_pixels(image: Image, n: int = 2000, seed: int = 0, settings: Settings | dict[str, Any] | None = None) -> npt.NDArray[np.float32]:
+    """About ``n`` well-spread high-gradient pixels: (N, 3) float32 of x, y, block kind (1, 2, 4)."""
+
+class FrameTrackResult(TypedDict):
+    pose: npt.NDArray[np.float64]
+    affine: tuple[float, float]
+    rmse: list[float]
+    iterations: list[int]
+    points: list[int]
+    saturated_fraction: float
+    flow: tuple[float, float, float]
+    hypothesis: int
+    tried: int
+    lost: bool
+
+class FrameTracker:
+    """A standalone coarse-to-fine frame tracker (for testing and research)."""
+
+    def __init__(self, camera: Camera, settings: Settings | dict[str, Any] | None = None) -> None: ...
+    def set_reference(self, image: Image, points: npt.NDArray[np.float64], affine: tuple[float, float] = (0.0, 0.0), exposure: float = 1.0) -> None:
+        """The reference keyframe: image and (N, 3) ``u, v, inverse_depth`` (or (N, 4) with weights)."""
+    def reference_points(self) -> list[int]:
+        """Reference pixels per pyramid level."""
+    def track(self, image: Image, prior: npt.NDArray[np.float64] | None = None, exposure: float = 1.0,
+              hypotheses: list[npt.NDArray[np.float64]] | None = None) -> FrameTrackResult:
+        """Track the next frame (``prior``: 4×4 T_t,t-1; ``hypotheses``: explicit T_frame_ref)."""
+
+class OdometryResult(TypedDict):
+    index: int
+    status: str
+    is_keyframe: bool
+    pose: npt.NDArray[np.float64] | None
+    rmse: float
+    hypothesis: int
+    tried: int
+    active_points: int
+    keyframes_in_window: int
+
+class Odometry:
+    """Monocular DSO with optional relative-pose priors; ``ddso.Tracker`` wraps it."""
+
+    def __init__(self, camera: Camera, settings: Settings | dict[str, Any] | None = None) -> None: ...
+    @property
+    def camera(self) -> Camera: ...
+    @property
+    def settings(self) -> Settings: ...
+    def track(self, image: Image, timestamp: float, exposure: float | None = None, prior: npt.NDArray[np.float64] | None = None) -> OdometryResult:
+        """Track the next frame."""
+    def reset(self) -> None:
+        """Forget everything."""
+    def trajectory(self) -> dict[str, Any]:
+        """Every frame: ``index``, ``timestamp``, ``pose`` (N, 4, 4 camera-to-world, NaN where unknown),
+        ``status``, ``is_keyframe``, ``segment``, ``from_initializer``."""
+    def keyframes(self) -> dict[str, Any]:
+        """``id``, ``frame_index``, ``pose`` (K, 4, 4) of the keyframes."""
+    def point_cloud(self, include_active: bool = True) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]:
+        """World points (N, 3) and intensities (N,)."""
+    def stats(self) -> dict[str, Any]:
+        """Counters and cumulative seconds per stage."""
