@@ -140,18 +140,21 @@ impl ImageLevel {
     /// `0 ≤ u < width − 1` and `0 ≤ v < height − 1`.
     #[inline]
     pub fn sample_unchecked(&self, u: f64, v: f64) -> [f64; 3] {
-        let x0 = u.floor();
-        let y0 = v.floor();
-        let (fx, fy) = (u - x0, v - y0);
-        let i = y0 as usize * self.width + x0 as usize;
-        let w00 = (1.0 - fx) * (1.0 - fy);
-        let w10 = fx * (1.0 - fy);
-        let w01 = (1.0 - fx) * fy;
+        // u, v ≥ 0 here, so truncation is the floor (and avoids a libm call in the hottest
+        // function of the tracker); the interpolation itself runs in f32, the images' precision.
+        let (x0, y0) = (u as usize, v as usize);
+        let fx = (u - x0 as f64) as f32;
+        let fy = (v - y0 as f64) as f32;
+        let i = y0 * self.width + x0;
+        let (a, b) = (self.data[i], self.data[i + 1]);
+        let (c, d) = (self.data[i + self.width], self.data[i + self.width + 1]);
         let w11 = fx * fy;
-        let (a, b, c, d) = (self.data[i], self.data[i + 1], self.data[i + self.width], self.data[i + self.width + 1]);
+        let w10 = fx - w11;
+        let w01 = fy - w11;
+        let w00 = 1.0 - fx - fy + w11;
         let mut out = [0.0; 3];
         for k in 0..3 {
-            out[k] = w00 * a[k] as f64 + w10 * b[k] as f64 + w01 * c[k] as f64 + w11 * d[k] as f64;
+            out[k] = (w00 * a[k] + w10 * b[k] + w01 * c[k] + w11 * d[k]) as f64;
         }
         out
     }
