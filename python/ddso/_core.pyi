@@ -318,7 +318,10 @@ class OdometryResult(TypedDict):
 class Odometry:
     """Monocular DSO with optional relative-pose priors; ``ddso.Tracker`` wraps it."""
 
-    def __init__(self, camera: Camera, settings: Settings | dict[str, Any] | None = None) -> None: ...
+    def __init__(self, camera: Camera, settings: Settings | dict[str, Any] | None = None,
+                 inverse_response: list[float] | None = None, vignette: Image | None = None) -> None:
+        """``inverse_response`` (256 values) and ``vignette`` ((H, W), the camera's size): a
+        photometric calibration undone on every frame."""
     @property
     def camera(self) -> Camera: ...
     @property

@@ -112,6 +112,7 @@ def bench_sequence(dataset: Dataset, model: str | None = None, max_frames: int |
         summary = run_sequence(
             dataset, None if out is None else out / name / method.lower(), prior=prior,
             prior_name="trajnet" if use_prior else "none", max_frames=n, progress=progress, plot=out is not None,
+            photometric=False,  # as in the paper: no photometric calibration, no exposure times
         )
         rows.append(_row(method, summary.metrics, summary.run))
     prior = TrajNetPrior(model_path=model, camera=dataset.camera)

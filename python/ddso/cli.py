@@ -390,6 +390,11 @@ def add_run_parser(subparsers: Any) -> None:
     p.add_argument("--camera", default=None, help="KITTI layout: which camera folder (image_0 .. image_3)")
     p.add_argument("--no-crop", action="store_true", help="do not crop images to a pyramid-friendly size")
     p.add_argument(
+        "--no-photometric",
+        action="store_true",
+        help="ignore the sequence's photometric calibration (pcalib.txt, vignette.png) and exposure times",
+    )
+    p.add_argument(
         "--set",
         action="append",
         metavar="NAME=VALUE",
@@ -425,6 +430,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         format=args.format,
         max_frames=args.max_frames,
         progress=not args.no_progress,
+        photometric=not args.no_photometric,
     )
     run = summary.run
     print(

@@ -45,7 +45,11 @@ def render_demo_sequence(path: str | Path = DEMO_DIR) -> Path:
     path = Path(path)
     seq = render_sequence(**DEMO_RECIPE, progress=True)
     seq.write_kitti(path)
+    # Depth is not needed; the photometric calibration and exposure times are left out on
+    # purpose: the demo is about tracking without them, as on KITTI.
     shutil.rmtree(path / "depth", ignore_errors=True)
+    for name in ("pcalib.txt", "vignette.png", "exposures.txt"):
+        (path / name).unlink(missing_ok=True)
     return path
 
 

@@ -123,6 +123,7 @@ def run_sequence(
     progress: bool = True,
     evaluate: bool = True,
     plot: bool = True,
+    photometric: bool = True,
     on_frame: Callable[[TrackResult], None] | None = None,
 ) -> RunSummary:
     """Track ``dataset`` and (with ``out``) write the outputs listed in the module docstring.
@@ -137,6 +138,8 @@ def run_sequence(
         progress: show a progress bar.
         evaluate: compute ``metrics.json`` when the dataset has ground truth.
         plot: draw ``trajectory.png``.
+        photometric: use the dataset's photometric calibration and exposure times when it has
+            them (False: track the raw images, as DSO without calibration).
         on_frame: called with each frame's result.
     """
     if format not in ("tum", "kitti"):
@@ -147,7 +150,9 @@ def run_sequence(
     out_dir = Path(out) if out is not None else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-    tracker = Tracker(dataset.camera, prior=prior, settings=settings)
+    calibration = getattr(dataset, "photometric", None) if photometric else None
+    exposures = getattr(dataset, "exposures", None) if photometric else None
+    tracker = Tracker(dataset.camera, prior=prior, settings=settings, photometric=calibration)
     live = _LiveTrajectory(out_dir / "trajectory.txt") if out_dir is not None else None
     log = open(out_dir / "log.txt", "w", encoding="utf-8") if out_dir is not None else None
     if log is not None:
@@ -166,7 +171,7 @@ def run_sequence(
             frame = dataset[i]
             read_seconds += time.perf_counter() - t0
             t1 = time.perf_counter()
-            result = tracker.track(frame.image, frame.timestamp)
+            result = tracker.track(frame.image, frame.timestamp, frame.exposure if exposures is not None else None)
             elapsed = time.perf_counter() - t1
             if live is not None:
                 live.add(result)
@@ -206,6 +211,8 @@ def run_sequence(
         "ms_per_stage": stages,
         "map_points": stats["map_points"],
         "camera": {k: getattr(dataset.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")},
+        "photometric_calibration": calibration is not None,
+        "exposures": exposures is not None,
         "settings": tracker.settings.to_dict(),
         "format": format,
     }

@@ -109,6 +109,9 @@ class Tracker:
             Its rotation is used as is; its translation is rescaled into map units by a running
             median ratio. ``None`` runs plain DSO.
         settings: a :class:`ddso.Settings` or a dict of setting names to values.
+        photometric: a :class:`ddso.photometric.PhotometricCalibration` (inverse response and
+            vignette, DSO's ``pcalib.txt`` / ``vignette.png``) to undo on every frame; datasets
+            that have one expose it as ``dataset.photometric``.
 
     Example::
 
@@ -123,14 +126,18 @@ class Tracker:
         tracker.trajectory().save("trajectory.txt", format="kitti")
     """
 
-    def __init__(self, camera: Camera, prior: PriorCallable | None = None, settings: Settings | Mapping[str, Any] | None = None) -> None:
+    def __init__(self, camera: Camera, prior: PriorCallable | None = None, settings: Settings | Mapping[str, Any] | None = None,
+                 photometric: Any = None) -> None:
         if not isinstance(camera, Camera):
             raise CalibrationError(f"camera must be a ddso.Camera, got {type(camera).__name__}")
         if prior is not None and not callable(prior):
             raise InvalidInput(f"prior must be callable (previous, current) -> 4x4 or None, got {type(prior).__name__}")
         if isinstance(settings, Mapping):
             settings = Settings(**dict(settings))
-        self._odometry = Odometry(camera, settings)
+        if photometric is not None:
+            self._odometry = Odometry(camera, settings, list(photometric.inverse_response), photometric.vignette)
+        else:
+            self._odometry = Odometry(camera, settings)
         self._camera = camera
         self._prior = prior
         # Priors that need the camera (TrajNet warps frames to its canonical camera) get this one

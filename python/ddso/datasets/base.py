@@ -22,11 +22,12 @@ CROP_MULTIPLE = 16
 @dataclass(frozen=True)
 class Frame:
     """One input frame: a 2-D grayscale image (uint8, or float32 in 0..255 units), its timestamp
-    in seconds, and its index in the sequence."""
+    in seconds, its index in the sequence, and its exposure time when the dataset knows it."""
 
     index: int
     timestamp: float
     image: np.ndarray
+    exposure: float | None = None
 
 
 def pyramid_crop(width: int, height: int, multiple: int = CROP_MULTIPLE) -> tuple[int, int, int, int]:
@@ -92,6 +93,11 @@ class Dataset:
     camera: Camera
     timestamps: np.ndarray
     groundtruth: Trajectory | None = None
+    #: Photometric calibration of the images (:class:`ddso.photometric.PhotometricCalibration`),
+    #: when known; the tracker then uses it.
+    photometric: object | None = None
+    #: Exposure time per frame, when known.
+    exposures: np.ndarray | None = None
     name: str = ""
     #: The camera of the images as stored, before cropping (``camera`` when nothing is cropped).
     uncropped_camera: Camera | None = None
@@ -107,7 +113,9 @@ class Dataset:
             index += n
         if not 0 <= index < n:
             raise IndexError(f"frame {index} out of range for a sequence of {n} frames")
-        return Frame(index=index, timestamp=float(self.timestamps[index]), image=self._load_image(index))
+        exposures = getattr(self, "exposures", None)
+        exposure = float(exposures[index]) if exposures is not None else None
+        return Frame(index=index, timestamp=float(self.timestamps[index]), image=self._load_image(index), exposure=exposure)
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

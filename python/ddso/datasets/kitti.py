@@ -69,6 +69,10 @@ class KittiOdometry(Dataset):
         window (KITTI's 1241×376 → 1232×368 at (4, 4)) so that a 5-level pyramid halves exactly;
         ``camera`` is the cropped camera (cx, cy shifted by the offsets). ``False``: whole images.
         Or an explicit window ``(x0, y0, width, height)``.
+    photometric:
+        ``True`` (default): use DSO's photometric calibration files when the folder has them
+        (``pcalib.txt``, ``vignette.png``; the tracker then undoes the response and vignetting)
+        and the exposure times in ``exposures.txt``; ``False``: ignore them.
     poses:
         The ground-truth file: ``None`` (default) looks for ``poses.txt`` in the folder, then for the
         official ``../../poses/<name>.txt``; a path to use that file; ``False`` for none.
@@ -85,6 +89,7 @@ class KittiOdometry(Dataset):
         camera: str | int = "image_0",
         crop: CropSpec = True,
         poses: str | Path | bool | None = None,
+        photometric: bool = True,
     ) -> None:
         self.path = Path(path)
         if not self.path.is_dir():
@@ -131,6 +136,21 @@ class KittiOdometry(Dataset):
                 offset[:3, 3] = -t_i
                 gt = gt @ offset
             self.groundtruth = Trajectory(self.timestamps.copy(), gt, name=f"{self.name} ground truth")
+
+        # Photometric calibration and exposure times (DSO's files), when the folder has them.
+        self.photometric = None
+        self.exposures = None
+        if photometric:
+            from ddso.photometric import PhotometricCalibration
+
+            cal = PhotometricCalibration.load(self.path)
+            self.photometric = cal.cropped(self.crop_window) if cal is not None else None
+            exposures = self.path / "exposures.txt"
+            if exposures.is_file():
+                values = load_timestamps(exposures, "exposure times file")
+                if len(values) != len(self.files) or not np.all(values > 0):
+                    raise DatasetError(f"{exposures} must hold one positive exposure time per frame")
+                self.exposures = values
 
     def _find_poses(self, poses: str | Path | bool | None) -> Path | None:
         if poses is False:

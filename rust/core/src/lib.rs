@@ -17,6 +17,7 @@ pub mod map;
 pub mod motion;
 pub mod normal_equations;
 pub mod odometry;
+pub mod photometric;
 pub mod points;
 pub mod prior;
 pub mod residual;

@@ -19,6 +19,7 @@ use crate::image::{Image, Pyramid};
 use crate::init::{InitFrame, InitStatus, Initializer};
 use crate::map::{MapPoint, PointMap};
 use crate::motion::MotionHistory;
+use crate::photometric::PhotometricCalibration;
 use crate::points::{optimize_candidate, ActivationTarget, ImmaturePoint, TraceSettings};
 use crate::prior::PriorScale;
 use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
@@ -170,6 +171,7 @@ pub struct Odometry {
     timings: StageTimings,
     solver: ReducedSolver,
     cost: RobustCost,
+    photometric: Option<PhotometricCalibration>,
 }
 
 impl Odometry {
@@ -226,7 +228,25 @@ impl Odometry {
             min_activation_distance: 2.0,
             timings: StageTimings::default(),
             cost,
+            photometric: None,
         })
+    }
+
+    /// Use a photometric calibration (inverse response and vignette) on every frame from now
+    /// on; `None` removes it.
+    pub fn set_photometric_calibration(&mut self, calibration: Option<PhotometricCalibration>) -> Result<()> {
+        if let Some(c) = &calibration {
+            if let Some((w, h)) = c.vignette_size() {
+                if (w, h) != (self.camera.width, self.camera.height) {
+                    return Err(Error::calibration(format!(
+                        "the vignette is {w}x{h} but the camera is {}x{}; crop it like the images",
+                        self.camera.width, self.camera.height
+                    )));
+                }
+            }
+        }
+        self.photometric = calibration;
+        Ok(())
     }
 
     pub fn settings(&self) -> &Settings {
@@ -261,8 +281,10 @@ impl Odometry {
     /// Forget everything: the next frame starts a new initialization (segment numbering and
     /// statistics restart too).
     pub fn reset(&mut self) {
+        let photometric = self.photometric.take();
         let fresh = Odometry::new(self.camera, self.settings.clone()).expect("settings were valid");
         *self = fresh;
+        self.photometric = photometric;
     }
 
     /// Track one frame. `exposure` is the exposure time when known; `prior` is a relative pose
@@ -302,7 +324,10 @@ impl Odometry {
     fn track_frame(&mut self, image: &Image, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
         let index = self.frames.len();
         let t0 = Instant::now();
-        let pyramid = Arc::new(Pyramid::new(image, self.settings.pyramid_levels));
+        let pyramid = match &self.photometric {
+            Some(p) => Arc::new(Pyramid::new(&p.apply(image)?, self.settings.pyramid_levels)),
+            None => Arc::new(Pyramid::new(image, self.settings.pyramid_levels)),
+        };
         self.timings.pyramid += t0.elapsed().as_secs_f64();
         self.timings.frames += 1;
         self.priors.push(prior);

@@ -4,6 +4,7 @@ use std::panic::AssertUnwindSafe;
 
 use ddso_core::geometry::Se3;
 use ddso_core::odometry::{FrameResult, Odometry};
+use ddso_core::photometric::PhotometricCalibration;
 use nalgebra::Matrix4;
 use numpy::ndarray::{Array1, Array2, Array3};
 use numpy::IntoPyArray;
@@ -56,11 +57,34 @@ impl PyOdometry {
 
 #[pymethods]
 impl PyOdometry {
+    /// ``inverse_response`` (256 values, DSO's pcalib.txt) and ``vignette`` (an (H, W) array
+    /// of the camera's size) give a photometric calibration applied to every frame.
     #[new]
-    #[pyo3(signature = (camera, settings = None))]
-    fn new(camera: &PyCamera, settings: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
+    #[pyo3(signature = (camera, settings = None, inverse_response = None, vignette = None))]
+    fn new(
+        camera: &PyCamera,
+        settings: Option<&Bound<'_, PyAny>>,
+        inverse_response: Option<Vec<f64>>,
+        vignette: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
         let s = PySettings::from_any(settings)?;
-        let inner = guarded(|| Odometry::new(camera.inner, s))?;
+        let mut inner = guarded(|| Odometry::new(camera.inner, s))?;
+        let vignette = match vignette {
+            Some(v) if !v.is_none() => Some(image_from_py(v, "vignette")?),
+            _ => None,
+        };
+        match inverse_response {
+            Some(g) => {
+                let cal = guarded(|| PhotometricCalibration::new(&g, vignette))?;
+                guarded(|| inner.set_photometric_calibration(Some(cal)))?;
+            }
+            None if vignette.is_some() => {
+                let linear: Vec<f64> = (0..256).map(|k| k as f64).collect();
+                let cal = guarded(|| PhotometricCalibration::new(&linear, vignette))?;
+                guarded(|| inner.set_photometric_calibration(Some(cal)))?;
+            }
+            None => {}
+        }
         Ok(PyOdometry { inner, camera: camera.clone(), broken: false })
     }
 

@@ -1,0 +1,68 @@
+"""Photometric calibration files (DSO's format): ``pcalib.txt`` — the inverse response G⁻¹, 256
+numbers, one per 8-bit level — and ``vignette.png`` — the vignette V (8- or 16-bit, any scale).
+The tracker (in Rust) applies ``G⁻¹(I) / V`` to every frame; this module only reads the files and
+crops the vignette like the images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ddso.errors import CalibrationError, DatasetError
+
+
+@dataclass(frozen=True)
+class PhotometricCalibration:
+    """An inverse response (256 values) and an optional vignette image (H, W)."""
+
+    inverse_response: np.ndarray
+    vignette: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        g = np.asarray(self.inverse_response, dtype=np.float64).reshape(-1)
+        if g.shape != (256,):
+            raise CalibrationError(f"the inverse response must have 256 values, got {g.size}")
+        object.__setattr__(self, "inverse_response", g)
+        if self.vignette is not None:
+            v = np.asarray(self.vignette, dtype=np.float32)
+            if v.ndim != 2:
+                raise CalibrationError(f"the vignette must be a 2-D image, got shape {v.shape}")
+            object.__setattr__(self, "vignette", v)
+
+    @classmethod
+    def load(cls, folder: str | Path) -> "PhotometricCalibration | None":
+        """The calibration in ``folder`` (``pcalib.txt`` and/or ``vignette.png``), or None."""
+        folder = Path(folder)
+        pcalib, vig = folder / "pcalib.txt", folder / "vignette.png"
+        if not pcalib.is_file() and not vig.is_file():
+            return None
+        g = np.arange(256, dtype=np.float64)
+        if pcalib.is_file():
+            try:
+                g = np.array(pcalib.read_text(encoding="utf-8").split(), dtype=np.float64)
+            except ValueError as e:
+                raise DatasetError(f"{pcalib}: not a list of numbers ({e})") from None
+            if g.size != 256:
+                raise DatasetError(f"{pcalib} must hold 256 numbers (the inverse response), got {g.size}")
+        vignette = None
+        if vig.is_file():
+            from PIL import Image
+
+            try:
+                with Image.open(vig) as im:
+                    vignette = np.asarray(im).astype(np.float32)
+            except OSError as e:
+                raise DatasetError(f"cannot read the vignette {vig}: {e}") from None
+            if vignette.ndim == 3:
+                vignette = vignette.mean(axis=2)
+        return cls(g, vignette)
+
+    def cropped(self, window: tuple[int, int, int, int] | None) -> "PhotometricCalibration":
+        """The same calibration for images cropped to ``(x0, y0, w, h)``."""
+        if window is None or self.vignette is None:
+            return self
+        x0, y0, w, h = window
+        return PhotometricCalibration(self.inverse_response, np.ascontiguousarray(self.vignette[y0 : y0 + h, x0 : x0 + w]))
