@@ -63,6 +63,8 @@ struct LevelSystem {
     /// Per point: (h_pp, g_p, h_xp) for back-substitution (h_pp = 0: not used).
     points: Vec<(f64, f64, SVector<f64, 8>)>,
     energy: f64,
+    /// The photometric part of `energy` (what the alignment RMSE reports).
+    photometric: f64,
     pixels: usize,
     /// The unsnapped regularizer hit its cap (enough parallax).
     capped: bool,
@@ -127,6 +129,9 @@ pub struct Initializer {
     prior_chain: Se3,
     /// Tracked over prior translation lengths since a normal snap.
     ratios: Vec<f64>,
+    /// Triangulations rejected because the flat-depth alignment explained the frame better
+    /// (the prior is poor here); after two, this attempt stops trying.
+    triangulation_failures: usize,
     /// Median translational flow (px, level 0) of the last frame.
     pub last_flow: f64,
     /// RMSE of the last frame's finest level.
@@ -184,6 +189,7 @@ impl Initializer {
             triangulated: false,
             prior_chain: Se3::identity(),
             ratios: Vec::new(),
+            triangulation_failures: 0,
             last_flow: 0.0,
             last_rmse: f64::NAN,
             settings: settings.clone(),
@@ -224,10 +230,36 @@ impl Initializer {
         if ratio.is_finite() && ratio > 0.0 && (ratio / predicted).ln().abs() > 0.15 {
             affine = AffineBrightness::new(ratio.ln(), 0.0);
         }
-        if !self.snapped && prior.is_some() && self.settings.init_triangulate_with_prior {
+        if !self.snapped && prior.is_some() && self.settings.init_triangulate_with_prior && self.triangulation_failures < 2 {
+            // Try the prior's triangulation, and keep it only if it explains this frame better
+            // than the flat-depth alignment does: a poor prior must not be worse than none.
+            let before = self.levels.clone();
             let chain = self.prior_chain;
             if self.triangulate(frame, &chain, affine, exposure) {
-                pose = chain; // the depths are in the prior's unit now
+                let (p_t, a_t, rmse_t) = self.optimize_pyramid(frame, exposure, chain, affine);
+                let triangulated = std::mem::replace(&mut self.levels, before);
+                self.snapped = false;
+                self.triangulated = false;
+                let mut flat = pose;
+                flat.translation = nalgebra::Vector3::zeros();
+                self.reset_to_flat_depth();
+                let (p_f, a_f, rmse_f) = self.optimize_pyramid(frame, exposure, flat, affine);
+                if rmse_t <= rmse_f {
+                    self.levels = triangulated;
+                    self.snapped = true;
+                    self.triangulated = true;
+                    self.frames_since_snap = 0;
+                    pose = p_t;
+                    affine = a_t;
+                    self.last_rmse = rmse_t;
+                } else {
+                    self.triangulation_failures += 1;
+                    self.candidates.clear();
+                    pose = p_f;
+                    affine = a_f;
+                    self.last_rmse = rmse_f;
+                }
+                return self.finish_frame(frame_index, previous, pose, affine, prior, false);
             }
         }
         if !self.snapped {
@@ -235,29 +267,48 @@ impl Initializer {
             // translation, as DSO does: estimates from frames with too little baseline are not
             // worth keeping.
             pose.translation = nalgebra::Vector3::zeros();
-            for lvl in &mut self.levels {
-                for p in &mut lvl.points {
-                    p.idepth = 1.0;
-                    p.hessian = 0.0;
-                }
-            }
+            self.reset_to_flat_depth();
         } else {
             self.propagate_up();
         }
-        let n = self.levels.len().min(frame.len());
         let was_snapped = self.snapped;
+        let (p, a, rmse) = self.optimize_pyramid(frame, exposure, pose, affine);
+        self.last_rmse = rmse;
+        self.finish_frame(frame_index, previous, p, a, prior, was_snapped)
+    }
+
+    /// All depths back to 1 (flat), without information.
+    fn reset_to_flat_depth(&mut self) {
+        for lvl in &mut self.levels {
+            for p in &mut lvl.points {
+                p.idepth = 1.0;
+                p.hessian = 0.0;
+            }
+        }
+    }
+
+    /// Coarse-to-fine joint optimization of pose, affine brightness and depths; returns the
+    /// finest level's photometric RMSE.
+    fn optimize_pyramid(&mut self, frame: &Pyramid, exposure: f64, mut pose: Se3, mut affine: AffineBrightness) -> (Se3, AffineBrightness, f64) {
+        let n = self.levels.len().min(frame.len());
+        let mut rmse = f64::NAN;
         for l in (0..n).rev() {
             if l + 1 < n {
                 self.propagate_down(l + 1);
             }
             let iters = self.settings.init_iterations[l.min(4)];
-            let (p, a, rmse) = self.optimize_level(l, frame, exposure, pose, affine, iters);
+            let (p, a, r) = self.optimize_level(l, frame, exposure, pose, affine, iters);
             pose = p;
             affine = a;
             if l == 0 {
-                self.last_rmse = rmse;
+                rmse = r;
             }
         }
+        (pose, affine, rmse)
+    }
+
+    /// Bookkeeping after a frame's optimization: history, ratios, snapping and completion.
+    fn finish_frame(&mut self, frame_index: usize, previous: Se3, pose: Se3, affine: AffineBrightness, prior: Option<Se3>, was_snapped: bool) -> InitStatus {
         self.pose = pose;
         self.affine = affine;
         self.history.push((frame_index, pose, affine));
@@ -481,7 +532,7 @@ impl Initializer {
         let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
         let target = frame.level(l);
         let s = scales(&self.settings);
-        let mut sys = LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::with_capacity(lvl.points.len()), energy: 0.0, pixels: 0, capped };
+        let mut sys = LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::with_capacity(lvl.points.len()), energy: 0.0, photometric: 0.0, pixels: 0, capped };
         let cutoff_energy = self.settings.init_outlier_energy;
         for (i, p) in lvl.points.iter().enumerate() {
             let rho = idepths[i];
@@ -494,6 +545,7 @@ impl Initializer {
             let Ok(res) = evaluate_patch::<_, true>(&geom, target, &p.patch, rho, &transfer, MARGIN) else {
                 // Out of view: costs the outlier energy, so that leaving the image is no escape.
                 sys.energy += cutoff_energy + reg_energy;
+                sys.photometric += cutoff_energy;
                 sys.pixels += res_len();
                 sys.points.push((0.0, 0.0, SVector::zeros()));
                 continue;
@@ -504,6 +556,7 @@ impl Initializer {
                 let px = &res.pixels[k];
                 let (e, w) = self.cost.evaluate(px.residual, px.weight);
                 sys.energy += e;
+                sys.photometric += e;
                 sys.pixels += 1;
                 let j = &res.jacobians[k];
                 let jx: [f64; 8] = [
@@ -547,7 +600,6 @@ impl Initializer {
         let s = scales(&self.settings);
         let reg = if self.snapped { self.smoothing(l) } else { Vec::new() };
         let mut idepths: Vec<f64> = self.levels[l].points.iter().map(|p| p.idepth).collect();
-        // Active set for this level: points whose energy at the start is not an outlier's.
         // Active set for this level: points whose energy at the start is not an outlier's. The
         // threshold adapts to the median, so that a frame that is all off (a sudden exposure
         // change before the affine brightness has caught up) keeps its points.
@@ -631,7 +683,7 @@ impl Initializer {
             p.active = active[i];
             p.hessian = sys.points[i].0;
         }
-        let rmse = (sys.energy / sys.pixels.max(1) as f64).sqrt();
+        let rmse = (sys.photometric / sys.pixels.max(1) as f64).sqrt();
         (pose, affine, rmse)
     }
 
