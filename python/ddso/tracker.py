@@ -93,7 +93,10 @@ def _check_prior_output(value: Any, index: int) -> np.ndarray | None:
     if not np.isfinite(t).all():
         raise InvalidInput(f"frame {index}: the pose prior returned NaN or infinity")
     r = t[:3, :3]
-    if np.abs(r.T @ r - np.eye(3)).max() > 1e-4 or np.linalg.det(r) <= 0 or np.abs(t[3] - [0, 0, 0, 1]).max() > 1e-9:
+    # Huge finite entries overflow r.T @ r to inf, which correctly fails the check below.
+    with np.errstate(over="ignore", invalid="ignore"):
+        rigid = np.abs(r.T @ r - np.eye(3)).max() <= 1e-4 and np.linalg.det(r) > 0
+    if not rigid or np.abs(t[3] - [0, 0, 0, 1]).max() > 1e-9:
         raise InvalidInput(f"frame {index}: the pose prior returned a matrix that is not a rigid transform")
     return t
 

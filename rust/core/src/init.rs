@@ -22,13 +22,10 @@ use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::Pyramid;
 use crate::points::{ImmaturePoint, TraceSettings, TraceStatus};
+use crate::track::mean_intensity;
 use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
-
-/// With a prior, this many frames are given to triangulation before the regularized
-/// alignment may snap instead.
-const TRIANGULATION_FRAMES: usize = 6;
 
 /// Frames kept for re-tracking once the map exists.
 const KEPT_FRAMES: usize = 40;
@@ -230,38 +227,7 @@ impl Initializer {
         if ratio.is_finite() && ratio > 0.0 && (ratio / predicted).ln().abs() > 0.15 {
             affine = AffineBrightness::new(ratio.ln(), 0.0);
         }
-        if !self.snapped && prior.is_some() && self.settings.init_triangulate_with_prior && self.triangulation_failures < 2 {
-            // Try the prior's triangulation, and keep it only if it explains this frame better
-            // than the flat-depth alignment does: a poor prior must not be worse than none.
-            let before = self.levels.clone();
-            let chain = self.prior_chain;
-            if self.triangulate(frame, &chain, affine, exposure) {
-                let (p_t, a_t, rmse_t) = self.optimize_pyramid(frame, exposure, chain, affine);
-                let triangulated = std::mem::replace(&mut self.levels, before);
-                self.snapped = false;
-                self.triangulated = false;
-                let mut flat = pose;
-                flat.translation = nalgebra::Vector3::zeros();
-                self.reset_to_flat_depth();
-                let (p_f, a_f, rmse_f) = self.optimize_pyramid(frame, exposure, flat, affine);
-                if rmse_t <= rmse_f {
-                    self.levels = triangulated;
-                    self.snapped = true;
-                    self.triangulated = true;
-                    self.frames_since_snap = 0;
-                    pose = p_t;
-                    affine = a_t;
-                    self.last_rmse = rmse_t;
-                } else {
-                    self.triangulation_failures += 1;
-                    self.candidates.clear();
-                    pose = p_f;
-                    affine = a_f;
-                    self.last_rmse = rmse_f;
-                }
-                return self.finish_frame(frame_index, previous, pose, affine, prior, false);
-            }
-        }
+        let was_snapped = self.snapped;
         if !self.snapped {
             // Without parallax yet, every frame is solved afresh from flat depth and no
             // translation, as DSO does: estimates from frames with too little baseline are not
@@ -271,10 +237,33 @@ impl Initializer {
         } else {
             self.propagate_up();
         }
-        let was_snapped = self.snapped;
-        let (p, a, rmse) = self.optimize_pyramid(frame, exposure, pose, affine);
-        self.last_rmse = rmse;
-        self.finish_frame(frame_index, previous, p, a, prior, was_snapped)
+        let mut chosen = self.optimize_pyramid(frame, exposure, pose, affine);
+        if prior.is_some() && self.settings.init_triangulate_with_prior && !self.triangulated && self.triangulation_failures < 2 {
+            // DDSO: also triangulate the points along the epipolar lines of the prior's chained
+            // poses, and keep that only if it explains this frame better than the regular
+            // alignment: a poor prior must not be worse than none.
+            let regular = self.levels.clone();
+            let regular_snapped = self.snapped;
+            let chain = self.prior_chain;
+            if self.triangulate(frame, &chain, chosen.1, exposure) {
+                let (p_t, a_t, rmse_t) = self.optimize_pyramid(frame, exposure, chain, chosen.1);
+                if crate::diagnostics::enabled() {
+                    eprintln!("  triangulation vs regular alignment: RMSE {rmse_t:.2} vs {:.2}", chosen.2);
+                }
+                if rmse_t <= chosen.2 {
+                    self.frames_since_snap = 0;
+                    chosen = (p_t, a_t, rmse_t);
+                } else {
+                    self.levels = regular;
+                    self.snapped = regular_snapped;
+                    self.triangulated = false;
+                    self.triangulation_failures += 1;
+                    self.candidates.clear();
+                }
+            }
+        }
+        self.last_rmse = chosen.2;
+        self.finish_frame(frame_index, previous, chosen.0, chosen.1, prior, was_snapped)
     }
 
     /// All depths back to 1 (flat), without information.
@@ -304,6 +293,11 @@ impl Initializer {
                 rmse = r;
             }
         }
+        // Too few points left in view is a breakdown, whatever the RMSE of the rest says.
+        let active = self.levels[0].points.iter().filter(|p| p.active).count();
+        if active * 5 < self.levels[0].points.len() {
+            rmse = f64::INFINITY;
+        }
         (pose, affine, rmse)
     }
 
@@ -324,12 +318,12 @@ impl Initializer {
         self.last_flow = self.translational_flow();
         let cam0 = &self.levels[0].camera;
         let scale = (cam0.width + cam0.height) as f64 / 1120.0;
-        if self.triangulated && self.frames_since_snap == 0 && !was_snapped {
+        if self.triangulated && self.frames_since_snap == 0 {
             // Triangulated this frame: count it as the first frame after snapping.
             self.frames_since_snap = 1;
         } else if self.snapped && was_snapped {
             self.frames_since_snap += 1;
-        } else if self.capped && self.last_flow >= self.settings.init_snap_flow * scale && (prior.is_none() || !self.settings.init_triangulate_with_prior || self.history.len() > TRIANGULATION_FRAMES) {
+        } else if self.capped && self.last_flow >= self.settings.init_snap_flow * scale {
             // Enough parallax: keep this frame's depths and refine them from now on (before,
             // every frame started again from flat depth, so that poor early estimates from a
             // tiny baseline could not trap the optimization).
@@ -391,14 +385,17 @@ impl Initializer {
             });
             eprintln!("  triangulation: {good} good of {} (status counts {statuses:?})", self.levels[0].points.len());
         }
-        // A quarter of the points with a distinctive match is plenty: the joint optimization
-        // that follows fixes or drops the others.
-        if flows.is_empty() || good * 4 < self.levels[0].points.len() {
+        // A sixth of the points with a distinctive match is plenty: the joint optimization that
+        // follows fixes or drops the others, and is only kept if it beats the flat alignment.
+        if flows.is_empty() || good * 6 < self.levels[0].points.len() {
             return false;
         }
         let mid = flows.len() / 2;
         let median_flow = *flows.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
         let scale = (cam.width + cam.height) as f64 / 1120.0;
+        if crate::diagnostics::enabled() {
+            eprintln!("  triangulation: median flow {median_flow:.1} px (needs {:.1})", self.settings.init_snap_flow * scale);
+        }
         if median_flow < self.settings.init_snap_flow * scale {
             return false;
         }
@@ -419,6 +416,11 @@ impl Initializer {
                 p.hessian = 0.0;
             }
         }
+        // Coarser levels take the new depths (in the prior's unit) from level 0.
+        for p in &mut self.levels[0].points {
+            p.hessian = p.hessian.max(1e-3);
+        }
+        self.propagate_up();
         self.snapped = true;
         self.triangulated = true;
         self.frames_since_snap = 0;
@@ -689,7 +691,8 @@ impl Initializer {
 
     /// Median ratio of the initializer's translations to the prior's since snapping.
     fn prior_ratio(&self) -> Option<f64> {
-        if self.ratios.is_empty() {
+        // A median of at least three: the first step after a snap can be far off.
+        if self.ratios.len() < 3 {
             return None;
         }
         let mut v = self.ratios.clone();
@@ -718,13 +721,6 @@ impl Initializer {
             scale,
         }
     }
-}
-
-/// Mean intensity of a pyramid's coarsest level (cheap, and robust enough for a brightness
-/// guess).
-fn mean_intensity(p: &Pyramid) -> f64 {
-    let l = p.level(p.len() - 1);
-    l.data.iter().map(|d| d[0] as f64).sum::<f64>() / l.data.len().max(1) as f64
 }
 
 /// The size of the residual pattern.

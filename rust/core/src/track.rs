@@ -36,6 +36,8 @@ pub struct TrackingReference {
     pub levels: Vec<Vec<ReferencePoint>>,
     pub affine: AffineBrightness,
     pub exposure: f64,
+    /// Mean intensity of the keyframe's coarsest level, to catch large brightness jumps.
+    pub mean_intensity: f64,
 }
 
 /// A sparse inverse-depth observation in the reference keyframe (level-0 pixel coordinates).
@@ -141,7 +143,7 @@ impl TrackingReference {
             }
             levels.push(points);
         }
-        Ok(TrackingReference { camera: *camera, levels, affine, exposure })
+        Ok(TrackingReference { camera: *camera, levels, affine, exposure, mean_intensity: mean_intensity(pyramid) })
     }
 
     pub fn level_count(&self) -> usize {
@@ -394,6 +396,18 @@ impl FrameTracker {
         let l0 = frame.level(0);
         self.reference.camera.check_image_size(l0.width, l0.height)?;
         let s = &self.settings;
+        // A sudden exposure change is caught by the image means before aligning: the basin of
+        // the alignment is narrow in the affine parameters.
+        let affine = {
+            let predicted = BrightnessTransfer::new(self.reference.affine, self.reference.exposure, affine, exposure).apply(self.reference.mean_intensity);
+            let observed = mean_intensity(frame);
+            let ratio = observed / predicted.max(1e-3);
+            if ratio.is_finite() && ratio > 0.0 && ratio.ln().abs() > 0.15 {
+                AffineBrightness::new(affine.a + ratio.ln(), affine.b)
+            } else {
+                affine
+            }
+        };
         let mut best: Option<(usize, Alignment)> = None;
         let mut achieved = [f64::INFINITY; 5];
         let mut tried = 0;
@@ -406,8 +420,10 @@ impl FrameTracker {
                 best = Some((i, a));
             }
             let good_enough = match (reference_rmse, &best) {
-                (Some(r), Some((_, b))) => b.rmse[0] < r * s.retrack_threshold,
-                (None, Some(_)) => true,
+                // Close to the last frame's RMSE and not mostly saturated (without a previous
+                // RMSE, the latter alone).
+                (Some(r), Some((_, b))) => b.rmse[0] < r * s.retrack_threshold && b.saturated_fraction <= s.lost_saturated_fraction,
+                (None, Some((_, b))) => b.saturated_fraction <= s.lost_saturated_fraction,
                 _ => false,
             };
             if good_enough {
@@ -444,6 +460,12 @@ impl FrameTracker {
         let hyps = hypotheses(history, prior, self.settings.rotation_hypothesis_delta);
         self.track(frame, &hyps, affine, exposure, reference_rmse)
     }
+}
+
+/// Mean intensity of a pyramid's coarsest level.
+pub fn mean_intensity(p: &Pyramid) -> f64 {
+    let l = p.level(p.len() - 1);
+    l.data.iter().map(|d| d[0] as f64).sum::<f64>() / l.data.len().max(1) as f64
 }
 
 /// Solve the 8×8 damped system `H x = −g` by Cholesky; `None` when H is not positive definite.
