@@ -512,14 +512,18 @@ impl Odometry {
                         continue;
                     }
                     let Some((start, affine)) = estimates.get(j) else { continue };
-                    if let Ok(r) = tracker.track(pyramid, &[*start], *affine, *exposure, None) {
-                        if !r.lost {
-                            if *j == index {
-                                last_pose = r.alignment.pose; // the second keyframe's start
-                            } else {
-                                self.frames[*j].link = PoseLink::Keyframe { kf: kf0, t_frame_kf: r.alignment.pose };
-                            }
-                        }
+                    // A second start, constant velocity between the first frame and the current
+                    // one: an intermediate estimate (e.g. from a poor prior's chain) can be far
+                    // off while the endpoints agree with the map.
+                    let fraction = (*j - first.index) as f64 / (index - first.index).max(1) as f64;
+                    let interpolated = Se3::exp(&(res.pose.log() * fraction));
+                    let starts = if *j == index { vec![*start] } else { vec![*start, interpolated] };
+                    let tracked = tracker.track(pyramid, &starts, *affine, *exposure, None).ok().filter(|r| !r.lost);
+                    match tracked {
+                        Some(r) if *j == index => last_pose = r.alignment.pose, // the second keyframe's start
+                        Some(r) => self.frames[*j].link = PoseLink::Keyframe { kf: kf0, t_frame_kf: r.alignment.pose },
+                        None if *j != index => self.frames[*j].link = PoseLink::Keyframe { kf: kf0, t_frame_kf: interpolated },
+                        None => {}
                     }
                 }
             }
