@@ -39,12 +39,13 @@ def main() -> None:
     from ddso.prior_evaluation import evaluate_prior
     from ddso.priors import TrajNetPrior
 
-    print("| sequence | rot. err TrajNet [deg] | rot. err const. motion [deg] | dir. err TrajNet [deg] | dir. err const. motion [deg] | TrajNet t_err [%] | TrajNet r_err [deg/100m] |")
-    print("|---|---|---|---|---|---|---|")
+    print("| sequence | rot. err TrajNet [deg] | rot. err const. motion [deg] | rot. err no motion [deg] | dir. err TrajNet [deg] | dir. err const. motion [deg] | TrajNet t_err [%] | TrajNet r_err [deg/100m] |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, seq in sequences(args.frames):
         r = evaluate_prior(seq, TrajNetPrior(model_path=args.model, camera=seq.camera))
         print(
             f"| {name} | {r['rotation_error_prior']['mean']:.3f} | {r['rotation_error_constant_motion']['mean']:.3f} | "
+            f"{r['rotation_error_no_motion']['mean']:.3f} | "
             f"{r['direction_error_prior']['mean']:.2f} | {r['direction_error_constant_motion']['mean']:.2f} | "
             f"{r['t_err']:.2f} | {r['r_err']:.2f} |",
             flush=True,

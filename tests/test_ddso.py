@@ -98,6 +98,37 @@ def test_noisy_prior_is_refined_by_tracking() -> None:
     assert res["ape"]["rmse"] < 0.02 * seq.groundtruth.path_length()
 
 
+class WrongPrior:
+    """A confidently wrong prior: random rotations of a few degrees, random translation
+    directions — what a pose network outside its training domain might say."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+        axis = self.rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = np.radians(3.0)
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        t = np.eye(4)
+        t[:3, :3] = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+        t[:3, 3] = self.rng.normal(size=3)
+        return t
+
+
+def test_a_wrong_prior_does_no_harm() -> None:
+    # The initializer and the tracker also try DSO's own starts and keep the better result, so a
+    # wrong prior costs time, not the trajectory.
+    seq = hard_start(215, frames=60)
+    dso = run(seq)
+    wrong = run(seq, WrongPrior(seed=3))
+    assert wrong.lost_events == 0 and wrong.initialized_at_frame is not None
+    assert wrong.initialized_at_frame <= max(dso.initialized_at_frame or 0, 20)
+    res = evaluate(wrong.trajectory(), seq.groundtruth, align="sim3")
+    dso_res = evaluate(dso.trajectory(), seq.groundtruth, align="sim3")
+    assert res["ape"]["rmse"] <= 1.5 * dso_res["ape"]["rmse"] + 0.005 * seq.groundtruth.path_length()
+
+
 def test_any_callable_is_a_prior_and_none_means_no_opinion() -> None:
     seq = rendered("room", 30, 213)
     calls = []

@@ -102,6 +102,7 @@ class Settings:
     tracker_convergence: float
     """Stop iterating when the (conditioned) increment is smaller than this."""
     retrack_threshold: float
+    prior_check_constant_motion: bool
     """A hypothesis is accepted when its RMSE is below this factor times the last frame's."""
     rotation_hypothesis_delta: float
     """Size of the small rotations among DSO's fallback hypotheses (quaternion components)."""

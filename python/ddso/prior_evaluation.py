@@ -36,8 +36,9 @@ def evaluate_prior(dataset: Any, prior: Callable[[np.ndarray, np.ndarray], np.nd
 
     Returns mean and median per-frame rotation and translation-direction errors of the prior and
     of the constant-motion model on the same frames (frames 2.., where both are defined; frames
-    moving less than ``min_motion`` are left out of the direction error), the prior's integrated
-    trajectory and its KITTI errors.
+    moving less than ``min_motion`` are left out of the direction error), the rotation error of a
+    no-motion prior (the true rotation angle), the prior's integrated trajectory and its KITTI
+    errors.
     """
     from ddso import evaluation
 
@@ -51,13 +52,14 @@ def evaluate_prior(dataset: Any, prior: Callable[[np.ndarray, np.ndarray], np.nd
         t = prior(previous, current)
         prior_rel.append(np.eye(4) if t is None else np.asarray(t, dtype=np.float64))
         previous = current
-    rot_p, rot_c, dir_p, dir_c = [], [], [], []
+    rot_p, rot_c, rot_0, dir_p, dir_c = [], [], [], [], []
     for k in range(1, len(true_rel)):
         truth = true_rel[k]
         p = prior_rel[k]
         c = true_rel[k - 1]
         rot_p.append(_angle_deg(p[:3, :3] @ truth[:3, :3].T))
         rot_c.append(_angle_deg(c[:3, :3] @ truth[:3, :3].T))
+        rot_0.append(_angle_deg(truth[:3, :3]))  # the no-motion prior's error: the true rotation
         if np.linalg.norm(truth[:3, 3]) > min_motion:
             dir_p.append(_direction_error_deg(p[:3, 3], truth[:3, 3]))
             dir_c.append(_direction_error_deg(c[:3, 3], truth[:3, 3]))
@@ -75,6 +77,7 @@ def evaluate_prior(dataset: Any, prior: Callable[[np.ndarray, np.ndarray], np.nd
         "frames": n,
         "rotation_error_prior": stats(rot_p),
         "rotation_error_constant_motion": stats(rot_c),
+        "rotation_error_no_motion": stats(rot_0),
         "direction_error_prior": stats(dir_p),
         "direction_error_constant_motion": stats(dir_c),
         "t_err": kitti["t_err"],

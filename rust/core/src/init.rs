@@ -237,7 +237,23 @@ impl Initializer {
         } else {
             self.propagate_up();
         }
+        // With a prior, DSO's own start (the last estimate) is aligned too and the better of the
+        // two kept: a poor prior must never lead the initializer somewhere worse than none.
+        let plain_start = if was_snapped { self.pose } else { Se3::new(self.pose.rotation, nalgebra::Vector3::zeros()) };
+        let before = prior.map(|_| self.levels.clone());
         let mut chosen = self.optimize_pyramid(frame, exposure, pose, affine);
+        if let Some(before) = before {
+            let with_prior = std::mem::replace(&mut self.levels, before);
+            let plain = self.optimize_pyramid(frame, exposure, plain_start, affine);
+            if crate::diagnostics::enabled() {
+                eprintln!("  prior start vs plain start: RMSE {:.2} vs {:.2}", chosen.2, plain.2);
+            }
+            if plain.2 < chosen.2 {
+                chosen = plain;
+            } else {
+                self.levels = with_prior;
+            }
+        }
         if prior.is_some() && self.settings.init_triangulate_with_prior && !self.triangulated && self.triangulation_failures < 2 {
             // DDSO: also triangulate the points along the epipolar lines of the prior's chained
             // poses, and keep that only if it explains this frame better than the regular

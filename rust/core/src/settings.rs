@@ -169,6 +169,10 @@ define_settings! {
     tracker_convergence: f64 = 1e-3,
     /// A hypothesis is accepted when its RMSE is below this factor times the last frame's.
     retrack_threshold: f64 = 1.5,
+    /// With a pose prior, DSO's constant-motion hypothesis is still tracked and the better of the
+    /// two kept, even when the prior's result is already good enough: a prior that is wrong but
+    /// plausible must not win by being first.
+    prior_check_constant_motion: bool = true,
     /// Size of the small rotations among DSO's fallback hypotheses (quaternion components).
     rotation_hypothesis_delta: f64 = 0.02,
     /// Conditioning scale of translations in the solvers.

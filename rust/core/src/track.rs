@@ -390,6 +390,20 @@ impl FrameTracker {
     /// finest RMSE is within `retrack_threshold` × `reference_rmse` (the last frame's), abandon a
     /// hypothesis as soon as a level is much worse than the best so far, and return the best.
     pub fn track(&self, frame: &Pyramid, hypotheses: &[Se3], affine: AffineBrightness, exposure: f64, reference_rmse: Option<f64>) -> Result<TrackResult> {
+        self.track_at_least(frame, hypotheses, 1, affine, exposure, reference_rmse)
+    }
+
+    /// [`Self::track`], trying at least the first `min_tried` hypotheses before stopping at a good
+    /// enough one.
+    pub fn track_at_least(
+        &self,
+        frame: &Pyramid,
+        hypotheses: &[Se3],
+        min_tried: usize,
+        affine: AffineBrightness,
+        exposure: f64,
+        reference_rmse: Option<f64>,
+    ) -> Result<TrackResult> {
         if hypotheses.is_empty() {
             return Err(Error::input("frame tracking needs at least one pose hypothesis"));
         }
@@ -426,7 +440,7 @@ impl FrameTracker {
                 (None, Some((_, b))) => b.saturated_fraction <= s.lost_saturated_fraction,
                 _ => false,
             };
-            if good_enough {
+            if good_enough && tried >= min_tried {
                 break;
             }
         }
@@ -458,7 +472,9 @@ impl FrameTracker {
         reference_rmse: Option<f64>,
     ) -> Result<TrackResult> {
         let hyps = hypotheses(history, prior, self.settings.rotation_hypothesis_delta);
-        self.track(frame, &hyps, affine, exposure, reference_rmse)
+        // With a prior, hypothesis 1 is constant motion (see `hypotheses`).
+        let min_tried = if prior.is_some() && self.settings.prior_check_constant_motion { 2 } else { 1 };
+        self.track_at_least(frame, &hyps, min_tried, affine, exposure, reference_rmse)
     }
 }
 
