@@ -103,6 +103,8 @@ class Settings:
     """Stop iterating when the (conditioned) increment is smaller than this."""
     retrack_threshold: float
     prior_check_constant_motion: bool
+    prior_agreement_rotation_deg: float
+    prior_agreement_translation: float
     """A hypothesis is accepted when its RMSE is below this factor times the last frame's."""
     rotation_hypothesis_delta: float
     """Size of the small rotations among DSO's fallback hypotheses (quaternion components)."""

@@ -173,6 +173,11 @@ define_settings! {
     /// two kept, even when the prior's result is already good enough: a prior that is wrong but
     /// plausible must not win by being first.
     prior_check_constant_motion: bool = true,
+    /// The check is skipped when the prior agrees with constant motion: rotations within this
+    /// angle (degrees) ...
+    prior_agreement_rotation_deg: f64 = 0.25,
+    /// ... and translations within this fraction of the last inter-frame motion's length.
+    prior_agreement_translation: f64 = 0.25,
     /// Size of the small rotations among DSO's fallback hypotheses (quaternion components).
     rotation_hypothesis_delta: f64 = 0.02,
     /// Conditioning scale of translations in the solvers.
@@ -334,6 +339,8 @@ impl Settings {
             ("tracker_cutoff", self.tracker_cutoff),
             ("tracker_convergence", self.tracker_convergence),
             ("retrack_threshold", self.retrack_threshold),
+            ("prior_agreement_rotation_deg", self.prior_agreement_rotation_deg),
+            ("prior_agreement_translation", self.prior_agreement_translation),
             ("scale_translation", self.scale_translation),
             ("scale_rotation", self.scale_rotation),
             ("scale_affine_a", self.scale_affine_a),

@@ -425,9 +425,13 @@ impl FrameTracker {
         let mut best: Option<(usize, Alignment)> = None;
         let mut achieved = [f64::INFINITY; 5];
         let mut tried = 0;
+        let mut satisfied = false;
         for (i, h) in hypotheses.iter().enumerate() {
             tried += 1;
-            let abort: [f64; 5] = std::array::from_fn(|l| achieved[l] * s.retrack_threshold);
+            // Once a hypothesis is good enough, one tried only because of `min_tried` has to beat
+            // it at every level, so a tie is abandoned at the coarsest.
+            let factor = if satisfied { 1.0 } else { s.retrack_threshold };
+            let abort: [f64; 5] = std::array::from_fn(|l| achieved[l] * factor);
             let a = self.align(frame, h, affine, exposure, &abort);
             if !a.aborted && best.as_ref().is_none_or(|(_, b)| a.rmse[0] < b.rmse[0]) {
                 achieved = a.rmse;
@@ -440,6 +444,7 @@ impl FrameTracker {
                 (None, Some((_, b))) => b.saturated_fraction <= s.lost_saturated_fraction,
                 _ => false,
             };
+            satisfied = good_enough;
             if good_enough && tried >= min_tried {
                 break;
             }
@@ -472,8 +477,15 @@ impl FrameTracker {
         reference_rmse: Option<f64>,
     ) -> Result<TrackResult> {
         let hyps = hypotheses(history, prior, self.settings.rotation_hypothesis_delta);
-        // With a prior, hypothesis 1 is constant motion (see `hypotheses`).
-        let min_tried = if prior.is_some() && self.settings.prior_check_constant_motion { 2 } else { 1 };
+        // With a prior, hypothesis 1 is constant motion (see `hypotheses`); it is tracked too
+        // unless both starts are so close that they lead to the same minimum.
+        let s = &self.settings;
+        let disagree = prior.is_some() && hyps.len() > 1 && {
+            let d = hyps[0] * hyps[1].inverse();
+            let step = history.last_motion.translation.norm().max(1e-9);
+            d.rotation.angle().to_degrees() > s.prior_agreement_rotation_deg || d.translation.norm() > s.prior_agreement_translation * step
+        };
+        let min_tried = if disagree && s.prior_check_constant_motion { 2 } else { 1 };
         self.track_at_least(frame, &hyps, min_tried, affine, exposure, reference_rmse)
     }
 }
