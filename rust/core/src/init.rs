@@ -366,16 +366,7 @@ impl Initializer {
             let host = self.first.pyramid.level(0);
             self.candidates = self.levels[0].points.iter().map(|p| ImmaturePoint::new(0, host, p.patch.u, p.patch.v, 1, &self.cost)).collect();
         }
-        let trace = TraceSettings {
-            step: self.settings.trace_step,
-            max_steps: self.settings.trace_max_steps,
-            max_search_fraction: self.settings.trace_max_search,
-            slack_interval: self.settings.trace_slack_interval,
-            min_improvement: self.settings.trace_min_improvement,
-            gauss_newton_steps: self.settings.trace_gauss_newton_steps,
-            second_best_radius: 2,
-            outlier_energy_per_pixel: self.settings.trace_outlier_energy,
-        };
+        let trace = TraceSettings::from_settings(&self.settings);
         let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
         let target = frame.level(0);
         let cost = self.cost;

@@ -667,16 +667,7 @@ impl Odometry {
 
     /// Trace every candidate of the window in a frame with world-to-camera pose `pose_cw`.
     fn trace_candidates(&mut self, pyramid: &Pyramid, pose_cw: &Se3, affine: AffineBrightness, exposure: f64) {
-        let trace = TraceSettings {
-            step: self.settings.trace_step,
-            max_steps: self.settings.trace_max_steps,
-            max_search_fraction: self.settings.trace_max_search,
-            slack_interval: self.settings.trace_slack_interval,
-            min_improvement: self.settings.trace_min_improvement,
-            gauss_newton_steps: self.settings.trace_gauss_newton_steps,
-            second_best_radius: 2,
-            outlier_energy_per_pixel: self.settings.trace_outlier_energy,
-        };
+        let trace = TraceSettings::from_settings(&self.settings);
         let hosts: Vec<(usize, Se3, BrightnessTransfer)> = self
             .window
             .keyframes

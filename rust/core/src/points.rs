@@ -59,6 +59,22 @@ pub struct TraceSettings {
     pub outlier_energy_per_pixel: f64,
 }
 
+impl TraceSettings {
+    /// The tracing parameters of the odometry's [`Settings`](crate::settings::Settings).
+    pub fn from_settings(s: &crate::settings::Settings) -> Self {
+        TraceSettings {
+            step: s.trace_step,
+            max_steps: s.trace_max_steps,
+            max_search_fraction: s.trace_max_search,
+            slack_interval: s.trace_slack_interval,
+            min_improvement: s.trace_min_improvement,
+            gauss_newton_steps: s.trace_gauss_newton_steps,
+            second_best_radius: 2,
+            outlier_energy_per_pixel: s.trace_outlier_energy,
+        }
+    }
+}
+
 impl Default for TraceSettings {
     fn default() -> Self {
         TraceSettings {
