@@ -136,9 +136,13 @@ def test_calibration_formats(tmp_path, text, expected):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("fx: 500\nfy: 510\ncx: 33\ncy: 19\nk1: 0.2\n", "distortion k1"),
-        ("0.5 0.5 0.5 0.5 0.9\n70 40\n", "omega"),
-        ("RadTan 500 500 35 20 0.1 0 0 0\n70 40\n", "RadTan"),
+        ("fx: 500\nfy: 510\ncx: 33\ncy: 19\nk1: 0.2\n", "distorted camera"),
+        ("0.5 0.5 0.5 0.5 0.9\n70 40\n", "distorted camera"),
+        ("RadTan 500 500 35 20 0.1 0 0 0\n70 40\n", "distorted camera"),
+        ("RadTan 500 500 35 20 0.1\n70 40\n", "takes 8 numbers"),
+        ("Mystery 500 500 35 20 0\n70 40\n", "not supported"),
+        ("Pinhole 500 510 33.5 19.5 0\n70 40\nfull\n70 40\n", "full"),
+        ("fx: 500\nfy: 510\ncx: 33\ncy: 19\nk4: 0.2\n", "k4"),
         ("fx: 500\ncy: 19\n", "missing fy, cx"),
         ("500 510 33.5 19.5 64 48\n", "64×48"),
         ("1 2 3\n", "unrecognised"),

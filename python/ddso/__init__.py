@@ -4,7 +4,7 @@ Monocular direct sparse odometry (DSO) implemented in Rust, with initialization 
 seeded by relative-pose priors from a learned pose network (TrajNet).
 """
 
-from ddso._core import Camera, Settings, __version__
+from ddso._core import Camera, Settings, Undistorter, __version__
 from ddso.errors import (  # noqa: I001 - errors first: other modules import them
     CalibrationError,
     DatasetError,
@@ -23,6 +23,7 @@ __all__ = [
     "TrackResult",
     "Trajectory",
     "Camera",
+    "Undistorter",
     "Settings",
     "DdsoError",
     "InvalidInput",

@@ -70,6 +70,42 @@ class Camera:
         """(N, 2) pixels with (N,) depths along the optical axis to (N, 3) points."""
     def __eq__(self, other: object) -> bool: ...
 
+class Undistorter:
+    """Rectifies frames of a distorted camera to a pinhole camera. ``model``: ``"radtan"``
+    (k1 k2 p1 p2 [k3]), ``"fov"`` (omega, radians), ``"equidistant"`` (k1 k2 k3 k4) or
+    ``"pinhole"``. The output is ``output`` when given, else the widest pinhole view of
+    ``output_size`` (default: the input size) whose every pixel sees the stored image."""
+
+    def __init__(
+        self,
+        camera: Camera,
+        model: str,
+        params: list[float],
+        output: Camera | None = None,
+        output_size: tuple[int, int] | None = None,
+    ) -> None: ...
+    @property
+    def input_camera(self) -> Camera:
+        """The camera of the stored (distorted) images."""
+    @property
+    def camera(self) -> Camera:
+        """The pinhole camera of the rectified images."""
+    @property
+    def model(self) -> str: ...
+    @property
+    def params(self) -> list[float]: ...
+    @property
+    def coverage(self) -> float:
+        """Fraction of rectified pixels that see the stored image."""
+    def __call__(self, image: Image) -> npt.NDArray[np.float32]:
+        """The rectified (H, W) float32 image of a stored frame."""
+    def map(self) -> npt.NDArray[np.float32]:
+        """(H, W, 2): the stored-image (u, v) each rectified pixel samples."""
+    def distort(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """(N, 2) ideal normalized coordinates to distorted ones."""
+    def undistort(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """(N, 2) distorted normalized coordinates to ideal ones; NaN where not invertible."""
+
 class Settings:
     """Every tunable number of the tracker, with DSO's defaults. Fields are read and written as
     attributes; assignments are type-checked, ranges are checked when a tracker is built."""

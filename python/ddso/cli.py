@@ -388,6 +388,13 @@ def add_run_parser(subparsers: Any) -> None:
     )
     p.add_argument("--max-frames", type=int, metavar="N", help="track only the first N frames")
     p.add_argument("--camera", default=None, help="KITTI layout: which camera folder (image_0 .. image_3)")
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="image folders, TUM folders, videos: the calibration file (intrinsics and optional lens "
+        "distortion, rectified on the fly: RadTan, FOV, equidistant; formats in "
+        "ddso.datasets.calibration); default: calib.txt/camera.txt/calibration.txt beside the images",
+    )
     p.add_argument("--no-crop", action="store_true", help="do not crop images to a pyramid-friendly size")
     p.add_argument(
         "--no-photometric",
@@ -405,13 +412,21 @@ def add_run_parser(subparsers: Any) -> None:
     p.set_defaults(handler=cmd_run)
 
 
-def open_input_sequence(path: str | Path, camera: str | None = None, crop: bool = True) -> Any:
+def open_input_sequence(path: str | Path, camera: str | None = None, crop: bool = True,
+                        calibration: str | Path | None = None) -> Any:
     """Open a sequence for ``ddso run``."""
-    from ddso.datasets import open_sequence
+    from ddso.datasets import open_sequence, sequence_kind
 
     kwargs: dict[str, Any] = {"crop": crop}
+    kind = sequence_kind(path)
     if camera is not None:
+        if kind != "kitti":
+            raise InvalidInput(f"--camera picks a KITTI camera folder, but {path} is not in the KITTI layout")
         kwargs["camera"] = camera
+    if calibration is not None:
+        if kind == "kitti":
+            raise InvalidInput(f"{path} is in the KITTI layout, whose calib.txt is used; --calibration is for other sequences")
+        kwargs["calibration"] = Path(calibration).resolve()
     return open_sequence(path, **kwargs)
 
 
@@ -419,7 +434,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``ddso run``: track a sequence, write the outputs, print a short summary."""
     from ddso.runner import make_prior, run_sequence
 
-    dataset = open_input_sequence(args.sequence, args.camera, crop=not args.no_crop)
+    dataset = open_input_sequence(args.sequence, args.camera, crop=not args.no_crop, calibration=args.calibration)
     prior = make_prior(args.prior, dataset.camera, args.model)
     summary = run_sequence(
         dataset,

@@ -211,6 +211,7 @@ def run_sequence(
         "ms_per_stage": stages,
         "map_points": stats["map_points"],
         "camera": {k: getattr(dataset.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")},
+        "lens": _lens_record(dataset),
         "photometric_calibration": calibration is not None,
         "exposures": exposures is not None,
         "settings": tracker.settings.to_dict(),
@@ -259,3 +260,16 @@ def _plot(trajectory: Trajectory, groundtruth: Trajectory | None, path: Path, ru
         est = evaluation.align(trajectory, groundtruth, "sim3")
         title += " (Sim(3) aligned)"
     plot_trajectories({"ddso": est}, groundtruth, path, title=title)
+
+
+def _lens_record(dataset: Any) -> dict[str, Any] | None:
+    """The distortion a dataset's frames were rectified from (for run.json), or None."""
+    und = getattr(dataset, "undistorter", None)
+    if und is None:
+        return None
+    stored = und.input_camera
+    return {
+        "model": und.model,
+        "params": list(und.params),
+        "stored_camera": {k: getattr(stored, k) for k in ("fx", "fy", "cx", "cy", "width", "height")},
+    }

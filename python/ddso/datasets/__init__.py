@@ -1,7 +1,8 @@
 """Dataset readers: sequences of grayscale frames with timestamps, a camera and ground truth.
 
 Every reader yields 2-D uint8 images (colour converted with the BT.601 luma weights, 16-bit
-scaled to 8-bit), cropped by default to the centred :func:`~ddso.datasets.base.pyramid_crop`
+scaled to 8-bit; float32 in the same units when a distorted camera's frames are rectified by a
+:class:`ddso.Undistorter`), cropped by default to the centred :func:`~ddso.datasets.base.pyramid_crop`
 window so a 5-level pyramid halves exactly (``camera`` is the camera after the crop, ``crop=False``
 keeps whole images), float64 ``timestamps`` in seconds, and ``groundtruth`` (a
 :class:`~ddso.trajectory.Trajectory` with one camera-to-world pose per frame, NaN where unknown) or

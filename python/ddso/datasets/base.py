@@ -7,7 +7,7 @@ from typing import Iterator, Union
 
 import numpy as np
 
-from ddso._core import Camera
+from ddso._core import Camera, Undistorter
 from ddso.errors import CalibrationError, DatasetError, InvalidInput
 from ddso.trajectory import Trajectory
 
@@ -99,8 +99,12 @@ class Dataset:
     #: Exposure time per frame, when known.
     exposures: np.ndarray | None = None
     name: str = ""
-    #: The camera of the images as stored, before cropping (``camera`` when nothing is cropped).
+    #: The pinhole camera of the images before cropping (``camera`` when nothing is cropped).
     uncropped_camera: Camera | None = None
+    #: The camera of the images as stored (before rectification and cropping).
+    stored_camera: Camera | None = None
+    #: Rectifies the stored frames when the camera has lens distortion (else ``None``).
+    undistorter: Undistorter | None = None
     #: The crop window ``(x0, y0, w, h)`` applied to every stored image, or ``None``.
     crop_window: tuple[int, int, int, int] | None = None
 
@@ -126,30 +130,42 @@ class Dataset:
 
     # Helpers for the readers of stored images ------------------------------------------------
 
-    def _set_camera(self, camera: Camera, crop: CropSpec, image_size: tuple[int, int] | None = None) -> None:
-        """Set ``uncropped_camera`` (the camera of the stored images), ``crop_window`` and
+    def _set_camera(self, camera: Camera | Undistorter, crop: CropSpec, image_size: tuple[int, int] | None = None) -> None:
+        """Set ``stored_camera`` (the camera of the stored images), ``undistorter`` (when
+        ``camera`` is a :class:`~ddso.Undistorter`: the frames are rectified with it),
+        ``uncropped_camera`` (the pinhole camera after rectification), ``crop_window`` and
         ``camera`` (the camera of the images this dataset yields, intrinsics shifted by the crop
         offset). ``image_size`` ``(width, height)`` of the stored images is checked against the
         camera's when given."""
-        if not isinstance(camera, Camera):
-            raise InvalidInput(f"camera must be a ddso.Camera, got {type(camera).__name__}")
-        if image_size is not None and tuple(image_size) != (camera.width, camera.height):
+        if isinstance(camera, Undistorter):
+            self.undistorter = camera
+            stored, rectified = camera.input_camera, camera.camera
+        elif isinstance(camera, Camera):
+            self.undistorter = None
+            stored = rectified = camera
+        else:
+            raise InvalidInput(f"camera must be a ddso.Camera or a ddso.Undistorter, got {type(camera).__name__}")
+        if image_size is not None and tuple(image_size) != (stored.width, stored.height):
             raise CalibrationError(
-                f"the camera is for {camera.width}×{camera.height} images, but the images of "
+                f"the camera is for {stored.width}×{stored.height} images, but the images of "
                 f"{self.name or 'this sequence'} are {image_size[0]}×{image_size[1]}"
             )
-        self.uncropped_camera = camera
-        self.crop_window = resolve_crop(crop, camera.width, camera.height)
-        self.camera = camera.cropped(*self.crop_window) if self.crop_window else camera
+        self.stored_camera = stored
+        self.uncropped_camera = rectified
+        self.crop_window = resolve_crop(crop, rectified.width, rectified.height)
+        self.camera = rectified.cropped(*self.crop_window) if self.crop_window else rectified
 
     def _finish_image(self, image: np.ndarray, source: object) -> np.ndarray:
-        """Check that a stored image has the calibrated size, then crop it."""
-        cam = self.uncropped_camera
+        """Check that a stored image has the calibrated size, rectify it when the camera is
+        distorted, then crop it."""
+        cam = self.stored_camera or self.uncropped_camera
         if cam is not None and image.shape != (cam.height, cam.width):
             raise CalibrationError(
                 f"{source} is {image.shape[1]}×{image.shape[0]} pixels, but the calibration is "
                 f"for {cam.width}×{cam.height}"
             )
+        if self.undistorter is not None:
+            image = self.undistorter(image)
         if self.crop_window is not None:
             x0, y0, w, h = self.crop_window
             image = np.ascontiguousarray(image[y0 : y0 + h, x0 : x0 + w])

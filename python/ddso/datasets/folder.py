@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ddso._core import Camera
+from ddso._core import Camera, Undistorter
 from ddso.datasets.base import CropSpec, Dataset, check_timestamps
-from ddso.datasets.calibration import read_camera_file
+from ddso.datasets.calibration import read_calibration
 from ddso.datasets.images import IMAGE_EXTENSIONS, image_size, read_gray
 from ddso.datasets.tum import CALIBRATION_NAMES, associate_poses, find_calibration
 from ddso.errors import DatasetError, InvalidInput
@@ -61,8 +61,9 @@ class ImageFolder(Dataset):
     path:
         The folder.
     camera:
-        The :class:`ddso.Camera` of the stored images; ``None`` (default) reads the calibration
-        file.
+        The :class:`ddso.Camera` of the stored images (or a :class:`ddso.Undistorter`
+        that rectifies them, for a camera with lens distortion); ``None`` (default) reads the calibration
+        file, rectifying the frames when it gives lens distortion.
     calibration:
         The calibration file, relative to the folder or absolute; ``None`` (default) uses the first
         of ``calib.txt``, ``camera.txt``, ``calibration.txt`` found in the folder.
@@ -85,7 +86,7 @@ class ImageFolder(Dataset):
     def __init__(
         self,
         path: str | Path,
-        camera: Camera | None = None,
+        camera: Camera | Undistorter | None = None,
         calibration: str | Path | None = None,
         fps: float | None = None,
         times: str | Path | None = "times.txt",
@@ -133,7 +134,7 @@ class ImageFolder(Dataset):
                     f"no calibration for {self.path}: write {CALIBRATION_NAMES[0]} "
                     f"('fx fy cx cy width height' in pixels) or pass camera=ddso.Camera(...)"
                 )
-            camera = read_camera_file(calib, size)
+            camera = read_calibration(calib, size).resolve()
         self._set_camera(camera, crop, size)
         self.groundtruth = self._read_groundtruth(groundtruth)
 

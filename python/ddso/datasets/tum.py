@@ -9,7 +9,19 @@ A sequence folder holds::
 
 TUM does not ship a calibration file, and the published intrinsics of fr1/fr2/fr3 differ (and fr1
 and fr2 have non-negligible distortion), so ddso never guesses them: write a ``camera.txt`` or
-pass ``camera=``.
+pass ``camera=``. Distortion is rectified on the fly; fr1's published calibration, for example::
+
+    fx: 517.3
+    fy: 516.5
+    cx: 318.6
+    cy: 255.3
+    width: 640
+    height: 480
+    k1: 0.2624
+    k2: -0.9531
+    p1: -0.0054
+    p2: 0.0026
+    k3: 1.1633
 """
 
 from __future__ import annotations
@@ -19,9 +31,9 @@ from typing import Literal
 
 import numpy as np
 
-from ddso._core import Camera
+from ddso._core import Camera, Undistorter
 from ddso.datasets.base import CropSpec, Dataset, check_timestamps
-from ddso.datasets.calibration import read_camera_file
+from ddso.datasets.calibration import read_calibration
 from ddso.datasets.images import image_size, read_gray
 from ddso.errors import DatasetError, InvalidInput
 from ddso.io import read_number_table, rotation_from_quaternion, quaternion_from_rotation
@@ -141,7 +153,8 @@ class TumRgbd(Dataset):
     path:
         The sequence folder (see the module docstring).
     camera:
-        The :class:`ddso.Camera` of the stored images. ``None`` (default): read ``camera.txt``,
+        The :class:`ddso.Camera` of the stored images (or a :class:`ddso.Undistorter`
+        that rectifies them, for a camera with lens distortion). ``None`` (default): read ``camera.txt``,
         ``calib.txt`` or ``calibration.txt`` from the folder, or a file named by ``calibration``.
     calibration:
         Path of a calibration file (relative to the folder or absolute), instead of the default
@@ -165,7 +178,7 @@ class TumRgbd(Dataset):
     def __init__(
         self,
         path: str | Path,
-        camera: Camera | None = None,
+        camera: Camera | Undistorter | None = None,
         calibration: str | Path | None = None,
         crop: CropSpec = True,
         max_difference: float = 0.02,
@@ -202,7 +215,7 @@ class TumRgbd(Dataset):
                     f"fr1/fr2/fr3 intrinsics differ, so ddso does not guess them. Write a camera.txt "
                     f"(e.g. 'fx fy cx cy width height') or pass camera=ddso.Camera(...)"
                 )
-            camera = read_camera_file(calib, size)
+            camera = read_calibration(calib, size).resolve()
         self._set_camera(camera, crop, size)
 
         self.groundtruth = None

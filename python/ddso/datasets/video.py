@@ -8,9 +8,9 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from ddso._core import Camera
+from ddso._core import Camera, Undistorter
 from ddso.datasets.base import CropSpec, Dataset, Frame
-from ddso.datasets.calibration import read_camera_file
+from ddso.datasets.calibration import read_calibration
 from ddso.datasets.images import to_gray
 from ddso.errors import DatasetError, InvalidInput
 
@@ -37,7 +37,8 @@ class Video(Dataset):
     path:
         The video file (anything the installed OpenCV/FFmpeg decodes).
     camera:
-        The :class:`ddso.Camera` of the video's frames; ``None`` (default) reads ``calibration``.
+        The :class:`ddso.Camera` of the video's frames (or a
+        :class:`ddso.Undistorter` that rectifies them); ``None`` (default) reads ``calibration``.
     calibration:
         A calibration file (formats in :mod:`ddso.datasets.calibration`). ``None`` (default)
         looks beside the video for ``<video name>.calib.txt``, then ``calib.txt``, ``camera.txt``.
@@ -58,7 +59,7 @@ class Video(Dataset):
     def __init__(
         self,
         path: str | Path,
-        camera: Camera | None = None,
+        camera: Camera | Undistorter | None = None,
         calibration: str | Path | None = None,
         fps: float | None = None,
         crop: CropSpec = True,
@@ -108,7 +109,7 @@ class Video(Dataset):
                         f"no calibration for {self.path}: pass camera=ddso.Camera(...) or "
                         f"calibration=FILE, or write {candidates[0].name} beside the video"
                     )
-            camera = read_camera_file(calib, (width, height))
+            camera = read_calibration(calib, (width, height)).resolve()
         self._set_camera(camera, crop, (width, height))
 
     def _open(self) -> Any:

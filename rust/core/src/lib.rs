@@ -5,7 +5,7 @@
 //! Python; `ddso-python` wraps it as `ddso._core`.
 //!
 //! Modules follow the data flow of the tracker: [`geometry`] and [`camera`] model motion and
-//! projection, [`image`] holds pyramids.
+//! projection ([`lens`] rectifies real cameras to the pinhole model), [`image`] holds pyramids.
 
 pub mod camera;
 pub mod diagnostics;
@@ -13,6 +13,7 @@ pub mod error;
 pub mod geometry;
 pub mod image;
 pub mod init;
+pub mod lens;
 pub mod map;
 pub mod motion;
 pub mod normal_equations;
@@ -32,4 +33,5 @@ pub use camera::PinholeCamera;
 pub use error::{Error, Result};
 pub use geometry::{Se3, Sim3, So3};
 pub use image::{Image, ImageLevel, Pyramid};
+pub use lens::{DistortedCamera, LensModel, Rectification, Undistorter};
 pub use settings::Settings;

@@ -8,6 +8,7 @@ mod camera;
 mod errors;
 mod geometry;
 mod image;
+mod lens;
 mod odometry;
 mod settings;
 mod tracking;
@@ -19,6 +20,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     geometry::register(m)?;
     camera::register(m)?;
     image::register(m)?;
+    lens::register(m)?;
     settings::register(m)?;
     tracking::register(m)?;
     odometry::register(m)?;
