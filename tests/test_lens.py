@@ -1,10 +1,12 @@
 """Lens distortion: calibration files with distortion, ddso.Undistorter, and tracking on frames of
 a distorted camera (rectified on the fly by the dataset readers).
 
-Seed 248 is reserved for this file.
+Seeds 248 and 249 are reserved for this file.
 """
 
 from __future__ import annotations
+
+import io
 
 import numpy as np
 import pytest
@@ -123,35 +125,57 @@ def test_undistorter_bad_input() -> None:
         ddso.Undistorter(cam, "fov", [0.8], output=ddso.Camera(30, 30, 159.5, 119.5, 320, 240))
 
 
-def _distorted_sequence(folder, seed: int, n_frames: int):
-    """A room rendered through a wide-angle lens with barrel distortion, stored as a folder with
-    DSO's camera.txt: each stored pixel samples the pinhole rendering at its ideal ray."""
-    w, h, f, k1, k2 = 480, 360, 250.0, -0.25, 0.06
+def _resampler(rays: np.ndarray, f: float, cx: float, cy: float, shape: tuple[int, int]):
+    """Bilinear sampling of a pinhole image (focal f, centre cx, cy) at the given ideal rays."""
+    mu, mv = rays[:, 0] * f + cx, rays[:, 1] * f + cy
+    x0, y0 = np.floor(mu).astype(int), np.floor(mv).astype(int)
+    a, b = mu - x0, mv - y0
+
+    def sample(img: np.ndarray) -> np.ndarray:
+        img = img.astype(np.float32)
+        val = (img[y0, x0] * (1 - a) * (1 - b) + img[y0, x0 + 1] * a * (1 - b)
+               + img[y0 + 1, x0] * (1 - a) * b + img[y0 + 1, x0 + 1] * a * b)
+        return val.reshape(shape)
+
+    return sample
+
+
+def _render_through_lens(seed: int, n_frames: int, model: str, params: list[float], f: float, **render):
+    """A room rendered through a lens, 480×360: each stored pixel samples a pinhole rendering
+    (wide enough to cover every ray) at its ideal ray. Returns the sequence, the stored camera and
+    the resampling function."""
+    w, h = 480, 360
     cam = ddso.Camera(f, f, (w - 1) / 2, (h - 1) / 2, w, h)
-    lens = ddso.Undistorter(cam, "radtan", [k1, k2, 0.0, 0.0])
+    lens = ddso.Undistorter(cam, model, params)
     u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     rays = lens.undistort(np.stack([(u.ravel() - cam.cx) / f, (v.ravel() - cam.cy) / f], 1))
     extent = np.abs(rays).max(axis=0)
-    f_render = min((w / 2 - 1) / extent[0], (h / 2 - 1) / extent[1])  # the pinhole view that covers them
-    seq = rendered("room", n_frames, seed, width=w, height=h, fx=f_render, fy=f_render, cx=cam.cx, cy=cam.cy)
-    mu, mv = rays[:, 0] * f_render + cam.cx, rays[:, 1] * f_render + cam.cy
-    x0, y0 = np.floor(mu).astype(int), np.floor(mv).astype(int)
-    a, b = mu - x0, mv - y0
+    f_render = min((w / 2 - 1) / extent[0], (h / 2 - 1) / extent[1])
+    seq = rendered("room", n_frames, seed, width=w, height=h, fx=f_render, fy=f_render, cx=cam.cx, cy=cam.cy, **render)
+    return seq, cam, _resampler(rays, f_render, cam.cx, cam.cy, (h, w))
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def _distorted_sequence(folder, seed: int, n_frames: int):
+    """A room seen through a wide-angle lens with barrel distortion, stored as an image folder with
+    DSO's camera.txt."""
+    k1, k2, f = -0.25, 0.06, 250.0
+    seq, cam, sample = _render_through_lens(seed, n_frames, "radtan", [k1, k2, 0.0, 0.0], f)
     folder.mkdir()
     for frame in seq:
-        img = frame.image.astype(np.float32)
-        val = (img[y0, x0] * (1 - a) * (1 - b) + img[y0, x0 + 1] * a * (1 - b)
-               + img[y0 + 1, x0] * (1 - a) * b + img[y0 + 1, x0 + 1] * a * b)
-        Image.fromarray(np.clip(np.round(val), 0, 255).astype(np.uint8).reshape(h, w)).save(folder / f"{frame.index:06d}.png")
+        Image.fromarray(_to_uint8(sample(frame.image))).save(folder / f"{frame.index:06d}.png")
     np.savetxt(folder / "times.txt", seq.timestamps)
-    (folder / "camera.txt").write_text(f"RadTan {f} {f} {cam.cx} {cam.cy} {k1} {k2} 0 0\n{w} {h}\ncrop\n{w} {h}\n")
+    (folder / "camera.txt").write_text(f"RadTan {f} {f} {cam.cx} {cam.cy} {k1} {k2} 0 0\n{cam.width} {cam.height}\ncrop\n{cam.width} {cam.height}\n")
     return seq, cam
 
 
 def _ape_percent(dataset, groundtruth) -> tuple[float, ddso.Tracker]:
-    tracker = ddso.Tracker(dataset.camera)
+    tracker = ddso.Tracker(dataset.camera, photometric=dataset.photometric)
     for frame in dataset:
-        tracker.track(frame.image, frame.timestamp)
+        tracker.track(frame.image, frame.timestamp, frame.exposure)
     res = evaluate(tracker.trajectory(), groundtruth, align="sim3")
     return 100.0 * res["ape"]["rmse"] / groundtruth.path_length(), tracker
 
@@ -199,3 +223,52 @@ def test_cli_run_with_a_calibration_file_elsewhere(distorted_room, tmp_path) -> 
     assert run["lens"]["stored_camera"]["fx"] == cam.fx
     assert run["camera"]["fx"] < cam.fx  # barrel distortion: the rectified view is wider
     assert main(["run", str(images), "--prior", "none", "--out", str(tmp_path / "o2"), "--no-progress"]) == 1  # no calibration
+
+
+def test_tum_monovo_layout(tmp_path) -> None:
+    """DSO's benchmark layout: frames in images.zip through a FOV lens, exposures in times.txt,
+    gamma response and vignette; the reader rectifies frames and vignette alike, and the
+    photometrically calibrated frames track."""
+    import zipfile
+
+    from ddso.datasets import TumMonoVO, open_sequence, sequence_kind
+
+    omega, f = 0.9, 250.0
+    seq, cam, sample = _render_through_lens(249, 120, "fov", [omega], f, gamma=2.2, vignetting=0.5,
+                                            exposure_jumps=((60, 2.0),))
+    root = tmp_path / "sequence_01"
+    root.mkdir()
+    with zipfile.ZipFile(root / "images.zip", "w") as z:
+        for frame in seq:
+            buf = io.BytesIO()
+            Image.fromarray(_to_uint8(sample(frame.image))).save(buf, format="PNG")
+            z.writestr(f"{frame.index:05d}.png", buf.getvalue())
+    (root / "times.txt").write_text("".join(f"{i:05d} {t:.9f} {1000 * e:.6f}\n" for i, (t, e) in enumerate(zip(seq.timestamps, seq.exposures))))
+    (root / "camera.txt").write_text(
+        f"{f / cam.width} {f / cam.height} {(cam.cx + 0.5) / cam.width} {(cam.cy + 0.5) / cam.height} {omega}\n"
+        f"{cam.width} {cam.height}\ncrop\n{cam.width} {cam.height}\n")
+    (root / "pcalib.txt").write_text(" ".join("%.9g" % (255.0 * (k / 255.0) ** seq.gamma) for k in range(256)) + "\n")
+    stored_vignette = sample(seq.vignette)
+    Image.fromarray(np.clip(np.rint(stored_vignette / stored_vignette.max() * 65535), 0, 65535).astype(np.uint16)).save(root / "vignette.png")
+
+    assert sequence_kind(root) == "tum-mono"
+    ds = open_sequence(root)
+    assert isinstance(ds, TumMonoVO) and len(ds) == 120
+    assert ds.undistorter is not None and ds.undistorter.model == "fov"
+    assert ds.stored_camera.fx == pytest.approx(f)
+    np.testing.assert_allclose(ds.exposures, 1000 * seq.exposures, rtol=1e-6)
+    assert ds.photometric.vignette.shape == (ds.camera.height, ds.camera.width)
+    # The vignette is rectified like the frames: it matches the renderer's pinhole vignette seen
+    # through the rectified camera (up to the file's normalization).
+    c = ds.uncropped_camera
+    x0, y0, w, h = ds.crop_window
+    vu, vv = np.meshgrid(np.arange(x0, x0 + w, dtype=float), np.arange(y0, y0 + h, dtype=float))
+    rays = np.stack([(vu - c.cx) / c.fx, (vv - c.cy) / c.fy], -1).reshape(-1, 2)
+    f_render = seq.camera.fx
+    expected = _resampler(rays, f_render, cam.cx, cam.cy, (h, w))(seq.vignette)
+    got = ds.photometric.vignette / 65535 * stored_vignette.max()
+    assert np.abs(got - expected)[4:-4, 4:-4].max() < 0.01
+
+    ape, tracker = _ape_percent(ds, seq.groundtruth)
+    assert tracker.initialized_at_frame is not None and tracker.lost_events == 0
+    assert ape < 1.0, f"TUM monoVO layout: APE {ape:.2f} % of the path"

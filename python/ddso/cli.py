@@ -362,8 +362,8 @@ def add_run_parser(subparsers: Any) -> None:
         "run",
         help="track a sequence and write its trajectory, keyframes, point cloud and metrics",
         description=(
-            "Track a sequence (a KITTI-layout folder, a TUM RGB-D folder, an image folder with a "
-            "calibration file, or a video) and write trajectory.txt, keyframes.txt, points.ply, "
+            "Track a sequence (a KITTI-layout folder, a TUM RGB-D folder, a TUM monoVO folder, an "
+            "image folder with a calibration file, or a video) and write trajectory.txt, keyframes.txt, points.ply, "
             "run.json, log.txt, trajectory.png and, when the sequence has ground truth, "
             "metrics.json into DIR. The trajectory is written as frames are tracked, so an "
             "interrupted run keeps its poses."
@@ -391,7 +391,7 @@ def add_run_parser(subparsers: Any) -> None:
     p.add_argument(
         "--calibration",
         metavar="FILE",
-        help="image folders, TUM folders, videos: the calibration file (intrinsics and optional lens "
+        help="image folders, TUM RGB-D and monoVO folders, videos: the calibration file (intrinsics and optional lens "
         "distortion, rectified on the fly: RadTan, FOV, equidistant; formats in "
         "ddso.datasets.calibration); default: calib.txt/camera.txt/calibration.txt beside the images",
     )

@@ -1,7 +1,7 @@
 """Photometric calibration files (DSO's format): ``pcalib.txt`` — the inverse response G⁻¹, 256
 numbers, one per 8-bit level — and ``vignette.png`` — the vignette V (8- or 16-bit, any scale).
 The tracker (in Rust) applies ``G⁻¹(I) / V`` to every frame; this module only reads the files and
-crops the vignette like the images.
+rectifies and crops the vignette like the images.
 """
 
 from __future__ import annotations
@@ -66,3 +66,17 @@ class PhotometricCalibration:
             return self
         x0, y0, w, h = window
         return PhotometricCalibration(self.inverse_response, np.ascontiguousarray(self.vignette[y0 : y0 + h, x0 : x0 + w]))
+
+    def rectified(self, undistorter: object) -> "PhotometricCalibration":
+        """The same calibration for frames rectified by ``undistorter`` (a
+        :class:`ddso.Undistorter`): the vignette, given for the stored frames, is resampled the
+        same way."""
+        if self.vignette is None:
+            return self
+        cam = undistorter.input_camera  # type: ignore[attr-defined]
+        if self.vignette.shape != (cam.height, cam.width):
+            raise CalibrationError(
+                f"the vignette is {self.vignette.shape[1]}×{self.vignette.shape[0]} but the stored "
+                f"frames are {cam.width}×{cam.height}"
+            )
+        return PhotometricCalibration(self.inverse_response, undistorter(self.vignette))  # type: ignore[operator]

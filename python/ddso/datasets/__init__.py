@@ -10,6 +10,8 @@ keeps whole images), float64 ``timestamps`` in seconds, and ``groundtruth`` (a
 
 - :class:`KittiOdometry`: KITTI odometry layout (``calib.txt``, ``times.txt``, ``image_0/``, ...)
 - :class:`TumRgbd`: TUM RGB-D layout (``rgb.txt``, ``groundtruth.txt``)
+- :class:`TumMonoVO`: TUM monoVO layout (``images.zip``, ``times.txt`` with exposures, FOV
+  ``camera.txt``, ``pcalib.txt``, ``vignette.png``)
 - :class:`ImageFolder`: any folder of images with a small calibration file
 - :class:`Video`: a video file (needs the optional OpenCV dependency)
 - :func:`open_sequence`: pick the reader from what a path holds
@@ -26,6 +28,7 @@ from ddso.datasets.folder import ImageFolder
 from ddso.datasets.kitti import KittiOdometry
 from ddso.datasets.synthetic import SyntheticSequence, load_synthetic, render_sequence
 from ddso.datasets.tum import TumRgbd
+from ddso.datasets.tum_mono import TumMonoVO, is_tum_mono
 from ddso.datasets.video import VIDEO_EXTENSIONS, Video
 from ddso.errors import DatasetError
 
@@ -37,6 +40,7 @@ __all__ = [
     "KittiOdometry",
     "SyntheticSequence",
     "TumRgbd",
+    "TumMonoVO",
     "Video",
     "load_synthetic",
     "open_sequence",
@@ -50,11 +54,12 @@ _KITTI_CAMERAS = ("image_0", "image_1", "image_2", "image_3")
 
 def sequence_kind(path: str | Path) -> str:
     """Which reader :func:`open_sequence` would use for ``path``: ``"video"``, ``"kitti"``,
-    ``"tum"`` or ``"folder"``.
+    ``"tum"``, ``"tum-mono"`` or ``"folder"``.
 
     The rules, in order: a file with a video extension → video; a folder with ``calib.txt``,
     ``times.txt`` and one of ``image_0/`` … ``image_3/`` → KITTI layout; a folder with ``rgb.txt``
-    → TUM RGB-D; any other folder → image folder.
+    → TUM RGB-D; a folder with ``camera.txt``, ``times.txt`` and ``images.zip`` or ``images/`` plus
+    a photometric calibration or exposure times → TUM monoVO; any other folder → image folder.
     """
     p = Path(path)
     if p.is_file():
@@ -67,6 +72,8 @@ def sequence_kind(path: str | Path) -> str:
         return "kitti"
     if (p / "rgb.txt").is_file():
         return "tum"
+    if is_tum_mono(p):
+        return "tum-mono"
     return "folder"
 
 
@@ -83,4 +90,6 @@ def open_sequence(path: str | Path, **kwargs: Any) -> Dataset:
         return KittiOdometry(path, **kwargs)
     if kind == "tum":
         return TumRgbd(path, **kwargs)
+    if kind == "tum-mono":
+        return TumMonoVO(path, **kwargs)
     return ImageFolder(path, **kwargs)
