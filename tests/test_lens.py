@@ -121,6 +121,8 @@ def test_undistorter_bad_input() -> None:
     bad[3, 4] = np.nan
     with pytest.raises(ddso.InvalidInput, match="NaN"):
         und(bad)
+    with pytest.raises(ddso.CalibrationError, match="more than"):
+        ddso.Undistorter(cam, "fov", [0.8], output_size=(200000, 200000))
     with pytest.raises(ddso.CalibrationError, match="falls inside"):
         ddso.Undistorter(cam, "fov", [0.8], output=ddso.Camera(30, 30, 159.5, 119.5, 320, 240))
 

@@ -225,6 +225,9 @@ pub enum Rectification {
     Camera(PinholeCamera),
 }
 
+/// The largest rectified image (pixels): the map takes 8 bytes per pixel.
+const MAX_PIXELS: usize = 1 << 26;
+
 /// Resamples distorted frames into a pinhole camera (bilinear; the map is computed once).
 #[derive(Debug, Clone)]
 pub struct Undistorter {
@@ -238,11 +241,19 @@ pub struct Undistorter {
 
 impl Undistorter {
     pub fn new(input: DistortedCamera, rectification: Rectification) -> Result<Self> {
+        let (w, h) = match rectification {
+            Rectification::Camera(c) => (c.width, c.height),
+            Rectification::Crop { width, height } => (width, height),
+        };
+        if w.checked_mul(h).is_none_or(|n| n > MAX_PIXELS) {
+            return Err(Error::calibration(format!(
+                "the rectified image would be {w}x{h} pixels, more than {MAX_PIXELS}: check the output size"
+            )));
+        }
         let output = match rectification {
             Rectification::Camera(c) => c,
             Rectification::Crop { width, height } => crop_camera(&input, width, height)?,
         };
-        let (w, h) = (output.width, output.height);
         let (iw, ih) = (input.intrinsics.width as f32, input.intrinsics.height as f32);
         let map: Vec<[f32; 2]> = (0..h)
             .into_par_iter()
