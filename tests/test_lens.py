@@ -106,6 +106,16 @@ def test_undistorter_points_round_trip(model, params) -> None:
     np.testing.assert_allclose(m[20, 10], expected, atol=1e-3)
 
 
+def test_undistorter_pickles() -> None:
+    import pickle
+
+    und = ddso.Undistorter(ddso.Camera(300, 300, 159.5, 119.5, 320, 240), "fov", [0.8])
+    back = pickle.loads(pickle.dumps(und))
+    assert back.camera == und.camera and back.input_camera == und.input_camera
+    assert (back.model, back.params) == (und.model, und.params)
+    np.testing.assert_array_equal(back.map(), und.map())
+
+
 def test_undistorter_bad_input() -> None:
     cam = ddso.Camera(300, 300, 159.5, 119.5, 320, 240)
     with pytest.raises(ddso.CalibrationError, match="unknown distortion model"):
@@ -255,6 +265,9 @@ def test_tum_monovo_layout(tmp_path) -> None:
 
     assert sequence_kind(root) == "tum-mono"
     ds = open_sequence(root)
+    import pickle
+
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(ds))[5].image, ds[5].image)
     assert isinstance(ds, TumMonoVO) and len(ds) == 120
     assert ds.undistorter is not None and ds.undistorter.model == "fov"
     assert ds.stored_camera.fx == pytest.approx(f)

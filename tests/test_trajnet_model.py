@@ -1,7 +1,8 @@
 """The shipped TrajNet model (python/ddso/models/trajnet.onnx) on held-out synthetic sequences
 (seeds 240-242, never used in training). Skipped when the model is not bundled.
 
-These are regression bounds for the model as shipped (trained ~6k iterations on a 2-core CPU),
+These are regression bounds for the model as shipped (14k iterations on a 2-core CPU; it gives
+direction 1.15°, t_err 3.8 % on street 240 and 0.44× the no-motion rotation error in room 241),
 not the issue's target of half the constant-motion model's errors, which it does not reach yet:
 benchmarks/eval_trajnet.py prints the full comparison. They check that it has learned what a
 prior needs — the direction of travel when driving, an integrated trajectory with a bounded drift,
@@ -30,14 +31,14 @@ def _evaluate(kind: str, seed: int) -> dict:
 def test_shipped_trajnet_knows_the_direction_of_travel() -> None:
     r = _evaluate("driving", 240)
     direction = r["direction_error_prior"]["mean"]
-    assert direction <= 5.0, f"translation-direction error {direction:.2f}°"
-    assert r["t_err"] <= 25.0, f"integrated trajectory t_err {r['t_err']:.2f} %"
+    assert direction <= 2.5, f"translation-direction error {direction:.2f}°"
+    assert r["t_err"] <= 10.0, f"integrated trajectory t_err {r['t_err']:.2f} %"
 
 
 def test_shipped_trajnet_rotations_beat_no_motion_in_a_room() -> None:
     r = _evaluate("room", 241)
     rot, rot_0 = r["rotation_error_prior"]["mean"], r["rotation_error_no_motion"]["mean"]
-    assert rot <= 0.75 * rot_0, f"rotation error {rot:.3f}° vs {rot_0:.3f}° without a prior"
+    assert rot <= 0.6 * rot_0, f"rotation error {rot:.3f}° vs {rot_0:.3f}° without a prior"
 
 
 def test_prior_costs_at_most_5_ms_per_frame() -> None:

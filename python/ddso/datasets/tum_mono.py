@@ -175,6 +175,11 @@ class TumMonoVO(Dataset):
             raise DatasetError(f"cannot decode {source}: {e}") from None
         return self._finish_image(image, source)
 
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_zip"] = None  # an open archive does not pickle; it is reopened on demand
+        return state
+
     def close(self) -> None:
         """Close the zip archive (reopened when a frame is read again)."""
         if self._zip is not None:

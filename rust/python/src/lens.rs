@@ -4,6 +4,7 @@ use nalgebra::Vector2;
 use numpy::ndarray::Array3;
 use numpy::{IntoPyArray, PyArray2, PyArray3};
 use pyo3::prelude::*;
+use pyo3::types::PyTuple;
 
 use crate::arrays::{image_from_py, image_to_py, rows_from_py, rows_to_py};
 use crate::camera::PyCamera;
@@ -127,6 +128,20 @@ impl PyUndistorter {
                 .collect()
         });
         rows_to_py(py, &out)
+    }
+
+    /// Pickles as its input camera, lens and output camera (the map is recomputed).
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let u = &slf.get().inner;
+        let (name, params) = u.input().lens.params();
+        let args = (
+            PyCamera { inner: u.input().intrinsics },
+            name,
+            params,
+            PyCamera { inner: *u.output() },
+        )
+            .into_pyobject(slf.py())?;
+        Ok((slf.get_type().into_any(), args))
     }
 
     fn __repr__(&self) -> String {
