@@ -263,6 +263,9 @@ def test_tum_monovo_layout(tmp_path) -> None:
     stored_vignette = sample(seq.vignette)
     Image.fromarray(np.clip(np.rint(stored_vignette / stored_vignette.max() * 65535), 0, 65535).astype(np.uint16)).save(root / "vignette.png")
 
+    from ddso.io import save_trajectory
+
+    save_trajectory(seq.groundtruth, root / "groundtruthSync.txt", format="tum")
     assert sequence_kind(root) == "tum-mono"
     ds = open_sequence(root)
     import pickle
@@ -272,6 +275,7 @@ def test_tum_monovo_layout(tmp_path) -> None:
     assert ds.undistorter is not None and ds.undistorter.model == "fov"
     assert ds.stored_camera.fx == pytest.approx(f)
     np.testing.assert_allclose(ds.exposures, 1000 * seq.exposures, rtol=1e-6)
+    np.testing.assert_allclose(ds.groundtruth.poses, seq.groundtruth.poses, atol=1e-6)
     assert ds.photometric.vignette.shape == (ds.camera.height, ds.camera.width)
     # The vignette is rectified like the frames: it matches the renderer's pinhole vignette seen
     # through the rectified camera (up to the file's normalization).

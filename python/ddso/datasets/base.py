@@ -158,7 +158,7 @@ class Dataset:
     def _finish_image(self, image: np.ndarray, source: object) -> np.ndarray:
         """Check that a stored image has the calibrated size, rectify it when the camera is
         distorted, then crop it."""
-        cam = self.stored_camera or self.uncropped_camera
+        cam = self.stored_camera
         if cam is not None and image.shape != (cam.height, cam.width):
             raise CalibrationError(
                 f"{source} is {image.shape[1]}×{image.shape[0]} pixels, but the calibration is "

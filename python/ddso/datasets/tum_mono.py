@@ -27,9 +27,9 @@ from ddso.datasets.base import CropSpec, Dataset, check_timestamps
 from ddso.datasets.calibration import read_calibration
 from ddso.datasets.folder import list_images, natural_key
 from ddso.datasets.images import IMAGE_EXTENSIONS, image_size, read_gray
-from ddso.datasets.tum import associate_poses
+from ddso.datasets.tum import associate_poses, read_tum_poses
 from ddso.errors import DatasetError
-from ddso.io import load_trajectory, read_number_table
+from ddso.io import read_number_table
 from ddso.trajectory import Trajectory
 
 GROUNDTRUTH_NAMES = ("groundtruthSync.txt", "groundtruth.txt")
@@ -159,9 +159,8 @@ class TumMonoVO(Dataset):
             gt_path = found[0]
         else:
             gt_path = Path(groundtruth)
-        traj = load_trajectory(gt_path, format="tum")
-        valid = traj.valid
-        poses = associate_poses(self.timestamps, traj.timestamps[valid], traj.poses[valid])
+        gt_times, gt_poses = read_tum_poses(gt_path)
+        poses = associate_poses(self.timestamps, gt_times, gt_poses)
         return Trajectory(self.timestamps.copy(), poses, name=f"{self.name} ground truth")
 
     def _load_image(self, index: int) -> np.ndarray:

@@ -104,15 +104,6 @@ impl LensModel {
         }
     }
 
-    pub fn is_pinhole(&self) -> bool {
-        match *self {
-            LensModel::Pinhole => true,
-            LensModel::RadTan { k1, k2, p1, p2, k3 } => [k1, k2, p1, p2, k3].iter().all(|&v| v == 0.0),
-            LensModel::Fov { omega } => omega == 0.0,
-            LensModel::Equidistant { .. } => false,
-        }
-    }
-
     /// The distorted radius of an ideal radius (radial models; RadTan without its tangential
     /// terms), used to check that the model is one-to-one over the field of view in use.
     fn radial(&self, r: f64) -> f64 {
@@ -135,9 +126,9 @@ impl LensModel {
     pub fn distort(&self, x: Vector2<f64>) -> Vector2<f64> {
         match *self {
             LensModel::Pinhole => x,
-            LensModel::RadTan { p1, p2, .. } => {
+            LensModel::RadTan { k1, k2, p1, p2, k3 } => {
                 let r2 = x.norm_squared();
-                let radial = if r2 > 0.0 { self.radial(r2.sqrt()) / r2.sqrt() } else { 1.0 };
+                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
                 let xy = x.x * x.y;
                 Vector2::new(
                     x.x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x.x * x.x),
