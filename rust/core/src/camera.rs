@@ -10,6 +10,11 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 
 use crate::error::{Error, Result};
 
+/// The largest image a camera may describe, in pixels (2^26, e.g. 8192 × 8192). Every per-pixel
+/// buffer of the tracker is sized by the camera, so an absurd size would abort the process on
+/// allocation instead of failing with an error.
+pub const MAX_PIXELS: usize = 1 << 26;
+
 /// A pinhole camera: `u = fx·x/z + cx`, `v = fy·y/z + cy`, for images of `width × height`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PinholeCamera {
@@ -24,7 +29,7 @@ pub struct PinholeCamera {
 impl PinholeCamera {
     /// A validated camera. Focal lengths must be positive and finite, the principal point finite
     /// and inside the image (allowing a margin of one image size, as strongly off-centre crops
-    /// exist), the image at least 8×8 pixels.
+    /// exist), the image at least 8×8 and at most [`MAX_PIXELS`] pixels.
     pub fn new(fx: f64, fy: f64, cx: f64, cy: f64, width: usize, height: usize) -> Result<Self> {
         for (name, v) in [("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)] {
             if !v.is_finite() {
@@ -39,6 +44,11 @@ impl PinholeCamera {
         if width < 8 || height < 8 {
             return Err(Error::calibration(format!(
                 "camera image size must be at least 8x8 pixels, got {width}x{height}"
+            )));
+        }
+        if width.checked_mul(height).is_none_or(|n| n > MAX_PIXELS) {
+            return Err(Error::calibration(format!(
+                "camera image size {width}x{height} is more than {MAX_PIXELS} pixels; is it in pixels?"
             )));
         }
         let (w, h) = (width as f64, height as f64);
@@ -74,7 +84,7 @@ impl PinholeCamera {
     /// The camera after cropping the image to the window starting at pixel `(x0, y0)` of size
     /// `width × height`.
     pub fn cropped(&self, x0: usize, y0: usize, width: usize, height: usize) -> Result<PinholeCamera> {
-        if x0 + width > self.width || y0 + height > self.height {
+        if x0.checked_add(width).is_none_or(|r| r > self.width) || y0.checked_add(height).is_none_or(|b| b > self.height) {
             return Err(Error::input(format!(
                 "crop window {width}x{height} at ({x0}, {y0}) exceeds the {}x{} image",
                 self.width, self.height
@@ -197,5 +207,10 @@ mod tests {
         assert!(PinholeCamera::new(100.0, 100.0, 1e6, 1.0, 64, 64).is_err());
         assert!(PinholeCamera::new(100.0, 100.0, 32.0, 32.0, 4, 64).is_err());
         assert!(matches!(kitti().check_image_size(1242, 375), Err(Error::Calibration(_))));
+        // Absurd sizes are errors before anything is allocated for them.
+        assert!(PinholeCamera::new(500.0, 500.0, 4000.0, 4000.0, 8192, 8192).is_ok());
+        assert!(matches!(PinholeCamera::new(500.0, 500.0, 4000.0, 4000.0, 8193, 8192), Err(Error::Calibration(_))));
+        assert!(matches!(PinholeCamera::new(500.0, 500.0, 1.0, 1.0, usize::MAX, 3 << 20), Err(Error::Calibration(_))));
+        assert!(kitti().cropped(usize::MAX, 0, 2, 10).is_err());
     }
 }

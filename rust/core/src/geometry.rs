@@ -22,6 +22,12 @@ pub type Matrix7 = SMatrix<f64, 7, 7>;
 /// Below this angle the trigonometric coefficients switch to their Taylor series.
 const SMALL_ANGLE: f64 = 1e-4;
 
+/// How far a matrix given as a rotation may be from orthonormal (`max |RᵀR − I|`): poses read
+/// from text files carry a few digits, and priors computed in single precision drift. Every
+/// place that accepts a rotation (the core, and the Python checks of a prior's output) uses
+/// this one tolerance.
+pub const ROTATION_TOLERANCE: f64 = 1e-4;
+
 /// The skew-symmetric matrix `[v]×` with `[v]× u = v × u`.
 pub fn hat(v: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
@@ -62,21 +68,27 @@ impl So3 {
     }
 
     /// A rotation from a 3×3 matrix. The matrix must be orthonormal with determinant +1 to within
-    /// `1e-5` (poses read from text files carry a few digits); it is re-orthonormalized.
+    /// [`ROTATION_TOLERANCE`]; it is replaced by the nearest rotation.
     pub fn from_matrix(r: &Matrix3<f64>) -> Result<Self> {
         if r.iter().any(|x| !x.is_finite()) {
             return Err(Error::input("rotation matrix contains NaN or infinity"));
         }
         let err = (r.transpose() * r - Matrix3::identity()).abs().max();
-        if err > 1e-5 || r.determinant() < 0.0 {
+        if !(err <= ROTATION_TOLERANCE) || r.determinant() < 0.0 {
             return Err(Error::input(format!(
                 "matrix is not a rotation (|RᵀR − I| = {err:.2e}, det = {:.4}); pass an orthonormal \
                  rotation with determinant +1",
                 r.determinant()
             )));
         }
-        let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(*r));
-        Ok(So3 { q })
+        // The nearest rotation in the Frobenius norm, U Vᵀ of the SVD R = U Σ Vᵀ (the polar
+        // factor), not a quaternion read off a slightly skewed matrix.
+        let svd = r.svd(true, true);
+        let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+            return Err(Error::numerical("SVD of a rotation matrix failed"));
+        };
+        let nearest = nalgebra::Rotation3::from_matrix_unchecked(u * v_t);
+        Ok(So3 { q: UnitQuaternion::from_rotation_matrix(&nearest) })
     }
 
     /// Exponential map: the rotation by angle |ω| about axis ω/|ω|.
@@ -675,5 +687,17 @@ mod tests {
         let t = Se3::exp(&Vector6::new(1.0, 2.0, 3.0, 0.3, -0.2, 0.1));
         let back = Se3::from_matrix(&t.matrix()).unwrap();
         assert!((back.matrix() - t.matrix()).abs().max() < 1e-12);
+    }
+
+    #[test]
+    fn nearly_orthonormal_matrices_become_the_nearest_rotation() {
+        let exact = So3::exp(&Vector3::new(0.4, -1.1, 0.7)).matrix();
+        // A symmetric stretch keeps the nearest rotation exactly `exact`.
+        let stretch = |e: f64| exact * Matrix3::from_diagonal(&Vector3::new(1.0 + e, 1.0 - e, 1.0 + 0.5 * e));
+        let inside = stretch(0.4 * ROTATION_TOLERANCE);
+        let r = So3::from_matrix(&inside).unwrap().matrix();
+        assert!((r - exact).abs().max() < 1e-12, "{:e}", (r - exact).abs().max());
+        assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-14);
+        assert!(So3::from_matrix(&stretch(0.6 * ROTATION_TOLERANCE)).is_err());
     }
 }

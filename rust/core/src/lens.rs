@@ -16,7 +16,7 @@
 use nalgebra::{Matrix2, Vector2};
 use rayon::prelude::*;
 
-use crate::camera::PinholeCamera;
+use crate::camera::{PinholeCamera, MAX_PIXELS};
 use crate::error::{Error, Result};
 use crate::image::Image;
 
@@ -215,9 +215,6 @@ pub enum Rectification {
     /// A given pinhole camera; pixels that fall outside the stored image repeat its border.
     Camera(PinholeCamera),
 }
-
-/// The largest rectified image (pixels): the map takes 8 bytes per pixel.
-const MAX_PIXELS: usize = 1 << 26;
 
 /// Resamples distorted frames into a pinhole camera (bilinear; the map is computed once).
 #[derive(Debug, Clone)]

@@ -88,6 +88,17 @@ pub struct TrajectoryEntry {
     pub from_initializer: bool,
 }
 
+/// One keyframe of [`Odometry::keyframes`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframeEntry {
+    pub id: usize,
+    /// Index of the input frame it was made from.
+    pub frame_index: usize,
+    pub timestamp: f64,
+    /// Camera-to-world pose `T_wc`.
+    pub pose: Se3,
+}
+
 /// The result of [`Odometry::track`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameResult {
@@ -172,6 +183,9 @@ pub struct Odometry {
     solver: ReducedSolver,
     cost: RobustCost,
     photometric: Option<PhotometricCalibration>,
+    /// Fault injection for the tests: the next tracking-reference build fails.
+    #[cfg(test)]
+    fail_next_reference: bool,
 }
 
 impl Odometry {
@@ -193,10 +207,15 @@ impl Odometry {
         } else {
             None
         };
+        Ok(Self::with_pool(camera, settings, pool))
+    }
+
+    /// A fresh odometry from validated settings, on the given worker pool.
+    fn with_pool(camera: PinholeCamera, settings: Settings, pool: Option<rayon::ThreadPool>) -> Self {
         let cost = RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c };
         let mut window = Window::new(camera);
         window.optimize_intrinsics = settings.optimize_intrinsics;
-        Ok(Odometry {
+        Odometry {
             map: PointMap::new(settings.map_max_points),
             solver: ReducedSolver::new(SolverChoice::Auto, settings.sparse_min_keyframes),
             settings,
@@ -229,7 +248,9 @@ impl Odometry {
             timings: StageTimings::default(),
             cost,
             photometric: None,
-        })
+            #[cfg(test)]
+            fail_next_reference: false,
+        }
     }
 
     /// Use a photometric calibration (inverse response and vignette) on every frame from now
@@ -279,18 +300,19 @@ impl Odometry {
     }
 
     /// Forget everything: the next frame starts a new initialization (segment numbering and
-    /// statistics restart too).
+    /// statistics restart too). The worker pool and the photometric calibration are kept.
     pub fn reset(&mut self) {
         let photometric = self.photometric.take();
-        let fresh = Odometry::new(self.camera, self.settings.clone()).expect("settings were valid");
-        *self = fresh;
+        let pool = self.pool.take();
+        *self = Self::with_pool(self.camera, self.settings.clone(), pool);
         self.photometric = photometric;
     }
 
-    /// Track one frame. `exposure` is the exposure time when known; `prior` is a relative pose
-    /// `T_{t,t−1}` from a pose prior (in the prior's own translation unit: it is rescaled).
-    pub fn track(&mut self, image: &Image, timestamp: f64, exposure: Option<f64>, prior: Option<Se3>) -> Result<FrameResult> {
-        self.camera.check_image_size(image.width, image.height)?;
+    /// Check a frame's size, timestamp and exposure as [`Self::track`] would, without tracking
+    /// it: callers that do work per frame before tracking (e.g. run a pose prior) refuse a bad
+    /// frame first.
+    pub fn check_frame(&self, width: usize, height: usize, timestamp: f64, exposure: Option<f64>) -> Result<()> {
+        self.camera.check_image_size(width, height)?;
         if !timestamp.is_finite() {
             return Err(Error::input(format!("timestamp must be finite, got {timestamp}")));
         }
@@ -302,16 +324,28 @@ impl Odometry {
                 )));
             }
         }
-        let exposure = exposure.unwrap_or(1.0);
-        if !(exposure.is_finite() && exposure > 0.0) {
-            return Err(Error::input(format!("exposure must be a positive number, got {exposure}")));
+        if let Some(e) = exposure {
+            if !(e.is_finite() && e > 0.0) {
+                return Err(Error::input(format!("exposure must be a positive number, got {e}")));
+            }
         }
+        Ok(())
+    }
+
+    /// Track one frame. `exposure` is the exposure time when known; `prior` is a relative pose
+    /// `T_{t,t−1}` from a pose prior (in the prior's own translation unit: it is rescaled).
+    ///
+    /// A frame that is refused (an `Err`) leaves the odometry exactly as it was: every check and
+    /// every fallible step runs before any state changes, and what follows cannot fail (a
+    /// breakdown of the map is reported as a `Lost` frame, never as an error).
+    pub fn track(&mut self, image: &Image, timestamp: f64, exposure: Option<f64>, prior: Option<Se3>) -> Result<FrameResult> {
+        self.check_frame(image.width, image.height, timestamp, exposure)?;
+        let exposure = exposure.unwrap_or(1.0);
         if let Some(p) = &prior {
             if p.translation.iter().any(|v| !v.is_finite()) {
                 return Err(Error::input("prior pose contains NaN or infinity"));
             }
         }
-        self.last_timestamp = Some(timestamp);
         let pool = self.pool.take();
         let result = match &pool {
             Some(p) => p.install(|| self.track_frame(image, timestamp, exposure, prior)),
@@ -328,8 +362,10 @@ impl Odometry {
             Some(p) => Arc::new(Pyramid::new(&p.apply(image)?, self.settings.pyramid_levels)),
             None => Arc::new(Pyramid::new(image, self.settings.pyramid_levels)),
         };
+        // Nothing below fails: the frame is now recorded.
         self.timings.pyramid += t0.elapsed().as_secs_f64();
         self.timings.frames += 1;
+        self.last_timestamp = Some(timestamp);
         self.priors.push(prior);
         self.frames.push(FrameRecord {
             index,
@@ -340,17 +376,17 @@ impl Odometry {
             link: PoseLink::None,
             from_initializer: false,
         });
-        match std::mem::replace(&mut self.phase, Phase::Empty) {
+        Ok(match std::mem::replace(&mut self.phase, Phase::Empty) {
             Phase::Empty => {
                 self.start_initializer(index, timestamp, pyramid, exposure);
-                Ok(self.result(index, f64::NAN, 0, 0))
+                self.result(index, f64::NAN, 0, 0)
             }
             Phase::Initializing(init) => self.initialize_frame(init, index, timestamp, pyramid, exposure, prior),
             Phase::Tracking => {
                 self.phase = Phase::Tracking;
                 self.track_against_map(index, timestamp, pyramid, exposure, prior)
             }
-        }
+        })
     }
 
     fn result(&self, index: usize, rmse: f64, hypothesis: usize, tried: usize) -> FrameResult {
@@ -386,7 +422,7 @@ impl Odometry {
         self.timings.initialization += t0.elapsed().as_secs_f64();
     }
 
-    fn initialize_frame(&mut self, mut init: Box<Initializer>, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
+    fn initialize_frame(&mut self, mut init: Box<Initializer>, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> FrameResult {
         let t0 = Instant::now();
         let previous = init.pose;
         let status = init.track(index, &pyramid, exposure, prior);
@@ -402,17 +438,17 @@ impl Odometry {
         match status {
             InitStatus::Initializing => {
                 self.phase = Phase::Initializing(init);
-                Ok(self.result(index, init_rmse(&self.phase), 0, 0))
+                self.result(index, init_rmse(&self.phase), 0, 0)
             }
             InitStatus::Failed => {
                 // Start over from this frame.
                 self.prior_scale.clear();
                 self.start_initializer(index, timestamp, pyramid, exposure);
-                Ok(self.result(index, f64::NAN, 0, 0))
+                self.result(index, f64::NAN, 0, 0)
             }
             InitStatus::Done => {
-                self.initialize_map(&init, index, timestamp, pyramid, exposure)?;
-                Ok(self.result(index, init.last_rmse, 0, 0))
+                self.initialize_map(&init, index, timestamp, pyramid, exposure);
+                self.result(index, init.last_rmse, 0, 0)
             }
         }
     }
@@ -454,7 +490,7 @@ impl Odometry {
 
     /// The initializer is done: its first frame becomes the first keyframe with the
     /// initializer's depths, and the current frame the second.
-    fn initialize_map(&mut self, init: &Initializer, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64) -> Result<()> {
+    fn initialize_map(&mut self, init: &Initializer, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64) {
         let res = init.result();
         let origin = self.segment_origin;
         let first = &init.first;
@@ -559,16 +595,24 @@ impl Odometry {
             last_motion: res.frame_poses.len().checked_sub(2).map_or(last_pose, |j| last_pose * res.frame_poses[j].1.inverse()),
         };
         self.phase = Phase::Tracking;
-        self.make_keyframe(index, timestamp, pyramid, exposure, pose_cw, res.affine)?;
-        Ok(())
+        self.make_keyframe(index, timestamp, pyramid, exposure, pose_cw, res.affine);
     }
 
-    fn track_against_map(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
+    fn track_against_map(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> FrameResult {
         let t0 = Instant::now();
-        let tracker = self.tracker.as_ref().ok_or_else(|| Error::state("no tracking reference (internal)"))?;
+        // The map always has a tracking reference (a keyframe whose reference cannot be built
+        // ends the segment); without one, or if tracking itself refuses the frame, the frame
+        // is lost rather than the call failing.
         let scaled_prior = prior.map(|p| self.prior_scale.apply(&p));
-        let result = tracker.track_next(&pyramid, &self.motion, scaled_prior.as_ref(), self.last_affine, exposure, self.last_rmse)?;
+        let tracked = self
+            .tracker
+            .as_ref()
+            .and_then(|tracker| tracker.track_next(&pyramid, &self.motion, scaled_prior.as_ref(), self.last_affine, exposure, self.last_rmse).ok());
         self.timings.tracking += t0.elapsed().as_secs_f64();
+        let Some(result) = tracked else {
+            self.lose_track(index);
+            return self.result(index, f64::NAN, 0, 0);
+        };
         let a = &result.alignment;
         if crate::diagnostics::enabled() {
             eprintln!(
@@ -578,7 +622,7 @@ impl Odometry {
         }
         if result.lost {
             self.lose_track(index);
-            return Ok(self.result(index, a.rmse[0], result.hypothesis, result.tried));
+            return self.result(index, a.rmse[0], result.hypothesis, result.tried);
         }
         let t_frame_ref = a.pose;
         let motion = t_frame_ref * self.motion.last_to_ref.inverse();
@@ -599,31 +643,21 @@ impl Odometry {
             rec.status = FrameStatus::Tracking;
             rec.link = PoseLink::Keyframe { kf: self.reference, t_frame_kf: t_frame_ref };
         }
-        if self.needs_keyframe(&result) {
-            self.make_keyframe(index, timestamp, pyramid, exposure, pose_cw, a.affine)?;
+        if self.needs_keyframe(&result, exposure) {
+            self.make_keyframe(index, timestamp, pyramid, exposure, pose_cw, a.affine);
         } else {
             let t1 = Instant::now();
             self.trace_candidates(&pyramid, &pose_cw, a.affine, exposure);
             self.timings.tracing += t1.elapsed().as_secs_f64();
         }
-        Ok(self.result(index, a.rmse[0], result.hypothesis, result.tried))
+        self.result(index, a.rmse[0], result.hypothesis, result.tried)
     }
 
     /// DSO's keyframe criterion: weighted optical flow (translation-only and full) and brightness
     /// change relative to the reference, or a tracking RMSE that doubled.
-    fn needs_keyframe(&self, result: &crate::track::TrackResult) -> bool {
-        let s = &self.settings;
-        let a = &result.alignment;
-        let size = (self.camera.width + self.camera.height) as f64;
-        let scale = 1120.0 / size; // weights are given for 640×480
-        let reference = &self.window.keyframes[self.window.keyframes.len() - 1];
-        let transfer = BrightnessTransfer::new(reference.affine, reference.exposure, a.affine, 1.0);
-        let delta = s.keyframe_density
-            * (s.keyframe_translation_weight * scale * a.flow.translation
-                + s.keyframe_flow_weight * scale * a.flow.full
-                + s.keyframe_affine_weight * transfer.scale.ln().abs());
-        let rmse_jump = self.first_rmse.is_some_and(|f| a.rmse[0] > s.keyframe_rmse_factor * f);
-        delta > 1.0 || rmse_jump
+    fn needs_keyframe(&self, result: &crate::track::TrackResult, exposure: f64) -> bool {
+        let Some(reference) = self.window.keyframes.last() else { return true };
+        keyframe_needed(&self.settings, &self.camera, reference, &result.alignment, exposure, self.first_rmse)
     }
 
     /// Tracking failed: report it, keep every earlier pose, and start a new map segment from the
@@ -691,7 +725,7 @@ impl Odometry {
     }
 
     /// Make the frame a keyframe (DSO's `makeKeyFrame`).
-    fn make_keyframe(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, pose_cw: Se3, affine: AffineBrightness) -> Result<()> {
+    fn make_keyframe(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, pose_cw: Se3, affine: AffineBrightness) {
         self.timings.keyframes += 1;
         let t0 = Instant::now();
         self.trace_candidates(&pyramid, &pose_cw, affine, exposure);
@@ -724,7 +758,7 @@ impl Odometry {
                 // The window broke down numerically: treat it as a tracking loss.
                 self.timings.optimization += t3.elapsed().as_secs_f64();
                 self.lose_track(index);
-                return Ok(());
+                return;
             }
         };
         self.update_residual_states(false);
@@ -763,14 +797,19 @@ impl Odometry {
         }
         if report.rmse > limit || !report.rmse.is_finite() {
             self.reset_failed_initialization(index, timestamp, pyramid, exposure);
-            return Ok(());
+            return;
         }
         let t4 = Instant::now();
         for kf in &self.window.keyframes {
             self.keyframe_poses[kf.id] = kf.pose;
         }
         self.remove_outlier_points();
-        self.set_tracking_reference();
+        if !self.set_tracking_reference() {
+            // Later frames could not be tracked against this map: end it now and say so.
+            self.timings.marginalization += t4.elapsed().as_secs_f64();
+            self.lose_track(index);
+            return;
+        }
         self.marginalize_points();
         for kf_id in to_marginalize {
             self.marginalize_keyframe(kf_id);
@@ -781,7 +820,6 @@ impl Odometry {
         // The tracked pose of the new keyframe is its window estimate now.
         self.last_pose_cw = self.window.keyframe(id).map(|k| k.pose);
         self.timings.keyframe_other += t5.elapsed().as_secs_f64();
-        Ok(())
     }
 
     /// The window RMSE check failed: drop the young map (its frames lose their poses) and start
@@ -947,9 +985,10 @@ impl Odometry {
     }
 
     /// The newest keyframe becomes the tracking reference, with every active point projected
-    /// into it.
-    fn set_tracking_reference(&mut self) {
-        let Some(newest) = self.window.keyframes.last() else { return };
+    /// into it. Returns false (and leaves the previous reference in place) when it cannot be
+    /// built.
+    fn set_tracking_reference(&mut self) -> bool {
+        let Some(newest) = self.window.keyframes.last() else { return false };
         let mut samples = Vec::with_capacity(self.window.points.len());
         for p in &self.window.points {
             let Some(host) = self.window.keyframe(p.host) else { continue };
@@ -961,19 +1000,20 @@ impl Odometry {
                 }
             }
         }
-        match TrackingReference::new(&newest.pyramid, &self.camera, &samples, newest.affine, newest.exposure, &self.cost) {
-            Ok(reference) => {
-                self.tracker = Some(FrameTracker::new(&self.settings, reference));
-                let old_ref = self.keyframe_poses[self.reference];
-                // Re-express the motion history relative to the new reference.
-                let last_w = self.motion.last_to_ref * old_ref;
-                self.motion.last_to_ref = last_w * newest.pose.inverse();
-                self.reference = newest.id;
-                self.last_affine = newest.affine;
-                self.first_rmse = None;
-            }
-            Err(_) => self.tracker = None,
-        }
+        let built = TrackingReference::new(&newest.pyramid, &self.camera, &samples, newest.affine, newest.exposure, &self.cost);
+        #[cfg(test)]
+        let built = if std::mem::take(&mut self.fail_next_reference) { Err(Error::numerical("injected")) } else { built };
+        let Ok(reference) = built else { return false };
+        let newest = self.window.keyframes.last().expect("checked above");
+        self.tracker = Some(FrameTracker::new(&self.settings, reference));
+        let old_ref = self.keyframe_poses[self.reference];
+        // Re-express the motion history relative to the new reference.
+        let last_w = self.motion.last_to_ref * old_ref;
+        self.motion.last_to_ref = last_w * newest.pose.inverse();
+        self.reference = newest.id;
+        self.last_affine = newest.affine;
+        self.first_rmse = None;
+        true
     }
 
     /// Points that left the newest keyframe's view, or whose host is about to go, are
@@ -1176,13 +1216,15 @@ impl Odometry {
             .collect()
     }
 
-    /// Keyframes so far: `(id, frame index, camera-to-world pose)`.
-    pub fn keyframes(&self) -> Vec<(usize, usize, Se3)> {
+    /// Keyframes so far (those of abandoned initializations excluded), with their latest poses.
+    pub fn keyframes(&self) -> Vec<KeyframeEntry> {
         self.keyframe_poses
             .iter()
             .enumerate()
-            .filter(|(id, _)| self.frames[self.keyframe_frames[*id]].is_keyframe)
-            .map(|(id, t)| (id, self.keyframe_frames[id], t.inverse()))
+            .filter_map(|(id, t)| {
+                let rec = &self.frames[self.keyframe_frames[id]];
+                rec.is_keyframe.then(|| KeyframeEntry { id, frame_index: rec.index, timestamp: rec.timestamp, pose: t.inverse() })
+            })
             .collect()
     }
 
@@ -1220,6 +1262,22 @@ impl Odometry {
     pub fn map_point_count(&self) -> usize {
         self.map.len()
     }
+}
+
+/// DSO's keyframe criterion for a frame tracked against `reference`: the weighted mean-square
+/// optical flow (translation-only and full) and the brightness change `|ln(e^{a_f − a_r} t_f /
+/// t_r)|` (with the exposure times `t`) exceed 1, or the tracking RMSE doubled against the first
+/// frame tracked on this reference.
+fn keyframe_needed(s: &Settings, camera: &PinholeCamera, reference: &Keyframe, a: &crate::track::Alignment, exposure: f64, first_rmse: Option<f64>) -> bool {
+    let size = (camera.width + camera.height) as f64;
+    let scale = 1120.0 / size; // weights are given for 640×480
+    let transfer = BrightnessTransfer::new(reference.affine, reference.exposure, a.affine, exposure);
+    let delta = s.keyframe_density
+        * (s.keyframe_translation_weight * scale * a.flow.translation
+            + s.keyframe_flow_weight * scale * a.flow.full
+            + s.keyframe_affine_weight * transfer.scale.ln().abs());
+    let rmse_jump = first_rmse.is_some_and(|f| a.rmse[0] > s.keyframe_rmse_factor * f);
+    delta > 1.0 || rmse_jump
 }
 
 fn init_rmse(phase: &Phase) -> f64 {

@@ -96,8 +96,270 @@ fn a_blackout_is_lost_and_tracking_recovers() {
     assert_eq!(statuses[18], FrameStatus::Lost, "{statuses:?}");
     assert!(statuses[..18].iter().filter(|s| **s == FrameStatus::Tracking).count() > 5);
     assert!(statuses[21..].contains(&FrameStatus::Reinitialized), "{statuses:?}");
+    assert_eq!(odo.lost_events(), 1, "{statuses:?}");
     // Poses tracked before the blackout are kept.
     let traj = odo.trajectory();
     assert!(traj[10].pose.is_some() && traj[17].pose.is_some());
     assert!(traj[30].segment > traj[10].segment);
+    // Both map segments are accurate on their own (each has its own frame and scale).
+    let gts: Vec<Se3> = (0..40).map(gt_pose).collect();
+    for segment in [traj[10].segment, traj[39].segment] {
+        let frames: Vec<usize> = traj.iter().filter(|e| e.segment == segment && e.pose.is_some()).map(|e| e.index).collect();
+        assert!(frames.len() >= 8, "segment {segment}: {frames:?}");
+        let (rot, trans) = relative_pose_errors(&traj, &gts, &frames);
+        assert!(rot < 0.3 && trans < 0.05, "segment {segment}: rotation {rot}°, position {trans} m");
+    }
+}
+
+/// Largest rotation (degrees) and position error (m, after fitting the scale) of the frames'
+/// poses relative to the first of them.
+fn relative_pose_errors(traj: &[TrajectoryEntry], gts: &[Se3], frames: &[usize]) -> (f64, f64) {
+    let pose = |i: usize| traj[i].pose.expect("posed");
+    let f0 = frames[0];
+    let (mut num, mut den) = (0.0, 0.0);
+    for &i in frames {
+        let e = (pose(f0).inverse() * pose(i)).translation;
+        let g = (gts[f0] * gts[i].inverse()).translation;
+        num += e.dot(&g);
+        den += e.norm_squared();
+    }
+    let scale = if den > 0.0 { num / den } else { 1.0 };
+    let (mut rot, mut trans) = (0.0f64, 0.0f64);
+    for &i in frames {
+        let e = pose(f0).inverse() * pose(i);
+        let g = gts[f0] * gts[i].inverse();
+        rot = rot.max((e.rotation * g.rotation.inverse()).angle().to_degrees());
+        trans = trans.max((e.translation * scale - g.translation).norm());
+    }
+    (rot, trans)
+}
+
+fn run_with_exposure(frames: usize, exposure: f64) -> Odometry {
+    let cam = camera();
+    let mut odo = Odometry::new(cam, Settings::default()).unwrap();
+    for i in 0..frames {
+        let (img, _) = render_corridor(&cam, &gt_pose(i), 1.0);
+        odo.track(&img, i as f64 * 0.1, Some(exposure), None).unwrap();
+    }
+    odo
+}
+
+fn keyframe_indices(odo: &Odometry) -> Vec<usize> {
+    odo.trajectory().iter().filter(|e| e.is_keyframe).map(|e| e.index).collect()
+}
+
+#[test]
+fn a_constant_exposure_does_not_change_the_keyframes() {
+    // Exposure times come in any unit (TUM monoVO gives milliseconds): only their ratios
+    // between frames mean something.
+    let reference = keyframe_indices(&run_with_exposure(30, 1.0));
+    assert!(reference.len() >= 4 && reference.len() < 25, "keyframes {reference:?}");
+    for exposure in [10.0, 1000.0] {
+        assert_eq!(keyframe_indices(&run_with_exposure(30, exposure)), reference, "exposure {exposure}");
+    }
+}
+
+fn still_alignment() -> crate::track::Alignment {
+    crate::track::Alignment {
+        pose: Se3::identity(),
+        affine: AffineBrightness::default(),
+        rmse: [4.0; 5],
+        iterations: [0; 5],
+        points: [1000; 5],
+        saturated_fraction: 0.0,
+        flow: crate::track::FlowIndicators { full: 0.0, translation: 0.0, rotation: 0.0 },
+        aborted: false,
+    }
+}
+
+#[test]
+fn keyframe_criterion_weighs_flow_brightness_and_rmse() {
+    let cam = camera();
+    let s = Settings::default();
+    let pyramid = Arc::new(Pyramid::new(&render_corridor(&cam, &Se3::identity(), 1.0).0, 5));
+    let reference = |exposure: f64, affine: AffineBrightness| Keyframe::new(0, 0, 0.0, pyramid.clone(), exposure, Se3::identity(), affine);
+    let kf = reference(10.0, AffineBrightness::default());
+    let still = still_alignment();
+    assert!(!keyframe_needed(&s, &cam, &kf, &still, 10.0, Some(4.0)));
+    // Weights at 640×480 scale: translational flow 0.04·(w+h) px … (here w+h = 736).
+    let scale = 1120.0 / 736.0;
+    let mut a = still.clone();
+    a.flow.translation = 0.98 / (s.keyframe_translation_weight * scale);
+    assert!(!keyframe_needed(&s, &cam, &kf, &a, 10.0, None));
+    a.flow.translation = 1.02 / (s.keyframe_translation_weight * scale);
+    assert!(keyframe_needed(&s, &cam, &kf, &a, 10.0, None));
+    // … full flow 0.02·(w+h) …
+    let mut a = still.clone();
+    a.flow.full = 1.02 / (s.keyframe_flow_weight * scale);
+    assert!(keyframe_needed(&s, &cam, &kf, &a, 10.0, None));
+    // … and the brightness change, exposure included: twice the exposure explained by the affine
+    // a is no change; the same exposure with a changed by ln 2 is (2 · ln 2 > 1).
+    let mut a = still.clone();
+    a.affine = AffineBrightness::new(-(2.0f64).ln(), 0.0);
+    assert!(!keyframe_needed(&s, &cam, &kf, &a, 20.0, None));
+    assert!(keyframe_needed(&s, &cam, &kf, &a, 10.0, None));
+    // A tracking RMSE that doubled against the first frame on this reference.
+    let mut a = still.clone();
+    a.rmse[0] = 8.1;
+    assert!(keyframe_needed(&s, &cam, &kf, &a, 10.0, Some(4.0)));
+    assert!(!keyframe_needed(&s, &cam, &kf, &a, 10.0, Some(4.1)));
+}
+
+/// An odometry holding a rendered window of `n` keyframes, each with `created` points recorded.
+fn odometry_with_window(n: usize) -> Odometry {
+    let sc = crate::testing::corridor_window(n, 200, 0.0, 0.0, 0.0, 3);
+    let mut odo = Odometry::new(sc.window.camera, Settings::default()).unwrap();
+    for (i, kf) in sc.window.keyframes.iter().enumerate() {
+        odo.new_keyframe_id(i, kf.pose);
+    }
+    odo.window = sc.window;
+    for kf in &odo.window.keyframes {
+        odo.keyframe_stats[kf.id].points_created = odo.window.points.iter().filter(|p| p.host == kf.id).count();
+    }
+    odo
+}
+
+/// A pose one step further along the window's path than its newest keyframe.
+fn next_pose(odo: &Odometry) -> Se3 {
+    let k = &odo.window.keyframes;
+    let (a, b) = (k[k.len() - 2].pose, k[k.len() - 1].pose);
+    (b * a.inverse()) * b
+}
+
+#[test]
+fn marginalization_flags_a_full_window_once_and_never_the_newest() {
+    let s = Settings::default();
+    // Below the maximum with every keyframe well observed: nothing goes.
+    let odo = odometry_with_window(s.window_max_keyframes - 1);
+    assert!(odo.flag_keyframes_for_marginalization(&next_pose(&odo), AffineBrightness::default(), 1.0).is_empty());
+    // A full window: exactly one, not the newest, chosen by DSO's distance score.
+    let odo = odometry_with_window(s.window_max_keyframes);
+    let flagged = odo.flag_keyframes_for_marginalization(&next_pose(&odo), AffineBrightness::default(), 1.0);
+    assert_eq!(flagged.len(), 1, "{flagged:?}");
+    let newest = odo.window.keyframes.last().unwrap().id;
+    assert_ne!(flagged[0], newest);
+    // On a path of evenly spaced keyframes the score is largest far from the new frame: the
+    // oldest ones.
+    assert!(flagged[0] <= 1, "flagged {flagged:?}");
+}
+
+#[test]
+fn marginalization_flags_keyframes_that_lost_their_points_or_their_light() {
+    let s = Settings::default();
+    let mut odo = odometry_with_window(s.window_max_keyframes - 1);
+    // Keyframe 2 keeps fewer than 5 % of the points it created.
+    odo.keyframe_stats[2].points_created = 100 * odo.window.points.iter().filter(|p| p.host == 2).count().max(1);
+    // Keyframe 1 saw the scene e^{-1} as bright as the new frame will: |ln(e^{Δa})| = 1 > 0.7.
+    odo.window.keyframes[1].affine = AffineBrightness::new(-1.0, 0.0);
+    let flagged = odo.flag_keyframes_for_marginalization(&next_pose(&odo), AffineBrightness::default(), 1.0);
+    assert_eq!(flagged, vec![1, 2]);
+    // No reason when keyframe 1's exposure time was as much longer (e^{a}·t is the same).
+    odo.window.keyframes[1].exposure = (1.0f64).exp();
+    let flagged = odo.flag_keyframes_for_marginalization(&next_pose(&odo), AffineBrightness::default(), 1.0);
+    assert_eq!(flagged, vec![2]);
+    // Never below the minimum window: with every keyframe starved, enough stay.
+    for id in 0..odo.keyframe_stats.len() {
+        odo.keyframe_stats[id].points_created = 1_000_000;
+    }
+    let flagged = odo.flag_keyframes_for_marginalization(&next_pose(&odo), AffineBrightness::default(), 1.0);
+    assert_eq!(odo.window.keyframes.len() + 1 - flagged.len(), s.window_min_keyframes, "{flagged:?}");
+    assert!(!flagged.contains(&odo.window.keyframes.last().unwrap().id));
+}
+
+#[test]
+fn a_reference_that_cannot_be_built_loses_the_frame_and_tracking_recovers() {
+    // Fault injection: the tracking reference of the next keyframe fails to build. The frame is
+    // reported lost (not an error), later frames start a new map, and the odometry's frame
+    // records stay one per accepted frame.
+    let cam = camera();
+    let mut odo = Odometry::new(cam, Settings::default()).unwrap();
+    let mut statuses = Vec::new();
+    for i in 0..45 {
+        if i == 20 {
+            odo.fail_next_reference = true;
+        }
+        let (img, _) = render_corridor(&cam, &gt_pose(i), 1.0);
+        let r = odo.track(&img, i as f64 * 0.1, None, None).expect("a frame is never refused for an internal failure");
+        assert_eq!(r.index, i);
+        statuses.push(r.status);
+    }
+    assert_eq!(odo.frame_count(), 45);
+    let lost = statuses.iter().position(|s| *s == FrameStatus::Lost).expect("the failure ends the map");
+    assert!(lost >= 20 && odo.trajectory()[lost].is_keyframe, "{statuses:?}");
+    assert_eq!(odo.lost_events(), 1);
+    assert!(statuses[lost + 1..].contains(&FrameStatus::Reinitialized), "{statuses:?}");
+    assert_eq!(*statuses.last().unwrap(), FrameStatus::Tracking, "{statuses:?}");
+}
+
+#[test]
+fn a_refused_frame_changes_nothing() {
+    let cam = camera();
+    let mut odo = Odometry::new(cam, Settings::default()).unwrap();
+    let mut twin = Odometry::new(cam, Settings::default()).unwrap();
+    for i in 0..16 {
+        let (img, _) = render_corridor(&cam, &gt_pose(i), 1.0);
+        odo.track(&img, i as f64 * 0.1, None, None).unwrap();
+        twin.track(&img, i as f64 * 0.1, None, None).unwrap();
+        // Refused frames in between: a repeated timestamp, a wrong size, a bad exposure.
+        assert!(odo.track(&img, i as f64 * 0.1, None, None).is_err());
+        assert!(odo.track(&Image::from_fn(64, 64, |_, _| 0.0), 100.0 + i as f64, None, None).is_err());
+        assert!(odo.track(&img, 100.0 + i as f64, Some(f64::NAN), None).is_err());
+        assert_eq!(odo.frame_count(), i + 1);
+    }
+    let poses = |o: &Odometry| o.trajectory().iter().map(|e| e.pose.map(|p| p.matrix())).collect::<Vec<_>>();
+    assert_eq!(poses(&odo), poses(&twin));
+}
+
+#[test]
+fn map_points_lie_on_the_corridor_walls() {
+    let (odo, gts) = run(36, Settings::default());
+    // World = frame 0's camera (the first keyframe), up to scale: fit it on the trajectory.
+    let traj = odo.trajectory();
+    let (mut num, mut den) = (0.0, 0.0);
+    for (e, g) in traj.iter().zip(&gts) {
+        if let Some(p) = e.pose {
+            let (pe, pg) = (p.translation, g.inverse().translation);
+            num += pe.dot(&pg);
+            den += pe.norm_squared();
+        }
+    }
+    let scale = num / den;
+    let cloud = odo.point_cloud(false);
+    assert!(cloud.len() > 300, "{} map points", cloud.len());
+    // Distance of each (scaled) point to the nearest surface of the corridor.
+    let mut dist: Vec<f64> = cloud
+        .iter()
+        .map(|m| {
+            let p = Vector3::new(m.position[0], m.position[1], m.position[2]) * scale;
+            [(p.y - 1.5).abs(), (p.y + 2.5).abs(), (p.x + 3.0).abs(), (p.x - 3.0).abs(), (p.z - 40.0).abs()]
+                .into_iter()
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    dist.sort_by(|a, b| a.total_cmp(b));
+    let q = |f: f64| dist[((dist.len() - 1) as f64 * f) as usize];
+    assert!(q(0.5) < 0.05 && q(0.9) < 0.3, "median {:.3} m, 90 % {:.3} m", q(0.5), q(0.9));
+    assert!(cloud.iter().all(|m| (0.0..=255.0).contains(&m.intensity)));
+}
+
+#[test]
+fn the_map_cap_drops_the_oldest_points() {
+    let cam = camera();
+    let patch = crate::residual::HostPatch::new(Pyramid::new(&render_corridor(&cam, &Se3::identity(), 1.0).0, 1).level(0), 200.0, 150.0, &PATTERN8, &RobustCost::default()).unwrap();
+    let mut map = PointMap::new(3);
+    let pose = Se3::new(So3::exp(&Vector3::new(0.1, 0.2, -0.1)), Vector3::new(1.0, -2.0, 0.5));
+    for k in 0..5 {
+        let mut p = WindowPoint::new(k, patch.clone(), 0.5);
+        p.host = k;
+        map.add(&p, &pose, &cam, 0);
+    }
+    // Invalid depths are not added.
+    map.add(&WindowPoint::new(9, patch.clone(), 0.0), &pose, &cam, 0);
+    map.add(&WindowPoint::new(9, patch.clone(), f64::NAN), &pose, &cam, 0);
+    assert_eq!(map.iter().map(|m| m.keyframe).collect::<Vec<_>>(), vec![2, 3, 4]);
+    // Positions: the host pixel back-projected at depth 1/ρ, mapped to the world.
+    let m = map.iter().next().unwrap();
+    let back = pose.transform(&Vector3::new(m.position[0], m.position[1], m.position[2]));
+    let uv = cam.project(&back).unwrap();
+    assert!((uv.x - 200.0).abs() < 1e-9 && (uv.y - 150.0).abs() < 1e-9 && (back.z - 2.0).abs() < 1e-9, "{uv:?} z {}", back.z);
 }

@@ -367,9 +367,13 @@ pub fn marginalize_keyframe(window: &mut Window, id: usize, options: &WindowOpti
     for p in &mut window.points {
         p.residuals.retain(|r| r.target != id);
     }
-    // The frame's own priors (affine, anchor) become part of the marginalization prior.
+    // The frame's affine priors become part of the marginalization prior. Its anchor does not:
+    // the anchor only fixes the gauge while the frame is in the window (the solver projects the
+    // gauge out afterwards). Folded in, its weight would condition the prior on this frame's
+    // pose instead of marginalizing it, with entries ~1e8 beside ~1 costing eight digits before
+    // `sanitize` projected the gauge out again.
     let mut own = FrameSystem::new(window.keyframes.len(), window.optimize_intrinsics);
-    add_frame_priors(window, &mut own, options, Some(fi));
+    add_frame_priors(window, &mut own, options, Some(fi), false);
     let mut prior = std::mem::take(&mut window.prior);
     prior.absorb(window, &own);
     prior.marginalize_frame(id, &options.scales);

@@ -75,9 +75,9 @@ pub struct OptimizationReport {
     pub used_sparse: bool,
 }
 
-/// Add the per-frame priors: weak affine priors toward 0 on every keyframe and the strong pose
-/// prior of an anchored keyframe. With `only`, just that keyframe's.
-pub(crate) fn add_frame_priors(window: &Window, sys: &mut FrameSystem, options: &WindowOptions, only: Option<usize>) {
+/// Add the per-frame priors: weak affine priors toward 0 on every keyframe and, with `anchor`,
+/// the strong pose prior of an anchored keyframe. With `only`, just that keyframe's.
+pub(crate) fn add_frame_priors(window: &Window, sys: &mut FrameSystem, options: &WindowOptions, only: Option<usize>, anchor: bool) {
     for (i, kf) in window.keyframes.iter().enumerate() {
         if only.is_some_and(|o| o != i) {
             continue;
@@ -88,7 +88,7 @@ pub(crate) fn add_frame_priors(window: &Window, sys: &mut FrameSystem, options: 
         h[(7, 7)] = options.affine_prior_b;
         g[6] = options.affine_prior_a * kf.affine.a;
         g[7] = options.affine_prior_b * kf.affine.b;
-        if kf.anchored {
+        if anchor && kf.anchored {
             let d: Vector6<f64> = (kf.pose * kf.pose_fej.inverse()).log();
             for k in 0..6 {
                 h[(k, k)] += options.anchor_prior;
@@ -192,7 +192,7 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
         let mut small_step = false;
         for _attempt in 0..6 {
             let mut sys = reduce(&lin, lambda, options.parallel);
-            add_frame_priors(window, &mut sys, options, None);
+            add_frame_priors(window, &mut sys, options, None, true);
             window.prior.add_to(window, &mut sys);
             for i in 0..sys.frames {
                 let mut b = sys.block(i, i);

@@ -49,7 +49,7 @@ fn schur_solution_equals_full_dense_solution() {
         let lin = linearize(w, &opts);
         let lambda = 1e-3;
         let mut priors = FrameSystem::new(w.keyframes.len(), false);
-        add_frame_priors(w, &mut priors, &opts, None);
+        add_frame_priors(w, &mut priors, &opts, None, true);
         let (hp, gp) = priors.to_dense();
         // Reduced path.
         let mut red = reduce(&lin, lambda, true);
@@ -78,7 +78,7 @@ fn sparse_and_dense_reduced_solves_agree() {
     let opts = options();
     let lin = linearize(w, &opts);
     let mut sys = reduce(&lin, 1e-3, true);
-    add_frame_priors(w, &mut sys, &opts, None);
+    add_frame_priors(w, &mut sys, &opts, None, true);
     let scales = ConditioningScales::default().diagonal(w.keyframes.len(), false);
     let mut dense = ReducedSolver::new(SolverChoice::Dense, 0);
     let mut sparse = ReducedSolver::new(SolverChoice::Sparse, 0);
@@ -280,4 +280,40 @@ fn without_fej_marginalization_makes_the_gauge_observable() {
         })
         .fold(0.0f64, f64::max);
     assert!(leak > 1e-6, "expected the gauge to leak without FEJ, got {leak:e}");
+}
+
+#[test]
+fn the_anchor_leaves_no_trace_in_the_marginalization_prior() {
+    // The anchor holds the first keyframe while it is in the window; when that keyframe is
+    // marginalized, the prior must be what its photometric and affine information gives, the
+    // same as for a keyframe without an anchor (folding the 1e8 weight in would condition on the
+    // frame instead of marginalizing it).
+    let sc = corridor_window(5, 300, 0.0, 0.0, 0.0, 9);
+    let opts = options();
+    assert!(opts.anchor_prior >= 1e8 && sc.window.keyframes[0].anchored);
+    let marginalized = |anchored: bool| {
+        let mut w = sc.window.clone();
+        w.keyframes[0].anchored = anchored;
+        for p in &mut w.points {
+            p.idepth_hessian = 1e9;
+        }
+        let idx: Vec<usize> = (0..w.points.len()).step_by(4).collect();
+        marginalize_points_raw(&mut w, &idx, &opts);
+        let first = w.keyframes[0].id;
+        marginalize_keyframe(&mut w, first, &opts, 50.0);
+        w
+    };
+    let (with, without) = (marginalized(true), marginalized(false));
+    let (a, b) = (&with.prior, &without.prior);
+    assert_eq!(a.ids, b.ids);
+    let n = a.h.nrows();
+    let s = ConditioningScales::default().diagonal(with.keyframes.len(), false);
+    let cond = |h: &DMatrix<f64>| DMatrix::from_fn(n, n, |i, j| s[i] * h[(i, j)] * s[j]);
+    let (ha, hb) = (cond(&a.h), cond(&b.h));
+    let scale = hb.amax();
+    assert!(scale > 0.0);
+    let diff = (&ha - &hb).amax();
+    assert!(diff <= 1e-9 * scale, "information differs by {diff:e} (largest entry {scale:e})");
+    let (ba, bb) = (a.b.component_mul(&s), b.b.component_mul(&s));
+    assert!((&ba - &bb).amax() <= 1e-9 * bb.amax().max(1e-12), "{ba} vs {bb}");
 }
