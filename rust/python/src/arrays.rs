@@ -37,7 +37,13 @@ pub fn image_from_py(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Image> {
     } else if let Ok(a) = obj.extract::<PyReadonlyArray2<f32>>() {
         a.as_array().iter().copied().collect()
     } else if let Ok(a) = obj.extract::<PyReadonlyArray2<f64>>() {
-        a.as_array().iter().map(|&v| v as f32).collect()
+        let a = a.as_array();
+        if a.iter().any(|v| v.is_finite() && v.abs() > f32::MAX as f64) {
+            return Err(InvalidInput::new_err(format!(
+                "{what} has values beyond the float32 range; intensities are in 0..255 units"
+            )));
+        }
+        a.iter().map(|&v| v as f32).collect()
     } else if let Ok(a) = obj.extract::<PyReadonlyArray2<u16>>() {
         a.as_array().iter().map(|&v| v as f32 / 257.0).collect()
     } else {

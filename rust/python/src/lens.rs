@@ -8,7 +8,7 @@ use pyo3::types::PyTuple;
 
 use crate::arrays::{image_from_py, image_to_py, rows_from_py, rows_to_py};
 use crate::camera::PyCamera;
-use crate::errors::{guarded, CalibrationError};
+use crate::errors::{boundary, guarded, CalibrationError};
 
 /// Rectifies frames of a real (distorted) camera to a pinhole camera, the model the tracker uses.
 ///
@@ -34,25 +34,27 @@ impl PyUndistorter {
         output: Option<&PyCamera>,
         output_size: Option<(usize, usize)>,
     ) -> PyResult<Self> {
-        let lens = guarded(|| LensModel::from_params(model, &params))?;
-        let input = DistortedCamera { intrinsics: camera.inner, lens };
-        let rectification = match (output, output_size) {
-            (Some(_), Some(_)) => {
-                return Err(CalibrationError::new_err("give output or output_size, not both"));
-            }
-            (Some(c), None) => Rectification::Camera(c.inner),
-            (None, size) => {
-                let (width, height) = size.unwrap_or((camera.inner.width, camera.inner.height));
-                if width < 8 || height < 8 {
-                    return Err(CalibrationError::new_err(format!(
-                        "output_size must be at least 8x8, got {width}x{height}"
-                    )));
+        boundary(|| {
+            let lens = guarded(|| LensModel::from_params(model, &params))?;
+            let input = DistortedCamera { intrinsics: camera.inner, lens };
+            let rectification = match (output, output_size) {
+                (Some(_), Some(_)) => {
+                    return Err(CalibrationError::new_err("give output or output_size, not both"));
                 }
-                Rectification::Crop { width, height }
-            }
-        };
-        let inner = py.detach(|| guarded(|| Undistorter::new(input, rectification)))?;
-        Ok(PyUndistorter { inner })
+                (Some(c), None) => Rectification::Camera(c.inner),
+                (None, size) => {
+                    let (width, height) = size.unwrap_or((camera.inner.width, camera.inner.height));
+                    if width < 8 || height < 8 {
+                        return Err(CalibrationError::new_err(format!(
+                            "output_size must be at least 8x8, got {width}x{height}"
+                        )));
+                    }
+                    Rectification::Crop { width, height }
+                }
+            };
+            let inner = py.detach(|| guarded(|| Undistorter::new(input, rectification)))?;
+            Ok(PyUndistorter { inner })
+        })
     }
 
     /// The camera of the stored (distorted) images.
@@ -87,61 +89,71 @@ impl PyUndistorter {
 
     /// The rectified image of a stored frame, (H, W) float32 in 0..255 units.
     fn __call__<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let img = image_from_py(image, "image")?;
-        let out = py.detach(|| guarded(|| self.inner.apply(&img)))?;
-        image_to_py(py, &out)
+        boundary(|| {
+            let img = image_from_py(image, "image")?;
+            let out = py.detach(|| guarded(|| self.inner.apply(&img)))?;
+            image_to_py(py, &out)
+        })
     }
 
     /// For each rectified pixel, the (u, v) stored-image coordinates it samples: (H, W, 2) float32.
     fn map<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f32>>> {
-        let c = self.inner.output();
-        let flat: Vec<f32> = self.inner.map().iter().flat_map(|p| p.iter().copied()).collect();
-        let arr = Array3::from_shape_vec((c.height, c.width, 2), flat)
-            .map_err(|e| CalibrationError::new_err(e.to_string()))?;
-        Ok(arr.into_pyarray(py))
+        boundary(|| {
+            let c = self.inner.output();
+            let flat: Vec<f32> = self.inner.map().iter().flat_map(|p| p.iter().copied()).collect();
+            let arr = Array3::from_shape_vec((c.height, c.width, 2), flat)
+                .map_err(|e| CalibrationError::new_err(e.to_string()))?;
+            Ok(arr.into_pyarray(py))
+        })
     }
 
     /// Distort (N, 2) ideal normalized coordinates (X/Z, Y/Z) with the lens model.
     fn distort<'py>(&self, py: Python<'py>, points: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let pts = rows_from_py::<2>(points, "points")?;
-        let lens = self.inner.input().lens;
-        let out: Vec<[f64; 2]> = pts
-            .iter()
-            .map(|p| {
-                let d = lens.distort(Vector2::new(p[0], p[1]));
-                [d.x, d.y]
-            })
-            .collect();
-        rows_to_py(py, &out)
+        boundary(|| {
+            let pts = rows_from_py::<2>(points, "points")?;
+            let lens = self.inner.input().lens;
+            let out: Vec<[f64; 2]> = pts
+                .iter()
+                .map(|p| {
+                    let d = lens.distort(Vector2::new(p[0], p[1]));
+                    [d.x, d.y]
+                })
+                .collect();
+            rows_to_py(py, &out)
+        })
     }
 
     /// Undistort (N, 2) distorted normalized coordinates; NaN where the model cannot be inverted.
     fn undistort<'py>(&self, py: Python<'py>, points: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let pts = rows_from_py::<2>(points, "points")?;
-        let lens = self.inner.input().lens;
-        let out: Vec<[f64; 2]> = py.detach(|| {
-            pts.iter()
-                .map(|p| match lens.undistort(Vector2::new(p[0], p[1])) {
-                    Some(x) => [x.x, x.y],
-                    None => [f64::NAN, f64::NAN],
-                })
-                .collect()
-        });
-        rows_to_py(py, &out)
+        boundary(|| {
+            let pts = rows_from_py::<2>(points, "points")?;
+            let lens = self.inner.input().lens;
+            let out: Vec<[f64; 2]> = py.detach(|| {
+                pts.iter()
+                    .map(|p| match lens.undistort(Vector2::new(p[0], p[1])) {
+                        Some(x) => [x.x, x.y],
+                        None => [f64::NAN, f64::NAN],
+                    })
+                    .collect()
+            });
+            rows_to_py(py, &out)
+        })
     }
 
     /// Pickles as its input camera, lens and output camera (the map is recomputed).
     fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
-        let u = &slf.get().inner;
-        let (name, params) = u.input().lens.params();
-        let args = (
-            PyCamera { inner: u.input().intrinsics },
-            name,
-            params,
-            PyCamera { inner: *u.output() },
-        )
-            .into_pyobject(slf.py())?;
-        Ok((slf.get_type().into_any(), args))
+        boundary(|| {
+            let u = &slf.get().inner;
+            let (name, params) = u.input().lens.params();
+            let args = (
+                PyCamera { inner: u.input().intrinsics },
+                name,
+                params,
+                PyCamera { inner: *u.output() },
+            )
+                .into_pyobject(slf.py())?;
+            Ok((slf.get_type().into_any(), args))
+        })
     }
 
     fn __repr__(&self) -> String {

@@ -1,6 +1,11 @@
 //! `ddso._core.Odometry`: the full tracker. The Python `ddso.Tracker` wraps it with the pose
 //! prior and the trajectory bookkeeping of the public API.
-use std::panic::AssertUnwindSafe;
+//!
+//! The odometry sits behind a mutex and every call waits for it with the GIL released: calls
+//! from several Python threads are serialized (a `trajectory()` from a viewer thread waits for
+//! the `track()` in progress) instead of failing on a borrow.
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 
 use ddso_core::geometry::Se3;
 use ddso_core::odometry::{FrameResult, Odometry};
@@ -13,18 +18,21 @@ use pyo3::types::PyDict;
 
 use crate::arrays::{image_from_py, matrix_from_py, matrix_to_py};
 use crate::camera::PyCamera;
-use crate::errors::{guarded, InternalError, InvalidInput, TrackerStateError};
+use crate::errors::{boundary, guarded, InternalError, InvalidInput, TrackerStateError};
 use crate::settings::PySettings;
 
 /// Monocular direct sparse odometry (DSO) with optional relative-pose priors.
 ///
 /// Feed frames in order with :meth:`track`; read every frame's latest pose with
-/// :meth:`trajectory`. After an internal error the odometry must be reset (:meth:`reset`).
-#[pyclass(name = "Odometry", module = "ddso._core")]
+/// :meth:`trajectory`. A refused frame (a ``DdsoError``) leaves the odometry as it was. After an
+/// ``InternalError`` (a bug) :meth:`track` refuses further frames until :meth:`reset`; what was
+/// tracked until then can still be read. Safe to share between threads: calls are serialized.
+#[pyclass(name = "Odometry", module = "ddso._core", frozen)]
 pub struct PyOdometry {
-    inner: Odometry,
+    inner: Mutex<Odometry>,
     camera: PyCamera,
-    broken: bool,
+    /// An internal error interrupted a `track()`: the state may be half-updated.
+    broken: AtomicBool,
 }
 
 fn frame_result<'py>(py: Python<'py>, r: &FrameResult) -> PyResult<Bound<'py, PyDict>> {
@@ -44,11 +52,35 @@ fn frame_result<'py>(py: Python<'py>, r: &FrameResult) -> PyResult<Bound<'py, Py
     Ok(d)
 }
 
+fn poses_to_array(poses: impl ExactSizeIterator<Item = Option<Matrix4<f64>>>) -> Array3<f64> {
+    let mut out = Array3::<f64>::from_elem((poses.len(), 4, 4), f64::NAN);
+    for (i, m) in poses.enumerate() {
+        if let Some(m) = m {
+            for r in 0..4 {
+                for c in 0..4 {
+                    out[[i, r, c]] = m[(r, c)];
+                }
+            }
+        }
+    }
+    out
+}
+
 impl PyOdometry {
+    /// Run `f` on the odometry: waits for the lock without the GIL, then runs `f` inside the
+    /// panic boundary (so the lock is never poisoned).
+    fn with<T: Send>(&self, py: Python<'_>, f: impl FnOnce(&mut Odometry) -> ddso_core::Result<T> + Send) -> PyResult<T> {
+        py.detach(|| {
+            let mut odometry = self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+            guarded(|| f(&mut odometry))
+        })
+    }
+
     fn check_usable(&self) -> PyResult<()> {
-        if self.broken {
+        if self.broken.load(Ordering::SeqCst) {
             return Err(TrackerStateError::new_err(
-                "the tracker hit an internal error earlier and must be reset (call reset())",
+                "the tracker hit an internal error earlier and must be reset (call reset()); its trajectory \
+                 up to then can still be read",
             ));
         }
         Ok(())
@@ -67,25 +99,24 @@ impl PyOdometry {
         inverse_response: Option<Vec<f64>>,
         vignette: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
-        let s = PySettings::from_any(settings)?;
-        let mut inner = guarded(|| Odometry::new(camera.inner, s))?;
-        let vignette = match vignette {
-            Some(v) if !v.is_none() => Some(image_from_py(v, "vignette")?),
-            _ => None,
-        };
-        match inverse_response {
-            Some(g) => {
+        boundary(|| {
+            let s = PySettings::from_any(settings)?;
+            let mut inner = guarded(|| Odometry::new(camera.inner, s))?;
+            let vignette = match vignette {
+                Some(v) if !v.is_none() => Some(image_from_py(v, "vignette")?),
+                _ => None,
+            };
+            let response = match (inverse_response, &vignette) {
+                (Some(g), _) => Some(g),
+                (None, Some(_)) => Some((0..256).map(|k| k as f64).collect()),
+                (None, None) => None,
+            };
+            if let Some(g) = response {
                 let cal = guarded(|| PhotometricCalibration::new(&g, vignette))?;
                 guarded(|| inner.set_photometric_calibration(Some(cal)))?;
             }
-            None if vignette.is_some() => {
-                let linear: Vec<f64> = (0..256).map(|k| k as f64).collect();
-                let cal = guarded(|| PhotometricCalibration::new(&linear, vignette))?;
-                guarded(|| inner.set_photometric_calibration(Some(cal)))?;
-            }
-            None => {}
-        }
-        Ok(PyOdometry { inner, camera: camera.clone(), broken: false })
+            Ok(PyOdometry { inner: Mutex::new(inner), camera: camera.clone(), broken: AtomicBool::new(false) })
+        })
     }
 
     /// The camera.
@@ -96,8 +127,17 @@ impl PyOdometry {
 
     /// A copy of the settings in use.
     #[getter]
-    fn settings(&self) -> PySettings {
-        PySettings { inner: self.inner.settings().clone() }
+    fn settings(&self, py: Python<'_>) -> PyResult<PySettings> {
+        boundary(|| Ok(PySettings { inner: self.with(py, |o| Ok(o.settings().clone()))? }))
+    }
+
+    /// Raise the error :meth:`track` would raise for a frame of ``width × height`` pixels with
+    /// this timestamp and exposure (size, increasing finite timestamp, positive exposure),
+    /// without tracking anything. Callers that do work per frame first (a pose prior) use it to
+    /// refuse a bad frame before that work.
+    #[pyo3(signature = (width, height, timestamp, exposure = None))]
+    fn check_frame(&self, py: Python<'_>, width: usize, height: usize, timestamp: f64, exposure: Option<f64>) -> PyResult<()> {
+        boundary(|| self.with(py, |o| o.check_frame(width, height, timestamp, exposure)))
     }
 
     /// Track the next frame: a 2-D grayscale image (uint8, uint16, or float in 0..255 units),
@@ -107,131 +147,138 @@ impl PyOdometry {
     /// ``active_points`` and ``keyframes_in_window``.
     #[pyo3(signature = (image, timestamp, exposure = None, prior = None))]
     fn track<'py>(
-        &mut self,
+        &self,
         py: Python<'py>,
         image: &Bound<'py, PyAny>,
         timestamp: f64,
         exposure: Option<f64>,
         prior: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        self.check_usable()?;
-        let img = image_from_py(image, "image")?;
-        let prior = match prior {
-            Some(p) if !p.is_none() => {
-                let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
-                Some(guarded(|| Se3::from_matrix(&m)).map_err(|e| InvalidInput::new_err(format!("prior: {e}")))?)
-            }
-            _ => None,
-        };
-        let inner = AssertUnwindSafe(&mut self.inner);
-        let result = py.detach(move || {
-            let inner = inner;
-            guarded(|| inner.0.track(&img, timestamp, exposure, prior))
-        });
-        match result {
-            Ok(r) => frame_result(py, &r),
-            Err(e) => {
-                if e.is_instance_of::<InternalError>(py) {
-                    self.broken = true;
+        boundary(|| {
+            self.check_usable()?;
+            let img = image_from_py(image, "image")?;
+            let prior = match prior {
+                Some(p) if !p.is_none() => {
+                    let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
+                    Some(guarded(|| Se3::from_matrix(&m)).map_err(|e| InvalidInput::new_err(format!("prior: {e}")))?)
                 }
-                Err(e)
+                _ => None,
+            };
+            let result = self.with(py, |o| o.track(&img, timestamp, exposure, prior));
+            match result {
+                Ok(r) => frame_result(py, &r),
+                Err(e) => {
+                    if e.is_instance_of::<InternalError>(py) {
+                        self.broken.store(true, Ordering::SeqCst);
+                    }
+                    Err(e)
+                }
             }
-        }
+        })
     }
 
     /// Forget everything and start again with the next frame.
-    fn reset(&mut self) {
-        self.inner.reset();
-        self.broken = false;
+    fn reset(&self, py: Python<'_>) -> PyResult<()> {
+        boundary(|| {
+            self.with(py, |o| {
+                o.reset();
+                Ok(())
+            })?;
+            self.broken.store(false, Ordering::SeqCst);
+            Ok(())
+        })
     }
 
     /// Every frame so far: a dict of arrays ``index`` (N,), ``timestamp`` (N,), ``pose``
     /// (N, 4, 4; camera-to-world, NaN where unknown), ``status`` (list of str),
     /// ``is_keyframe``, ``segment``, ``from_initializer``.
     fn trajectory<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let t = self.inner.trajectory();
-        let n = t.len();
-        let mut poses = Array3::<f64>::from_elem((n, 4, 4), f64::NAN);
-        for (i, e) in t.iter().enumerate() {
-            if let Some(p) = &e.pose {
-                let m = p.matrix();
-                for r in 0..4 {
-                    for c in 0..4 {
-                        poses[[i, r, c]] = m[(r, c)];
-                    }
-                }
-            }
-        }
-        let d = PyDict::new(py);
-        d.set_item("index", Array1::from_iter(t.iter().map(|e| e.index as i64)).into_pyarray(py))?;
-        d.set_item("timestamp", Array1::from_iter(t.iter().map(|e| e.timestamp)).into_pyarray(py))?;
-        d.set_item("pose", poses.into_pyarray(py))?;
-        d.set_item("status", t.iter().map(|e| e.status.as_str()).collect::<Vec<_>>())?;
-        d.set_item("is_keyframe", Array1::from_iter(t.iter().map(|e| e.is_keyframe)).into_pyarray(py))?;
-        d.set_item("segment", Array1::from_iter(t.iter().map(|e| e.segment as i64)).into_pyarray(py))?;
-        d.set_item("from_initializer", Array1::from_iter(t.iter().map(|e| e.from_initializer)).into_pyarray(py))?;
-        Ok(d)
+        boundary(|| {
+            let t = self.with(py, |o| Ok(o.trajectory()))?;
+            let poses = poses_to_array(t.iter().map(|e| e.pose.map(|p| p.matrix())));
+            let d = PyDict::new(py);
+            d.set_item("index", Array1::from_iter(t.iter().map(|e| e.index as i64)).into_pyarray(py))?;
+            d.set_item("timestamp", Array1::from_iter(t.iter().map(|e| e.timestamp)).into_pyarray(py))?;
+            d.set_item("pose", poses.into_pyarray(py))?;
+            d.set_item("status", t.iter().map(|e| e.status.as_str()).collect::<Vec<_>>())?;
+            d.set_item("is_keyframe", Array1::from_iter(t.iter().map(|e| e.is_keyframe)).into_pyarray(py))?;
+            d.set_item("segment", Array1::from_iter(t.iter().map(|e| e.segment as i64)).into_pyarray(py))?;
+            d.set_item("from_initializer", Array1::from_iter(t.iter().map(|e| e.from_initializer)).into_pyarray(py))?;
+            Ok(d)
+        })
     }
 
-    /// Keyframes: dict with ``id`` (K,), ``frame_index`` (K,), ``pose`` (K, 4, 4 camera-to-world).
+    /// Keyframes: dict with ``id`` (K,), ``frame_index`` (K,), ``timestamp`` (K,) and ``pose``
+    /// (K, 4, 4 camera-to-world).
     fn keyframes<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let k = self.inner.keyframes();
-        let mut poses = Array3::<f64>::zeros((k.len(), 4, 4));
-        for (i, (_, _, p)) in k.iter().enumerate() {
-            let m = p.matrix();
-            for r in 0..4 {
-                for c in 0..4 {
-                    poses[[i, r, c]] = m[(r, c)];
-                }
-            }
-        }
-        let d = PyDict::new(py);
-        d.set_item("id", Array1::from_iter(k.iter().map(|e| e.0 as i64)).into_pyarray(py))?;
-        d.set_item("frame_index", Array1::from_iter(k.iter().map(|e| e.1 as i64)).into_pyarray(py))?;
-        d.set_item("pose", poses.into_pyarray(py))?;
-        Ok(d)
+        boundary(|| {
+            let k = self.with(py, |o| Ok(o.keyframes()))?;
+            let poses = poses_to_array(k.iter().map(|e| Some(e.pose.matrix())));
+            let d = PyDict::new(py);
+            d.set_item("id", Array1::from_iter(k.iter().map(|e| e.id as i64)).into_pyarray(py))?;
+            d.set_item("frame_index", Array1::from_iter(k.iter().map(|e| e.frame_index as i64)).into_pyarray(py))?;
+            d.set_item("timestamp", Array1::from_iter(k.iter().map(|e| e.timestamp)).into_pyarray(py))?;
+            d.set_item("pose", poses.into_pyarray(py))?;
+            Ok(d)
+        })
     }
 
     /// The point cloud: ``(points (N, 3) float64 world coordinates, intensities (N,) float32)``;
     /// marginalized points, plus the window's active points with ``include_active``.
     #[pyo3(signature = (include_active = true))]
     fn point_cloud<'py>(&self, py: Python<'py>, include_active: bool) -> PyResult<(Bound<'py, numpy::PyArray2<f64>>, Bound<'py, numpy::PyArray1<f32>>)> {
-        let pts = self.inner.point_cloud(include_active);
-        let mut xyz = Array2::<f64>::zeros((pts.len(), 3));
-        for (i, p) in pts.iter().enumerate() {
-            for k in 0..3 {
-                xyz[[i, k]] = p.position[k];
+        boundary(|| {
+            let pts = self.with(py, |o| Ok(o.point_cloud(include_active)))?;
+            let mut xyz = Array2::<f64>::zeros((pts.len(), 3));
+            for (i, p) in pts.iter().enumerate() {
+                for k in 0..3 {
+                    xyz[[i, k]] = p.position[k];
+                }
             }
-        }
-        let inten = Array1::from_iter(pts.iter().map(|p| p.intensity));
-        Ok((xyz.into_pyarray(py), inten.into_pyarray(py)))
+            let inten = Array1::from_iter(pts.iter().map(|p| p.intensity));
+            Ok((xyz.into_pyarray(py), inten.into_pyarray(py)))
+        })
     }
 
     /// Counters and per-stage timings (seconds, cumulative).
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let t = self.inner.timings();
-        let d = PyDict::new(py);
-        d.set_item("frames", self.inner.frame_count())?;
-        d.set_item("keyframes", self.inner.keyframe_count())?;
-        d.set_item("initialized_at_frame", self.inner.initialized_at())?;
-        d.set_item("lost_events", self.inner.lost_events())?;
-        d.set_item("active_points", self.inner.active_point_count())?;
-        d.set_item("candidates", self.inner.candidate_count())?;
-        d.set_item("map_points", self.inner.map_point_count())?;
-        let s = PyDict::new(py);
-        s.set_item("pyramid", t.pyramid)?;
-        s.set_item("initialization", t.initialization)?;
-        s.set_item("tracking", t.tracking)?;
-        s.set_item("tracing", t.tracing)?;
-        s.set_item("activation", t.activation)?;
-        s.set_item("optimization", t.optimization)?;
-        s.set_item("marginalization", t.marginalization)?;
-        s.set_item("keyframe_other", t.keyframe_other)?;
-        d.set_item("seconds", s)?;
-        Ok(d)
+        boundary(|| {
+            let (t, frames, keyframes, init, lost, active, candidates, map) = self.with(py, |o| {
+                Ok((
+                    o.timings(),
+                    o.frame_count(),
+                    o.keyframe_count(),
+                    o.initialized_at(),
+                    o.lost_events(),
+                    o.active_point_count(),
+                    o.candidate_count(),
+                    o.map_point_count(),
+                ))
+            })?;
+            let d = PyDict::new(py);
+            d.set_item("frames", frames)?;
+            d.set_item("keyframes", keyframes)?;
+            d.set_item("initialized_at_frame", init)?;
+            d.set_item("lost_events", lost)?;
+            d.set_item("active_points", active)?;
+            d.set_item("candidates", candidates)?;
+            d.set_item("map_points", map)?;
+            let s = PyDict::new(py);
+            s.set_item("pyramid", t.pyramid)?;
+            s.set_item("initialization", t.initialization)?;
+            s.set_item("tracking", t.tracking)?;
+            s.set_item("tracing", t.tracing)?;
+            s.set_item("activation", t.activation)?;
+            s.set_item("optimization", t.optimization)?;
+            s.set_item("marginalization", t.marginalization)?;
+            s.set_item("keyframe_other", t.keyframe_other)?;
+            d.set_item("seconds", s)?;
+            Ok(d)
+        })
     }
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_class::<PyOdometry>()
+    m.add_class::<PyOdometry>()?;
+    m.add("ROTATION_TOLERANCE", ddso_core::geometry::ROTATION_TOLERANCE)
 }

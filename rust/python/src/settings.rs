@@ -4,7 +4,7 @@ use ddso_core::Settings;
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyTuple};
 
-use crate::errors::{guarded, InvalidInput};
+use crate::errors::{boundary, guarded, InvalidInput};
 
 /// Tracker settings, DSO's defaults. Read and write fields as attributes
 /// (``s.huber_threshold = 7.0``); ``Settings.fields()`` documents each one. Values are checked
@@ -29,7 +29,10 @@ fn from_py(name: &str, obj: &Bound<'_, PyAny>) -> PyResult<SettingValue> {
         return Ok(SettingValue::Bool(obj.extract()?));
     }
     if obj.is_instance_of::<PyInt>() {
-        return Ok(SettingValue::Int(obj.extract()?));
+        return obj
+            .extract()
+            .map(SettingValue::Int)
+            .map_err(|_| InvalidInput::new_err(format!("setting {name}: the integer {obj} is out of range")));
     }
     if let Ok(x) = obj.extract::<f64>() {
         return Ok(SettingValue::Float(x));
@@ -78,22 +81,28 @@ impl PySettings {
     #[new]
     #[pyo3(signature = (**kwargs))]
     fn new(kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
-        match kwargs {
-            Some(d) => PySettings::from_mapping(d),
-            None => Ok(PySettings { inner: Settings::default() }),
-        }
+        boundary(|| {
+            match kwargs {
+                Some(d) => PySettings::from_mapping(d),
+                None => Ok(PySettings { inner: Settings::default() }),
+            }
+        })
     }
 
     fn __getattr__<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
-        match self.inner.get(name) {
-            Some(v) => to_py(py, v),
-            None => Err(pyo3::exceptions::PyAttributeError::new_err(format!("Settings has no field {name:?}"))),
-        }
+        boundary(|| {
+            match self.inner.get(name) {
+                Some(v) => to_py(py, v),
+                None => Err(pyo3::exceptions::PyAttributeError::new_err(format!("Settings has no field {name:?}"))),
+            }
+        })
     }
 
     fn __setattr__(&mut self, name: &str, value: &Bound<'_, PyAny>) -> PyResult<()> {
-        let v = from_py(name, value)?;
-        guarded(|| self.inner.set(name, v))
+        boundary(|| {
+            let v = from_py(name, value)?;
+            guarded(|| self.inner.set(name, v))
+        })
     }
 
     fn __dir__(&self) -> Vec<&'static str> {
@@ -102,38 +111,46 @@ impl PySettings {
 
     /// Check every value's range; raises InvalidInput naming the first bad field.
     fn validate(&self) -> PyResult<()> {
-        guarded(|| self.inner.validate())
+        boundary(|| {
+            guarded(|| self.inner.validate())
+        })
     }
 
     /// ``{name: documentation}`` of every field.
     #[staticmethod]
     fn fields(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
-        let d = PyDict::new(py);
-        for (n, doc) in Settings::FIELDS {
-            d.set_item(n, doc.trim())?;
-        }
-        Ok(d)
+        boundary(|| {
+            let d = PyDict::new(py);
+            for (n, doc) in Settings::FIELDS {
+                d.set_item(n, doc.trim())?;
+            }
+            Ok(d)
+        })
     }
 
     /// ``{name: value}`` of every field.
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let d = PyDict::new(py);
-        for (n, _) in Settings::FIELDS {
-            if let Some(v) = self.inner.get(n) {
-                d.set_item(n, to_py(py, v)?)?;
+        boundary(|| {
+            let d = PyDict::new(py);
+            for (n, _) in Settings::FIELDS {
+                if let Some(v) = self.inner.get(n) {
+                    d.set_item(n, to_py(py, v)?)?;
+                }
             }
-        }
-        Ok(d)
+            Ok(d)
+        })
     }
 
     /// Settings from a ``{name: value}`` mapping (unknown names raise InvalidInput).
     #[staticmethod]
     fn from_dict(d: &Bound<'_, PyDict>) -> PyResult<Self> {
-        PySettings::from_mapping(d)
+        boundary(|| {
+            PySettings::from_mapping(d)
+        })
     }
 
-    fn copy(&self) -> Self {
-        self.clone()
+    fn copy(&self) -> PyResult<Self> {
+        boundary(|| Ok(self.clone()))
     }
 
     fn __eq__(&self, other: &Bound<'_, PyAny>) -> bool {
@@ -141,23 +158,27 @@ impl PySettings {
     }
 
     fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
-        let defaults = Settings::default();
-        let mut changed = Vec::new();
-        for (n, _) in Settings::FIELDS {
-            if let Some(v) = self.inner.get(n) {
-                if Some(&v) != defaults.get(n).as_ref() {
-                    changed.push(format!("{n}={}", to_py(py, v)?.repr()?));
+        boundary(|| {
+            let defaults = Settings::default();
+            let mut changed = Vec::new();
+            for (n, _) in Settings::FIELDS {
+                if let Some(v) = self.inner.get(n) {
+                    if Some(&v) != defaults.get(n).as_ref() {
+                        changed.push(format!("{n}={}", to_py(py, v)?.repr()?));
+                    }
                 }
             }
-        }
-        Ok(format!("Settings({})", changed.join(", ")))
+            Ok(format!("Settings({})", changed.join(", ")))
+        })
     }
 
     fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
-        let py = slf.py();
-        let d = slf.borrow().to_dict(py)?;
-        let ctor = slf.get_type().getattr("from_dict")?;
-        Ok((ctor, PyTuple::new(py, [d])?))
+        boundary(|| {
+            let py = slf.py();
+            let d = slf.borrow().to_dict(py)?;
+            let ctor = slf.get_type().getattr("from_dict")?;
+            Ok((ctor, PyTuple::new(py, [d])?))
+        })
     }
 }
 

@@ -8,12 +8,14 @@ use ddso_core::{Pyramid, Settings};
 use nalgebra::Matrix4;
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2};
+use std::sync::Mutex;
+
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::arrays::{image_from_py, matrix_from_py, matrix_to_py};
 use crate::camera::PyCamera;
-use crate::errors::{guarded, InvalidInput, TrackerStateError};
+use crate::errors::{boundary, guarded, to_py, InvalidInput, TrackerStateError};
 use crate::settings::PySettings;
 
 /// Select about ``n`` well-spread, high-gradient pixels of a grayscale image.
@@ -29,37 +31,55 @@ fn select_pixels<'py>(
     seed: u64,
     settings: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-    let img = image_from_py(image, "image")?;
-    let s = PySettings::from_any(settings)?;
-    if n > 1_000_000 {
-        return Err(InvalidInput::new_err(format!("n = {n} is too large (at most 1000000)")));
-    }
-    let sel_settings = SelectionSettings {
-        gradient_threshold_add: s.selection_gradient_add as f32,
-        coarse_level_downweight: s.selection_level_downweight as f32,
-        ..SelectionSettings::default()
-    };
-    let sel = py.detach(|| {
-        guarded(|| {
-            let pyr = Pyramid::new(&img, s.pyramid_levels);
-            Ok(core_select(&pyr, 0, n, sel_settings, seed))
-        })
-    })?;
-    let flat: Vec<f32> = sel.iter().flat_map(|p| [p.x as f32, p.y as f32, p.kind as f32]).collect();
-    Ok(Array2::from_shape_vec((sel.len(), 3), flat).map_err(|e| InvalidInput::new_err(e.to_string()))?.into_pyarray(py))
+    boundary(|| {
+        let img = image_from_py(image, "image")?;
+        let s = PySettings::from_any(settings)?;
+        if n > 1_000_000 {
+            return Err(InvalidInput::new_err(format!("n = {n} is too large (at most 1000000)")));
+        }
+        let sel_settings = SelectionSettings {
+            gradient_threshold_add: s.selection_gradient_add as f32,
+            coarse_level_downweight: s.selection_level_downweight as f32,
+            ..SelectionSettings::default()
+        };
+        let sel = py.detach(|| {
+            guarded(|| {
+                let pyr = Pyramid::new(&img, s.pyramid_levels);
+                Ok(core_select(&pyr, 0, n, sel_settings, seed))
+            })
+        })?;
+        let flat: Vec<f32> = sel.iter().flat_map(|p| [p.x as f32, p.y as f32, p.kind as f32]).collect();
+        Ok(Array2::from_shape_vec((sel.len(), 3), flat).map_err(|e| InvalidInput::new_err(e.to_string()))?.into_pyarray(py))
+    })
 }
 
 /// A standalone coarse-to-fine frame tracker (DSO's initial frame tracking), for testing and
 /// research. Set a reference keyframe (image + sparse inverse depths), then track frames one
-/// after another; DSO's motion hypotheses use the history of tracked frames.
-#[pyclass(name = "FrameTracker", module = "ddso._core")]
+/// after another; DSO's motion hypotheses use the history of tracked frames. Calls from several
+/// threads are serialized.
+#[pyclass(name = "FrameTracker", module = "ddso._core", frozen)]
 pub struct PyFrameTracker {
     camera: ddso_core::PinholeCamera,
     settings: Settings,
+    state: Mutex<TrackerState>,
+}
+
+/// What tracking changes: the reference and the motion history.
+struct TrackerState {
     tracker: Option<FrameTracker>,
     history: MotionHistory,
     last_rmse: Option<f64>,
     affine: AffineBrightness,
+}
+
+impl PyFrameTracker {
+    /// Run `f` on the state, waiting for the lock without the GIL.
+    fn with<T: Send>(&self, py: Python<'_>, f: impl FnOnce(&mut TrackerState) -> PyResult<T> + Send) -> PyResult<T> {
+        py.detach(|| {
+            let mut state = self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+            boundary(|| f(&mut state))
+        })
+    }
 }
 
 fn result_to_dict<'py>(py: Python<'py>, r: &TrackResult) -> PyResult<Bound<'py, PyDict>> {
@@ -83,57 +103,69 @@ impl PyFrameTracker {
     #[new]
     #[pyo3(signature = (camera, settings = None))]
     fn new(camera: &PyCamera, settings: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
-        Ok(PyFrameTracker {
-            camera: camera.inner,
-            settings: PySettings::from_any(settings)?,
-            tracker: None,
-            history: MotionHistory { last_to_ref: Se3::identity(), last_motion: Se3::identity() },
-            last_rmse: None,
-            affine: AffineBrightness::default(),
+        boundary(|| {
+            Ok(PyFrameTracker {
+                camera: camera.inner,
+                settings: PySettings::from_any(settings)?,
+                state: Mutex::new(TrackerState {
+                    tracker: None,
+                    history: MotionHistory { last_to_ref: Se3::identity(), last_motion: Se3::identity() },
+                    last_rmse: None,
+                    affine: AffineBrightness::default(),
+                }),
+            })
         })
     }
 
     /// Set the reference keyframe: its image and (N, 3) points ``u, v, inverse_depth`` (or
     /// (N, 4) with a weight column) in level-0 pixel coordinates. Resets the motion history.
     #[pyo3(signature = (image, points, affine = (0.0, 0.0), exposure = 1.0))]
-    fn set_reference(&mut self, py: Python<'_>, image: &Bound<'_, PyAny>, points: PyReadonlyArray2<'_, f64>, affine: (f64, f64), exposure: f64) -> PyResult<()> {
-        let img = image_from_py(image, "image")?;
-        let pts = points.as_array();
-        if pts.ncols() != 3 && pts.ncols() != 4 {
-            return Err(InvalidInput::new_err(format!("points must have shape (N, 3) or (N, 4), got {:?}", pts.shape())));
-        }
-        if !(exposure.is_finite() && exposure > 0.0) || !affine.0.is_finite() || !affine.1.is_finite() {
-            return Err(InvalidInput::new_err("exposure must be positive and affine finite"));
-        }
-        let samples: Vec<DepthSample> = pts
-            .rows()
-            .into_iter()
-            .map(|r| DepthSample { u: r[0], v: r[1], idepth: r[2], weight: if r.len() > 3 { r[3] } else { 1.0 } })
-            .collect();
-        if samples.iter().any(|s| !(s.u.is_finite() && s.v.is_finite() && s.idepth.is_finite() && s.weight.is_finite())) {
-            return Err(InvalidInput::new_err("points contain NaN or infinity"));
-        }
-        let (cam, settings) = (self.camera, self.settings.clone());
-        let aff = AffineBrightness::new(affine.0, affine.1);
-        let tracker = py.detach(|| {
-            guarded(|| {
-                let pyr = Pyramid::new(&img, settings.pyramid_levels);
-                let cost = RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c };
-                let reference = TrackingReference::new(&pyr, &cam, &samples, aff, exposure, &cost)?;
-                Ok(FrameTracker::new(&settings, reference))
+    fn set_reference(&self, py: Python<'_>, image: &Bound<'_, PyAny>, points: PyReadonlyArray2<'_, f64>, affine: (f64, f64), exposure: f64) -> PyResult<()> {
+        boundary(|| {
+            let img = image_from_py(image, "image")?;
+            let pts = points.as_array();
+            if pts.ncols() != 3 && pts.ncols() != 4 {
+                return Err(InvalidInput::new_err(format!("points must have shape (N, 3) or (N, 4), got {:?}", pts.shape())));
+            }
+            if !(exposure.is_finite() && exposure > 0.0) || !affine.0.is_finite() || !affine.1.is_finite() {
+                return Err(InvalidInput::new_err("exposure must be positive and affine finite"));
+            }
+            let samples: Vec<DepthSample> = pts
+                .rows()
+                .into_iter()
+                .map(|r| DepthSample { u: r[0], v: r[1], idepth: r[2], weight: if r.len() > 3 { r[3] } else { 1.0 } })
+                .collect();
+            if samples.iter().any(|s| !(s.u.is_finite() && s.v.is_finite() && s.idepth.is_finite() && s.weight.is_finite())) {
+                return Err(InvalidInput::new_err("points contain NaN or infinity"));
+            }
+            let (cam, settings) = (self.camera, self.settings.clone());
+            let aff = AffineBrightness::new(affine.0, affine.1);
+            let tracker = py.detach(|| {
+                guarded(|| {
+                    let pyr = Pyramid::new(&img, settings.pyramid_levels);
+                    let cost = RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c };
+                    let reference = TrackingReference::new(&pyr, &cam, &samples, aff, exposure, &cost)?;
+                    Ok(FrameTracker::new(&settings, reference))
+                })
+            })?;
+            self.with(py, |st| {
+                st.tracker = Some(tracker);
+                st.history = MotionHistory { last_to_ref: Se3::identity(), last_motion: Se3::identity() };
+                st.last_rmse = None;
+                st.affine = aff;
+                Ok(())
             })
-        })?;
-        self.tracker = Some(tracker);
-        self.history = MotionHistory { last_to_ref: Se3::identity(), last_motion: Se3::identity() };
-        self.last_rmse = None;
-        self.affine = aff;
-        Ok(())
+        })
     }
 
     /// Reference points per pyramid level after spreading and dilation.
-    fn reference_points(&self) -> PyResult<Vec<usize>> {
-        let t = self.tracker.as_ref().ok_or_else(|| TrackerStateError::new_err("call set_reference first"))?;
-        Ok(t.reference().levels.iter().map(|l| l.len()).collect())
+    fn reference_points(&self, py: Python<'_>) -> PyResult<Vec<usize>> {
+        boundary(|| {
+            self.with(py, |st| {
+                let t = st.tracker.as_ref().ok_or_else(|| TrackerStateError::new_err("call set_reference first"))?;
+                Ok(t.reference().levels.iter().map(|l| l.len()).collect())
+            })
+        })
     }
 
     /// Track the next frame. ``prior`` is an optional 4×4 ``T_{t,t-1}`` (maps the previous
@@ -144,53 +176,55 @@ impl PyFrameTracker {
     /// ``hypothesis``, ``tried`` and ``lost``.
     #[pyo3(signature = (image, prior = None, exposure = 1.0, hypotheses = None))]
     fn track<'py>(
-        &mut self,
+        &self,
         py: Python<'py>,
         image: &Bound<'py, PyAny>,
         prior: Option<&Bound<'py, PyAny>>,
         exposure: f64,
         hypotheses: Option<Vec<Bound<'py, PyAny>>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let img = image_from_py(image, "image")?;
-        let tracker = self.tracker.as_ref().ok_or_else(|| TrackerStateError::new_err("call set_reference before track"))?;
-        let prior = match prior {
-            Some(p) if !p.is_none() => {
-                let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
-                Some(guarded(|| Se3::from_matrix(&m))?)
-            }
-            _ => None,
-        };
-        let explicit: Option<Vec<Se3>> = match hypotheses {
-            Some(list) => {
-                let mut v = Vec::with_capacity(list.len());
-                for h in &list {
-                    let m: Matrix4<f64> = matrix_from_py(h, "hypothesis")?;
-                    v.push(guarded(|| Se3::from_matrix(&m))?);
+        boundary(|| {
+            let img = image_from_py(image, "image")?;
+            let prior = match prior {
+                Some(p) if !p.is_none() => {
+                    let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
+                    Some(guarded(|| Se3::from_matrix(&m))?)
                 }
-                Some(v)
+                _ => None,
+            };
+            let explicit: Option<Vec<Se3>> = match hypotheses {
+                Some(list) => {
+                    let mut v = Vec::with_capacity(list.len());
+                    for h in &list {
+                        let m: Matrix4<f64> = matrix_from_py(h, "hypothesis")?;
+                        v.push(guarded(|| Se3::from_matrix(&m))?);
+                    }
+                    Some(v)
+                }
+                None => None,
+            };
+            if !(exposure.is_finite() && exposure > 0.0) {
+                return Err(InvalidInput::new_err(format!("exposure must be positive, got {exposure}")));
             }
-            None => None,
-        };
-        if !(exposure.is_finite() && exposure > 0.0) {
-            return Err(InvalidInput::new_err(format!("exposure must be positive, got {exposure}")));
-        }
-        let (history, last_rmse, affine, levels) = (self.history, self.last_rmse, self.affine, self.settings.pyramid_levels);
-        let result = py.detach(|| {
-            guarded(|| {
+            let levels = self.settings.pyramid_levels;
+            let result = self.with(py, |st| {
+                let tracker = st.tracker.as_ref().ok_or_else(|| TrackerStateError::new_err("call set_reference before track"))?;
                 let pyr = Pyramid::new(&img, levels);
-                match &explicit {
-                    Some(h) => tracker.track(&pyr, h, affine, exposure, last_rmse),
-                    None => tracker.track_next(&pyr, &history, prior.as_ref(), affine, exposure, last_rmse),
+                let result = match &explicit {
+                    Some(h) => tracker.track(&pyr, h, st.affine, exposure, st.last_rmse),
+                    None => tracker.track_next(&pyr, &st.history, prior.as_ref(), st.affine, exposure, st.last_rmse),
                 }
-            })
-        })?;
-        if !result.lost {
-            let pose = result.alignment.pose;
-            self.history = MotionHistory { last_to_ref: pose, last_motion: pose * self.history.last_to_ref.inverse() };
-            self.last_rmse = Some(result.alignment.rmse[0]);
-            self.affine = result.alignment.affine;
-        }
-        result_to_dict(py, &result)
+                .map_err(to_py)?;
+                if !result.lost {
+                    let pose = result.alignment.pose;
+                    st.history = MotionHistory { last_to_ref: pose, last_motion: pose * st.history.last_to_ref.inverse() };
+                    st.last_rmse = Some(result.alignment.rmse[0]);
+                    st.affine = result.alignment.affine;
+                }
+                Ok(result)
+            })?;
+            result_to_dict(py, &result)
+        })
     }
 }
 
