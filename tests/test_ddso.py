@@ -152,4 +152,14 @@ def test_constant_motion_prior_follows_the_tracker() -> None:
     tracker = run(seq, prior)
     assert tracker.lost_events == 0
     last = prior(seq.images[-2], seq.images[-1])
-    assert last is not None and last.shape == (4, 4)
+    # It holds the motion the tracker reported for the last frame, T_{t,t-1} = T_{t,w} T_{t-1,w}^-1.
+    results = tracker.results()
+    tracked = np.linalg.inv(results[-1].pose) @ results[-2].pose
+    np.testing.assert_allclose(last, tracked, atol=1e-12)
+    # And it is a real motion, close to the true one up to the map's scale.
+    gt = seq.groundtruth.poses
+    true = np.linalg.inv(gt[-1]) @ gt[-2]
+    angle = np.degrees(np.arccos(np.clip((np.trace(last[:3, :3].T @ true[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 0.1, f"rotation differs from the true motion by {angle:.3f}°"
+    cos = last[:3, 3] @ true[:3, 3] / (np.linalg.norm(last[:3, 3]) * np.linalg.norm(true[:3, 3]))
+    assert cos > 0.95, f"translation direction cosine {cos:.3f}"

@@ -116,3 +116,194 @@ def test_bad_input_raises_clear_errors() -> None:
         bad = ddso.Tracker(seq.camera, prior=lambda a, b: np.eye(3))
         bad.track(seq.images[0], 0.0)
         bad.track(seq.images[1], 0.1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Review defects (issue 16): each test below failed on 9dd02e6
+# ----------------------------------------------------------------------------------------------
+
+
+def test_exposure_units_do_not_change_the_keyframes() -> None:
+    # Exposure times in any unit (TUM monoVO gives milliseconds): only their ratios matter.
+    seq = rendered("room", 60, 208, exposure_jumps=((35, 1.6),))
+    runs = {}
+    for unit in (1.0, 10.0, 1000.0):
+        tracker = ddso.Tracker(seq.camera)
+        for frame, e in zip(seq, seq.exposures):
+            tracker.track(frame.image, frame.timestamp, exposure=float(e) * unit)
+        runs[unit] = tracker
+    keyframes = {u: list(t.keyframes().frame_indices) for u, t in runs.items()}
+    assert keyframes[10.0] == keyframes[1.0] == keyframes[1000.0], keyframes
+    assert 4 <= len(keyframes[1.0]) < 40, keyframes[1.0]
+    assert runs[1.0].initialized_at_frame is not None and runs[1.0].lost_events == 0
+    for unit in (10.0, 1000.0):
+        np.testing.assert_allclose(runs[unit].trajectory().poses, runs[1.0].trajectory().poses, atol=1e-5)
+
+
+def test_concurrent_calls_are_serialized_not_refused() -> None:
+    import threading
+
+    seq = rendered("room", 40, 209)
+    reference = track_all(seq).trajectory().poses
+    tracker = ddso.Tracker(seq.camera)
+    errors: list[BaseException] = []
+    done = threading.Event()
+
+    def feed() -> None:
+        try:
+            for frame in seq:
+                tracker.track(frame.image, frame.timestamp)
+        except BaseException as e:  # noqa: BLE001 - any failure is the test's failure
+            errors.append(e)
+        finally:
+            done.set()
+
+    def watch() -> None:
+        try:
+            while not done.is_set():
+                t = tracker.trajectory()
+                assert len(t) <= tracker.frame_count  # frames may have been tracked since
+                tracker.point_cloud()
+                tracker.stats()
+                tracker.keyframes()
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+
+    threads = [threading.Thread(target=feed), threading.Thread(target=watch), threading.Thread(target=watch)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    assert not errors, errors
+    # Readers in between change nothing: the same trajectory as a run alone.
+    np.testing.assert_array_equal(tracker.trajectory().poses, reference)
+    # The raw core object too: readers wait for the frame in progress instead of failing.
+    odo = ddso._core.Odometry(seq.camera)
+    finished = threading.Event()
+    seen: list[int] = []
+
+    def read_core() -> None:
+        try:
+            while not finished.is_set():
+                seen.append(len(odo.trajectory()["index"]))
+                odo.stats()
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+
+    reader = threading.Thread(target=read_core)
+    reader.start()
+    for frame in list(seq)[:20]:
+        odo.track(frame.image, frame.timestamp)
+    finished.set()
+    reader.join(timeout=300)
+    assert not errors, errors
+    assert odo.stats()["frames"] == 20 and seen == sorted(seen)
+
+
+def test_float_images_in_0_1_and_12_bit_data_are_caught_and_scaled() -> None:
+    seq = rendered("room", 40, 210)
+    with pytest.warns(ddso.IntensityWarning, match="intensity_scale=255"):
+        tracker = ddso.Tracker(seq.camera)
+        for frame in seq:
+            tracker.track(frame.image.astype(np.float32) / 255.0, frame.timestamp)
+    assert tracker.initialized_at_frame is None  # what the warning predicts
+    # The fix it names works, for floats and for 12-bit data in uint16.
+    as_float = track_all_scaled(seq, lambda im: im.astype(np.float32) / 255.0, 255.0)
+    twelve_bit = track_all_scaled(seq, lambda im: (im.astype(np.uint16) * 16), 255.0 / 4095.0)
+    for tracker in (as_float, twelve_bit):
+        check_accuracy(seq, tracker)
+    np.testing.assert_allclose(as_float.trajectory().poses, track_all(seq).trajectory().poses, atol=1e-4)
+    # Full-range 16-bit data needs nothing, and ordinary frames never warn.
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ddso.IntensityWarning)
+        sixteen = ddso.Tracker(seq.camera)
+        for frame in list(seq)[:12]:
+            sixteen.track(frame.image.astype(np.uint16) * 257, frame.timestamp)
+    with pytest.raises(ddso.InvalidInput, match="intensity_scale"):
+        ddso.Tracker(seq.camera, intensity_scale=-1.0)
+
+
+def track_all_scaled(seq, convert, scale: float) -> ddso.Tracker:
+    tracker = ddso.Tracker(seq.camera, intensity_scale=scale)
+    for frame in seq:
+        tracker.track(convert(frame.image), frame.timestamp)
+    return tracker
+
+
+def test_a_shared_prior_is_bound_per_tracker_and_never_mutated(tmp_path) -> None:
+    from ddso.priors import BUNDLED_MODEL, TrajNetPrior
+
+    if not BUNDLED_MODEL.is_file():
+        pytest.skip("no bundled TrajNet model")
+    room, street = rendered("room", 4, 211), rendered("driving", 4, 212)
+    shared = TrajNetPrior()
+    a = ddso.Tracker(room.camera, prior=shared)
+    b = ddso.Tracker(street.camera, prior=shared)
+    assert shared.camera is None, "the tracker must not change the prior it was given"
+    assert a.prior.camera == room.camera and b.prior.camera == street.camera
+    assert a.prior._session is shared._session, "the loaded model is shared, not loaded again"
+    for i in range(1, 4):
+        a.track(room.images[i - 1], i - 1.0) if i == 1 else None
+        b.track(street.images[i - 1], i - 1.0) if i == 1 else None
+        a.track(room.images[i], float(i))
+        b.track(street.images[i], float(i))
+    # Each tracker's prior sees its own camera: the same as a prior built for that camera.
+    np.testing.assert_allclose(a.prior(room.images[0], room.images[1]), TrajNetPrior(camera=room.camera)(room.images[0], room.images[1]))
+    np.testing.assert_allclose(b.prior(street.images[0], street.images[1]), TrajNetPrior(camera=street.camera)(street.images[0], street.images[1]))
+    # A prior already set up for another camera is refused at once.
+    with pytest.raises(ddso.CalibrationError, match="camera"):
+        ddso.Tracker(street.camera, prior=TrajNetPrior(camera=room.camera))
+
+
+def test_a_refused_frame_costs_no_prior_call_and_keeps_indices_aligned() -> None:
+    seq = rendered("room", 30, 213)
+    calls: list[int] = []
+
+    def counting(previous, current):
+        calls.append(1)
+        return None
+
+    tracker = ddso.Tracker(seq.camera, prior=counting)
+    stamps = []
+    for i, frame in enumerate(seq):
+        tracker.track(frame.image, frame.timestamp)
+        stamps.append(frame.timestamp)
+        before = len(calls)
+        with pytest.raises(ddso.InvalidInput, match="increase"):
+            tracker.track(frame.image, frame.timestamp)  # repeated timestamp
+        with pytest.raises(ddso.InvalidInput, match="exposure"):
+            tracker.track(frame.image, frame.timestamp + 0.001, exposure=-1.0)
+        with pytest.raises(ddso.InvalidInput, match="exposure"):
+            tracker.track(frame.image, frame.timestamp + 0.001, exposure="long")
+        assert len(calls) == before, "the prior ran for a refused frame"
+        assert tracker.frame_count == i + 1 == len(tracker.trajectory())
+    assert len(calls) == len(seq) - 1
+    traj = tracker.trajectory()
+    np.testing.assert_array_equal(traj.timestamps, stamps)
+    assert [r.index for r in tracker.results()] == list(range(len(seq)))
+    np.testing.assert_array_equal(traj.poses, track_all(seq).trajectory().poses)
+
+
+def test_a_prior_the_python_check_accepts_is_accepted_by_the_core() -> None:
+    # One rotation tolerance for both: a slightly skewed rotation (float32 arithmetic, printed
+    # digits) passes; one beyond the tolerance is refused before tracking.
+    seq = rendered("room", 3, 214)
+    skew = np.eye(4)
+    skew[:3, :3] = np.diag([1 + 0.45 * ddso._core.ROTATION_TOLERANCE, 1.0, 1.0])
+    tracker = ddso.Tracker(seq.camera, prior=lambda a, b: skew)
+    for frame in seq:
+        tracker.track(frame.image, frame.timestamp)
+    assert tracker.frame_count == 3
+    skew[0, 0] = 1 + 0.55 * ddso._core.ROTATION_TOLERANCE
+    with pytest.raises(ddso.InvalidInput, match="rigid"):
+        tracker.track(seq.images[0], 10.0)
+    assert tracker.frame_count == 3
+
+
+def test_absurd_camera_sizes_are_calibration_errors() -> None:
+    for w, h in ((10**6, 10**6), (2**40, 2**40), (8193, 8192)):
+        with pytest.raises(ddso.CalibrationError, match="pixels"):
+            ddso.Camera(500.0, 500.0, w / 2, h / 2, w, h)
+    ddso.Camera(500.0, 500.0, 4096.0, 4096.0, 8192, 8192)

@@ -41,20 +41,35 @@ def test_shipped_trajnet_rotations_beat_no_motion_in_a_room() -> None:
     assert rot <= 0.6 * rot_0, f"rotation error {rot:.3f}° vs {rot_0:.3f}° without a prior"
 
 
-def test_prior_costs_at_most_5_ms_per_frame() -> None:
-    import time
-
+def test_prior_runs_one_warp_and_one_inference_per_frame(monkeypatch) -> None:
+    """What keeps the prior cheap: a tracker's consecutive calls reuse the previous frame's
+    canonical image and the loaded session (benchmarks/bench_trajnet.py measures the time)."""
+    import ddso
     from ddso.priors import TrajNetPrior
 
-    seq = rendered("driving", 30, 242)
+    seq = rendered("driving", 12, 242)
     prior = TrajNetPrior(camera=seq.camera)
-    prior(seq.images[0], seq.images[1])  # warm up
-    t0 = time.perf_counter()
-    for i in range(2, 30):
-        prior(seq.images[i - 1], seq.images[i])
-    ms = 1000 * (time.perf_counter() - t0) / 28
-    # Generous for a shared CI machine; benchmarks/bench_trajnet.py measures the real number.
-    assert ms < 25.0, f"{ms:.1f} ms per frame"
+    warps, runs = [], []
+    bound = {}
+
+    def counting(tracker_prior):
+        warp, session = tracker_prior.preprocess, tracker_prior._session
+
+        class Session:
+            def run(self, *a, **k):
+                runs.append(1)
+                return session.run(*a, **k)
+
+        monkeypatch.setattr(tracker_prior, "preprocess", lambda im: warps.append(1) or warp(im))
+        monkeypatch.setattr(tracker_prior, "_session", Session())
+        return tracker_prior
+
+    monkeypatch.setattr(TrajNetPrior, "for_camera", lambda self, camera, f=TrajNetPrior.for_camera: bound.setdefault("p", counting(f(self, camera))))
+    tracker = ddso.Tracker(seq.camera, prior=prior)
+    for frame in seq:
+        tracker.track(frame.image, frame.timestamp)
+    assert len(runs) == len(seq) - 1
+    assert len(warps) == len(seq), "each frame is warped to the canonical camera once"
 
 
 def test_ddso_with_the_shipped_trajnet_on_a_hard_start() -> None:

@@ -9,6 +9,7 @@ from ddso.errors import (  # noqa: I001 - errors first: other modules import the
     CalibrationError,
     DatasetError,
     DdsoError,
+    IntensityWarning,
     InternalError,
     InvalidInput,
     ModelError,
@@ -33,5 +34,6 @@ __all__ = [
     "TrackerStateError",
     "NumericalError",
     "InternalError",
+    "IntensityWarning",
     "__version__",
 ]

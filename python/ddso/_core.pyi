@@ -12,7 +12,7 @@ import numpy.typing as npt
 __version__: str
 
 class DdsoError(Exception):
-    """Base class of every error ddso raises."""
+    """Base class of the errors a caller can cause and handle (bad input, files, state)."""
 
 class InvalidInput(DdsoError):
     """An argument is malformed (shape, dtype, NaN, range)."""
@@ -32,8 +32,13 @@ class TrackerStateError(DdsoError):
 class NumericalError(DdsoError):
     """A numerical step of the core failed."""
 
-class InternalError(DdsoError):
-    """A bug in ddso (a panic in the core, caught). Please report it."""
+class InternalError(RuntimeError):
+    """A bug in ddso (a panic in the core, caught), not a problem with the input: please report
+    it. Not a ``DdsoError``, so ``except DdsoError`` does not hide it."""
+
+ROTATION_TOLERANCE: float
+"""How far a matrix given as a rotation may be from orthonormal (``max |RᵀR − I|``); the nearest
+rotation is used."""
 
 Image = npt.NDArray[Any]
 """A 2-D grayscale image: uint8, uint16 (scaled by 1/257), or float32/float64 in 0..255 units."""
@@ -365,15 +370,20 @@ class Odometry:
     def camera(self) -> Camera: ...
     @property
     def settings(self) -> Settings: ...
+    def check_frame(self, width: int, height: int, timestamp: float, exposure: float | None = None) -> None:
+        """Raise what :meth:`track` would raise for a frame of this size, timestamp and exposure,
+        without tracking it."""
     def track(self, image: Image, timestamp: float, exposure: float | None = None, prior: npt.NDArray[np.float64] | None = None) -> OdometryResult:
-        """Track the next frame."""
+        """Track the next frame. A refused frame leaves the odometry unchanged; after an
+        ``InternalError`` frames are refused until :meth:`reset`. Calls from several threads
+        are serialized."""
     def reset(self) -> None:
         """Forget everything."""
     def trajectory(self) -> dict[str, Any]:
         """Every frame: ``index``, ``timestamp``, ``pose`` (N, 4, 4 camera-to-world, NaN where unknown),
         ``status``, ``is_keyframe``, ``segment``, ``from_initializer``."""
     def keyframes(self) -> dict[str, Any]:
-        """``id``, ``frame_index``, ``pose`` (K, 4, 4) of the keyframes."""
+        """``id``, ``frame_index``, ``timestamp``, ``pose`` (K, 4, 4) of the keyframes."""
     def point_cloud(self, include_active: bool = True) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]:
         """World points (N, 3) and intensities (N,)."""
     def stats(self) -> dict[str, Any]:

@@ -3,7 +3,8 @@
 Each subcommand is a pair of functions: ``add_<name>_parser(subparsers)`` declares its arguments
 and ``cmd_<name>(args) -> int`` runs it; :func:`build_parser` lists the subcommands. Errors that
 ddso raises on purpose (:class:`~ddso.errors.DdsoError`) end the command with a one-line message
-and exit status 1; usage errors exit with status 2 (argparse's convention).
+and exit status 1; usage errors exit with status 2 (argparse's convention); a bug caught in the
+core (:class:`~ddso.errors.InternalError`) exits with status 3 and asks to be reported.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from ddso.errors import DdsoError, InvalidInput
+from ddso.errors import DdsoError, InternalError, InvalidInput
 from ddso.trajectory import Trajectory
 
 _FORMATS = ("auto", "tum", "kitti")
@@ -499,6 +500,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DdsoError as e:
         print(f"ddso {args.command}: error: {e}", file=sys.stderr)
         return 1
+    except InternalError as e:
+        print(f"ddso {args.command}: {e}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -63,6 +63,7 @@ coordinates, as everywhere in ddso.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import dataclass
@@ -409,7 +410,8 @@ class TrajNetPrior:
     camera:
         The camera of the frames it will get (a :class:`ddso.Camera`), needed to warp them onto
         the model's canonical camera. May be given later (:attr:`camera`, :meth:`with_camera`);
-        the tracker sets it from its own camera when it is missing.
+        a :class:`ddso.Tracker` uses :meth:`for_camera` with its own camera and never changes
+        this object.
     threads:
         onnxruntime intra-op threads (small: the tracker runs beside it).
 
@@ -506,6 +508,16 @@ class TrajNetPrior:
         """Set the input camera and return ``self`` (for chaining)."""
         self.camera = camera
         return self
+
+    def for_camera(self, camera: Any) -> "TrajNetPrior":
+        """A prior for frames of ``camera`` that shares this one's loaded model (no second
+        onnxruntime session) but has its own canonical warp and frame cache; ``self`` is left
+        unchanged. :class:`ddso.Tracker` binds its camera this way, so one prior can serve
+        several trackers."""
+        bound = copy.copy(self)
+        bound._camera = None
+        bound.camera = camera  # plans the warp and clears the (copied) cache
+        return bound
 
     @property
     def warp(self) -> CanonicalWarp | None:

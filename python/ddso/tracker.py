@@ -9,14 +9,16 @@ numpy arrays and :class:`~ddso.trajectory.Trajectory` objects.
 from __future__ import annotations
 
 import math
+import threading
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ddso._core import Camera, Odometry, Settings
-from ddso.errors import CalibrationError, InvalidInput
+from ddso._core import ROTATION_TOLERANCE, Camera, Odometry, Settings
+from ddso.errors import CalibrationError, IntensityWarning, InvalidInput
 from ddso.io import PointCloud, save_ply
 from ddso.trajectory import Trajectory
 
@@ -78,6 +80,8 @@ def _check_image(image: Any, camera: Camera, index: int) -> np.ndarray:
         )
     if image.dtype.kind == "f" and not np.isfinite(image).all():
         raise InvalidInput(f"frame {index}: image contains NaN or infinity")
+    if image.dtype == np.float64 and np.abs(image).max() > np.finfo(np.float32).max:
+        raise InvalidInput(f"frame {index}: image values exceed the float32 range (intensities are in 0..255 units)")
     return image
 
 
@@ -93,12 +97,34 @@ def _check_prior_output(value: Any, index: int) -> np.ndarray | None:
     if not np.isfinite(t).all():
         raise InvalidInput(f"frame {index}: the pose prior returned NaN or infinity")
     r = t[:3, :3]
-    # Huge finite entries overflow r.T @ r to inf, which correctly fails the check below.
+    # The core's tolerance, so that a matrix accepted here is never refused there. Huge finite
+    # entries overflow r.T @ r to inf, which correctly fails the check.
     with np.errstate(over="ignore", invalid="ignore"):
-        rigid = np.abs(r.T @ r - np.eye(3)).max() <= 1e-4 and np.linalg.det(r) > 0
+        rigid = np.abs(r.T @ r - np.eye(3)).max() <= ROTATION_TOLERANCE and np.linalg.det(r) > 0
     if not rigid or np.abs(t[3] - [0, 0, 0, 1]).max() > 1e-9:
         raise InvalidInput(f"frame {index}: the pose prior returned a matrix that is not a rigid transform")
     return t
+
+
+def _bind_prior(prior: Any, camera: Camera) -> Any:
+    """The prior as this tracker uses it. A prior that needs the camera (TrajNet warps frames to
+    its canonical camera) offers ``for_camera(camera)``, which returns a prior bound to this
+    camera without changing the one given (it may serve other trackers)."""
+    if prior is None:
+        return None
+    if not callable(prior):
+        raise InvalidInput(f"prior must be callable (previous, current) -> 4x4 or None, got {type(prior).__name__}")
+    own = getattr(prior, "camera", None)
+    if isinstance(own, Camera) and own != camera:
+        raise CalibrationError(f"the prior is set up for {own!r} but the tracker's camera is {camera!r}")
+    for_camera = getattr(prior, "for_camera", None)
+    return for_camera(camera) if callable(for_camera) else prior
+
+
+#: Below this brightest pixel (in 0..255 units) the first frames are taken as a units mistake.
+DIM_FRAME_MAX = 16.0
+#: How many first frames are checked for it.
+DIM_FRAME_CHECKS = 10
 
 
 class Tracker:
@@ -130,31 +156,33 @@ class Tracker:
     """
 
     def __init__(self, camera: Camera, prior: PriorCallable | None = None, settings: Settings | Mapping[str, Any] | None = None,
-                 photometric: Any = None) -> None:
+                 photometric: Any = None, intensity_scale: float | None = None) -> None:
         if not isinstance(camera, Camera):
             raise CalibrationError(f"camera must be a ddso.Camera, got {type(camera).__name__}")
-        if prior is not None and not callable(prior):
-            raise InvalidInput(f"prior must be callable (previous, current) -> 4x4 or None, got {type(prior).__name__}")
+        self._prior = _bind_prior(prior, camera)
         if isinstance(settings, Mapping):
             settings = Settings(**dict(settings))
+        if intensity_scale is not None:
+            try:
+                intensity_scale = float(intensity_scale)
+            except (TypeError, ValueError):
+                raise InvalidInput(f"intensity_scale must be a number, got {intensity_scale!r}") from None
+            if not (math.isfinite(intensity_scale) and intensity_scale > 0):
+                raise InvalidInput(f"intensity_scale must be positive and finite, got {intensity_scale}")
+        self._intensity_scale = intensity_scale
         if photometric is not None:
             self._odometry = Odometry(camera, settings, list(photometric.inverse_response), photometric.vignette)
         else:
             self._odometry = Odometry(camera, settings)
         self._camera = camera
-        self._prior = prior
-        # Priors that need the camera (TrajNet warps frames to its canonical camera) get this one
-        # unless they were given another.
-        if prior is not None and hasattr(prior, "camera"):
-            try:
-                if getattr(prior, "camera") is None:
-                    prior.camera = camera
-            except AttributeError:
-                pass
+        # One call at a time: results, the previous frame and the core stay in step when several
+        # threads use one tracker (a viewer reading trajectory() waits for track()).
+        self._lock = threading.RLock()
         self._previous: np.ndarray | None = None
         self._previous_pose: np.ndarray | None = None
         self._results: list[TrackResult] = []
         self._prior_seconds = 0.0
+        self._dim_frames_checked = 0
 
     @property
     def camera(self) -> Camera:
@@ -162,7 +190,14 @@ class Tracker:
 
     @property
     def prior(self) -> PriorCallable | None:
+        """The prior as this tracker uses it (bound to its camera; see ``for_camera``)."""
         return self._prior
+
+    @property
+    def intensity_scale(self) -> float | None:
+        """The factor that takes pixel values to 0..255 units (None: 1 for uint8 and floats,
+        1/257 for uint16)."""
+        return self._intensity_scale
 
     @property
     def settings(self) -> Settings:
@@ -176,83 +211,121 @@ class Tracker:
     @property
     def initialized_at_frame(self) -> int | None:
         """Index of the first frame whose status became ``"tracking"`` (None if never)."""
-        return self._odometry.stats()["initialized_at_frame"]
+        return self.stats()["initialized_at_frame"]
 
     @property
     def lost_events(self) -> int:
-        return self._odometry.stats()["lost_events"]
+        return self.stats()["lost_events"]
 
     def stats(self) -> dict[str, Any]:
         """Counters and cumulative seconds per stage (the core's stages, and ``prior``: the time
         spent in the pose prior)."""
-        s = self._odometry.stats()
-        s["seconds"]["prior"] = self._prior_seconds
+        with self._lock:
+            s = self._odometry.stats()
+            s["seconds"]["prior"] = self._prior_seconds
         return s
+
+    def _intensities(self, image: np.ndarray, index: int) -> np.ndarray:
+        """The frame in the 0..255 units the core and the prior take; warns once when the first
+        frames look like another unit (floats in 0..1, 10/12-bit data in uint16)."""
+        scale = self._intensity_scale
+        if scale is None and image.dtype == np.uint16:
+            scale = 1.0 / 257.0  # the full 16-bit range
+        if scale is not None:
+            image = image.astype(np.float32) * np.float32(scale)
+        if self._dim_frames_checked < DIM_FRAME_CHECKS:
+            self._dim_frames_checked += 1
+            brightest = float(image.max())
+            if brightest >= DIM_FRAME_MAX:
+                self._dim_frames_checked = DIM_FRAME_CHECKS  # the units are right: stop looking
+            elif brightest > 0:
+                self._dim_frames_checked = DIM_FRAME_CHECKS  # say it once
+                warnings.warn(IntensityWarning(
+                    f"frame {index}: the brightest pixel is {brightest:.3g} in ddso's 0..255 intensity units, "
+                    "so the tracker sees no texture and will not initialize. Images in 0..1: pass "
+                    "Tracker(..., intensity_scale=255); 10- or 12-bit data in uint16: intensity_scale=255/1023 "
+                    "or 255/4095."
+                ), stacklevel=3)
+        return image
 
     def track(self, image: np.ndarray, timestamp: float | None = None, exposure: float | None = None) -> TrackResult:
         """Track the next frame.
 
         Args:
-            image: 2-D grayscale image of the camera's size (uint8, uint16, or float in 0..255).
+            image: 2-D grayscale image of the camera's size: uint8, float in 0..255, or uint16
+                over its full range (other units: ``Tracker(..., intensity_scale=)``).
             timestamp: seconds, strictly increasing (default: the frame index).
-            exposure: the exposure time, when known (improves brightness modelling).
+            exposure: the exposure time, when known, in any unit (only ratios matter).
+
+        A frame that is refused (a :class:`~ddso.DdsoError`) changes nothing: it is checked
+        completely before the prior runs and before the core records it.
         """
-        index = len(self._results)
-        image = _check_image(image, self._camera, index)
-        if timestamp is None:
-            timestamp = float(index)
-        try:
-            timestamp = float(timestamp)
-        except (TypeError, ValueError):
-            raise InvalidInput(f"frame {index}: timestamp must be a number, got {timestamp!r}") from None
-        if not math.isfinite(timestamp):
-            raise InvalidInput(f"frame {index}: timestamp must be finite, got {timestamp}")
-        if exposure is not None and not (math.isfinite(exposure) and exposure > 0):
-            raise InvalidInput(f"frame {index}: exposure must be a positive number, got {exposure}")
-        prior = None
-        if self._prior is not None and self._previous is not None:
-            t0 = time.perf_counter()
-            value = self._prior(self._previous, image)
-            self._prior_seconds += time.perf_counter() - t0
-            prior = _check_prior_output(value, index)
-        r = self._odometry.track(image, timestamp, exposure, prior)
-        pose = r["pose"]
-        result = TrackResult(
-            index=index,
-            timestamp=timestamp,
-            status=r["status"],
-            is_keyframe=bool(r["is_keyframe"]),
-            pose=None if pose is None else np.asarray(pose),
-            rmse=float(r["rmse"]),
-            hypothesis=int(r["hypothesis"]),
-            active_points=int(r["active_points"]),
-        )
-        self._results.append(result)
-        observe = getattr(self._prior, "observe", None)
-        if callable(observe) and result.pose is not None and self._previous_pose is not None:
-            # The tracked motion T_{t,t-1} = T_{t,w} · T_{t-1,w}^-1 (poses are camera-to-world).
-            observe(np.linalg.inv(result.pose) @ self._previous_pose)
-        # A copy: callers may reuse one buffer for every frame (video readers do).
-        self._previous = image.copy()
-        self._previous_pose = result.pose
-        return result
+        with self._lock:
+            index = len(self._results)
+            image = _check_image(image, self._camera, index)
+            if timestamp is None:
+                timestamp = float(index)
+            try:
+                timestamp = float(timestamp)
+            except (TypeError, ValueError):
+                raise InvalidInput(f"frame {index}: timestamp must be a number, got {timestamp!r}") from None
+            if exposure is not None:
+                try:
+                    exposure = float(exposure)
+                except (TypeError, ValueError):
+                    raise InvalidInput(f"frame {index}: exposure must be a number, got {exposure!r}") from None
+            # Size, increasing timestamps and exposure, as the core checks them, before any work.
+            self._odometry.check_frame(image.shape[1], image.shape[0], timestamp, exposure)
+            given = image
+            image = self._intensities(image, index)
+            prior = None
+            if self._prior is not None and self._previous is not None:
+                t0 = time.perf_counter()
+                value = self._prior(self._previous, image)
+                self._prior_seconds += time.perf_counter() - t0
+                prior = _check_prior_output(value, index)
+            r = self._odometry.track(image, timestamp, exposure, prior)
+            pose = r["pose"]
+            result = TrackResult(
+                index=index,
+                timestamp=timestamp,
+                status=r["status"],
+                is_keyframe=bool(r["is_keyframe"]),
+                pose=None if pose is None else np.asarray(pose),
+                rmse=float(r["rmse"]),
+                hypothesis=int(r["hypothesis"]),
+                active_points=int(r["active_points"]),
+            )
+            self._results.append(result)
+            observe = getattr(self._prior, "observe", None)
+            if callable(observe) and result.pose is not None and self._previous_pose is not None:
+                # The tracked motion T_{t,t-1} = T_{t,w} · T_{t-1,w}^-1 (poses are camera-to-world).
+                observe(np.linalg.inv(result.pose) @ self._previous_pose)
+            # Keep a copy of the caller's array: callers may reuse one buffer for every frame (video
+            # readers do). A rescaled frame is ours already.
+            self._previous = image.copy() if image is given else image
+            self._previous_pose = result.pose
+            return result
 
     def reset(self) -> None:
         """Forget everything (map, trajectory, prior state); the next frame starts anew."""
-        self._odometry.reset()
-        self._previous = None
-        self._previous_pose = None
-        self._results.clear()
-        self._prior_seconds = 0.0
-        reset = getattr(self._prior, "reset", None)
-        if callable(reset):
-            reset()
+        with self._lock:
+            self._odometry.reset()
+            self._previous = None
+            self._previous_pose = None
+            self._results.clear()
+            self._prior_seconds = 0.0
+            self._dim_frames_checked = 0
+            reset = getattr(self._prior, "reset", None)
+            if callable(reset):
+                reset()
 
     def trajectory(self) -> Trajectory:
         """Every frame tracked so far with its latest pose estimate (camera-to-world; NaN where
         the frame has none), statuses, keyframe flags and segments (a new segment starts after
         each loss of tracking; segments are not in one scale)."""
-        t = self._odometry.trajectory()
+        with self._lock:
+            t = self._odometry.trajectory()
         return Trajectory(
             t["timestamp"],
             t["pose"],
@@ -264,15 +337,16 @@ class Tracker:
 
     def keyframes(self) -> Trajectory:
         """The keyframes with their latest poses."""
-        k = self._odometry.keyframes()
+        with self._lock:
+            k = self._odometry.keyframes()
         idx = np.asarray(k["frame_index"], dtype=np.int64)
-        stamps = np.array([self._results[i].timestamp for i in idx]) if len(idx) else np.zeros(0)
-        return Trajectory(stamps, k["pose"], frame_indices=idx, is_keyframe=np.ones(len(idx), dtype=bool))
+        return Trajectory(np.asarray(k["timestamp"]), k["pose"], frame_indices=idx, is_keyframe=np.ones(len(idx), dtype=bool))
 
     def point_cloud(self, include_active: bool = True) -> PointCloud:
         """The map: points marginalized from the window (and, with ``include_active``, the
         window's active points) in world coordinates, with their image intensities."""
-        pts, inten = self._odometry.point_cloud(include_active)
+        with self._lock:
+            pts, inten = self._odometry.point_cloud(include_active)
         return PointCloud(points=np.asarray(pts), intensities=np.clip(np.rint(inten), 0, 255).astype(np.uint8))
 
     def save_point_cloud(self, path: str, include_active: bool = True) -> None:
@@ -282,4 +356,5 @@ class Tracker:
 
     def results(self) -> list[TrackResult]:
         """The :class:`TrackResult` of every frame so far."""
-        return list(self._results)
+        with self._lock:
+            return list(self._results)
