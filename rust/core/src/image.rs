@@ -98,9 +98,46 @@ pub struct ImageLevel {
 
 impl ImageLevel {
     pub fn from_image(img: &Image) -> Self {
-        let (gx, gy) = img.gradients();
-        let data = img.data.iter().zip(gx.iter().zip(gy.iter())).map(|(&i, (&x, &y))| [i, x, y]).collect();
-        ImageLevel { width: img.width, height: img.height, data }
+        Self::from_intensities(img.width, img.height, &img.data)
+    }
+
+    /// A level from row-major intensities: `[I, ∂I/∂x, ∂I/∂y]` in one pass (central
+    /// differences, zero on the one-pixel border, as [`Image::gradients`]).
+    pub fn from_intensities(width: usize, height: usize, intensity: &[f32]) -> Self {
+        assert_eq!(intensity.len(), width * height, "intensities do not match the level size");
+        let mut data = Vec::with_capacity(width * height);
+        let border_row = |row: &[f32], data: &mut Vec<[f32; 3]>| data.extend(row.iter().map(|&i| [i, 0.0, 0.0]));
+        if width < 3 || height < 3 {
+            border_row(intensity, &mut data);
+            return ImageLevel { width, height, data };
+        }
+        border_row(&intensity[..width], &mut data);
+        for y in 1..height - 1 {
+            let (above, row, below) = (&intensity[(y - 1) * width..y * width], &intensity[y * width..(y + 1) * width], &intensity[(y + 1) * width..(y + 2) * width]);
+            data.push([row[0], 0.0, 0.0]);
+            for x in 1..width - 1 {
+                data.push([row[x], 0.5 * (row[x + 1] - row[x - 1]), 0.5 * (below[x] - above[x])]);
+            }
+            data.push([row[width - 1], 0.0, 0.0]);
+        }
+        border_row(&intensity[(height - 1) * width..], &mut data);
+        ImageLevel { width, height, data }
+    }
+
+    /// The next coarser level: 2×2 block means of this level's intensities (an odd last row or
+    /// column is dropped), with their gradients.
+    pub fn downsampled(&self) -> ImageLevel {
+        let (w, h) = (self.width / 2, self.height / 2);
+        let sw = self.width;
+        let src = &self.data;
+        let mut intensity = Vec::with_capacity(w * h);
+        for y in 0..h {
+            let (r0, r1) = (&src[2 * y * sw..(2 * y + 1) * sw], &src[(2 * y + 1) * sw..(2 * y + 2) * sw]);
+            for x in 0..w {
+                intensity.push(0.25 * (r0[2 * x][0] + r0[2 * x + 1][0] + r1[2 * x][0] + r1[2 * x + 1][0]));
+            }
+        }
+        ImageLevel::from_intensities(w, h, &intensity)
     }
 
     #[inline]
@@ -137,17 +174,24 @@ impl ImageLevel {
     }
 
     /// Bilinear interpolation without the bounds check; the caller guarantees
-    /// `0 ≤ u < width − 1` and `0 ≤ v < height − 1`.
+    /// `0 ≤ u < width − 1` and `0 ≤ v < height − 1` (other positions are clamped into the
+    /// image, never read out of bounds).
     #[inline]
     pub fn sample_unchecked(&self, u: f64, v: f64) -> [f64; 3] {
-        // u, v ≥ 0 here, so truncation is the floor (and avoids a libm call in the hottest
-        // function of the tracker); the interpolation itself runs in f32, the images' precision.
-        let (x0, y0) = (u as usize, v as usize);
+        // Truncation is the floor for u, v ≥ 0 (no libm call in the hottest function of the
+        // tracker); through i64 it is one conversion instruction. The clamp costs two
+        // conditional moves and makes the unchecked reads below safe for any input.
+        let (w, h) = (self.width, self.height);
+        let x0 = (u as i64).clamp(0, w as i64 - 2) as usize;
+        let y0 = (v as i64).clamp(0, h as i64 - 2) as usize;
         let fx = (u - x0 as f64) as f32;
         let fy = (v - y0 as f64) as f32;
-        let i = y0 * self.width + x0;
-        let (a, b) = (self.data[i], self.data[i + 1]);
-        let (c, d) = (self.data[i + self.width], self.data[i + self.width + 1]);
+        let i = y0 * w + x0;
+        debug_assert!(w >= 2 && h >= 2 && i + w + 1 < self.data.len());
+        // SAFETY: x0 ≤ w − 2 and y0 ≤ h − 2, so i + w + 1 ≤ (h − 1)·w − 1 < w·h = data.len().
+        let (a, b, c, d) = unsafe {
+            (*self.data.get_unchecked(i), *self.data.get_unchecked(i + 1), *self.data.get_unchecked(i + w), *self.data.get_unchecked(i + w + 1))
+        };
         let w11 = fx * fy;
         let w10 = fx - w11;
         let w01 = fy - w11;
@@ -157,6 +201,35 @@ impl ImageLevel {
             out[k] = (w00 * a[k] + w10 * b[k] + w01 * c[k] + w11 * d[k]) as f64;
         }
         out
+    }
+
+    /// Ask the CPU to fetch the pixels a bilinear lookup within `radius` of (u, v) will read
+    /// (a residual pattern's neighbourhood), so that the memory latency of the next lookups
+    /// overlaps with current work. A hint only: no effect on results, none off x86-64.
+    #[inline]
+    pub fn prefetch(&self, u: f64, v: f64, radius: usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            if !(u.is_finite() && v.is_finite()) {
+                return;
+            }
+            let (w, h) = (self.width as i64, self.height as i64);
+            let r = radius as i64;
+            let x0 = ((u as i64) - r).clamp(0, w - 1) as usize;
+            let x1 = ((u as i64) + r + 1).clamp(0, w - 1) as usize;
+            let y = v as i64;
+            for row in (y - r).max(0)..=(y + r + 1).min(h - 1) {
+                let base = row as usize * self.width;
+                // SAFETY: both indices are inside the image; prefetching reads nothing.
+                unsafe {
+                    _mm_prefetch(self.data.as_ptr().add(base + x0) as *const i8, _MM_HINT_T0);
+                    _mm_prefetch(self.data.as_ptr().add(base + x1) as *const i8, _MM_HINT_T0);
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (u, v, radius);
     }
 
     /// Bilinear interpolation of the intensity only.
@@ -191,13 +264,11 @@ impl Pyramid {
 
     pub fn new(image: &Image, max_levels: usize) -> Self {
         let n = Pyramid::level_count(image.width, image.height, max_levels);
-        let mut levels = Vec::with_capacity(n);
-        let mut current = image.clone();
-        for l in 0..n {
-            if l > 0 {
-                current = current.downsample();
-            }
-            levels.push(ImageLevel::from_image(&current));
+        let mut levels: Vec<ImageLevel> = Vec::with_capacity(n);
+        levels.push(ImageLevel::from_image(image));
+        for l in 1..n {
+            let next = levels[l - 1].downsampled();
+            levels.push(next);
         }
         Pyramid { levels }
     }
@@ -240,6 +311,25 @@ mod tests {
         assert_eq!((d.width, d.height), (4, 3));
         let expect = 0.25 * (img.at(2, 4) + img.at(3, 4) + img.at(2, 5) + img.at(3, 5));
         assert_eq!(d.at(1, 2), expect);
+    }
+
+    #[test]
+    fn pyramid_levels_are_block_means_with_central_difference_gradients() {
+        // The one-pass construction equals the definition: downsample the image, then take
+        // gradients of each level (bit for bit).
+        let img = Image::from_fn(70, 45, |x, y| ((x * 37 + y * 91) % 251) as f32 * 0.7 + (x as f32 * 0.3).sin());
+        let pyr = Pyramid::new(&img, 5);
+        let mut current = img.clone();
+        for (l, level) in pyr.levels.iter().enumerate() {
+            if l > 0 {
+                current = current.downsample();
+            }
+            let (gx, gy) = current.gradients();
+            assert_eq!((level.width, level.height), (current.width, current.height));
+            for i in 0..current.data.len() {
+                assert_eq!(level.data[i], [current.data[i], gx[i], gy[i]], "level {l}, pixel {i}");
+            }
+        }
     }
 
     #[test]

@@ -22,10 +22,11 @@ use crate::motion::MotionHistory;
 use crate::photometric::PhotometricCalibration;
 use crate::points::{optimize_candidate, ActivationTarget, ImmaturePoint, TraceSettings};
 use crate::prior::PriorScale;
-use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
-use crate::select::{select_pixels, SelectionSettings};
+use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
+use crate::select::{PixelSelector, SelectionSettings};
 use crate::settings::Settings;
 use crate::track::{DepthSample, FrameTracker, TrackingReference};
+use crate::window::hessian::residual_energies;
 use crate::window::marginalize::{marginalize_keyframe, marginalize_points, remove_points};
 use crate::window::solve::{ConditioningScales, ReducedSolver, SolverChoice};
 use crate::window::{optimize, Keyframe, PointResidual, ResidualState, Window, WindowOptions, WindowPoint};
@@ -179,6 +180,8 @@ pub struct Odometry {
     lost_events: usize,
     reinit_pending: bool,
     min_activation_distance: f64,
+    /// The pixel selector's block size at the last keyframe: where the next search starts.
+    selection_block: Option<usize>,
     timings: StageTimings,
     solver: ReducedSolver,
     cost: RobustCost,
@@ -245,6 +248,7 @@ impl Odometry {
             lost_events: 0,
             reinit_pending: false,
             min_activation_distance: 2.0,
+            selection_block: None,
             timings: StageTimings::default(),
             cost,
             photometric: None,
@@ -750,8 +754,9 @@ impl Odometry {
         let activated = self.window.points.len() - before;
         self.timings.activation += t2.elapsed().as_secs_f64();
         let t3 = Instant::now();
-        self.update_residual_states(true);
         let options = self.window_options();
+        let energies = residual_energies(&self.window, &options);
+        self.update_residual_states(&energies, true);
         let report = match optimize(&mut self.window, &options, &mut self.solver) {
             Ok(r) => r,
             Err(_) => {
@@ -761,7 +766,12 @@ impl Odometry {
                 return;
             }
         };
-        self.update_residual_states(false);
+        if report.residual_energies.is_empty() {
+            let energies = residual_energies(&self.window, &options);
+            self.update_residual_states(&energies, false);
+        } else {
+            self.update_residual_states(&report.residual_energies, false);
+        }
         self.timings.optimization += t3.elapsed().as_secs_f64();
         // A young map whose window RMSE is too high is a failed initialization: start again.
         let limit = match self.segment_keyframes {
@@ -890,54 +900,24 @@ impl Odometry {
         flagged
     }
 
-    /// Evaluate every residual at the current state: out-of-bounds and outlier residuals are
-    /// marked (outliers: energy above the larger of host's and target's thresholds). With
+    /// Mark every residual from its energy at the current state (`energies`: one per residual
+    /// of every window point, in order, `None` where it does not project): out-of-bounds, and
+    /// outliers when the energy is above the larger of host's and target's thresholds. With
     /// `set_thresholds`, the newest keyframe's threshold is first set from its residuals (DSO: a
     /// quantile of the energies, mixed with a constant).
-    fn update_residual_states(&mut self, set_thresholds: bool) {
-        let window = &self.window;
-        let k = window.keyframes.len();
-        let cost = self.cost;
-        let pairs: Vec<(PairGeometry, BrightnessTransfer)> = window
-            .keyframes
-            .iter()
-            .flat_map(|h| {
-                window.keyframes.iter().map(move |t| {
-                    (PairGeometry::new(&(t.pose * h.pose.inverse()), &window.camera), BrightnessTransfer::new(h.affine, h.exposure, t.affine, t.exposure))
-                })
-            })
-            .collect();
-        let index_of: Vec<Option<usize>> = {
-            let max = window.keyframes.iter().map(|k| k.id).max().unwrap_or(0);
-            let mut v = vec![None; max + 1];
-            for (i, kf) in window.keyframes.iter().enumerate() {
-                v[kf.id] = Some(i);
-            }
-            v
-        };
-        let energies: Vec<Vec<Option<f64>>> = window
-            .points
-            .par_iter()
-            .map(|p| {
-                let hi = index_of.get(p.host).copied().flatten();
-                p.residuals
-                    .iter()
-                    .map(|r| {
-                        let (Some(hi), Some(ti)) = (hi, index_of.get(r.target).copied().flatten()) else { return None };
-                        let (geom, transfer) = &pairs[hi * k + ti];
-                        evaluate_patch::<_, false>(geom, window.keyframes[ti].pyramid.level(0), &p.patch, p.idepth, transfer, 2.0).ok().map(|res| res.energy(&cost))
-                    })
-                    .collect()
-            })
-            .collect();
+    fn update_residual_states(&mut self, energies: &[Option<f64>], set_thresholds: bool) {
+        let k = self.window.keyframes.len();
+        let index_of = self.window.index_by_id();
+        let lookup = |id: usize| index_of.get(id).copied().flatten();
         if set_thresholds {
-            let newest = window.keyframes[k - 1].id;
+            let newest = self.window.keyframes[k - 1].id;
             let mut rms: Vec<f64> = Vec::new();
-            for (p, es) in window.points.iter().zip(&energies) {
-                for (r, e) in p.residuals.iter().zip(es) {
-                    if r.target == newest {
-                        if let Some(e) = e {
-                            rms.push(e.sqrt());
+            let mut e = energies.iter();
+            for p in &self.window.points {
+                for r in &p.residuals {
+                    if let Some(Some(energy)) = e.next() {
+                        if r.target == newest {
+                            rms.push(energy.sqrt());
                         }
                     }
                 }
@@ -953,18 +933,19 @@ impl Odometry {
             self.window.keyframes[k - 1].energy_threshold = th;
         }
         let thresholds: Vec<f64> = self.window.keyframes.iter().map(|k| k.energy_threshold).collect();
-        for (p, es) in self.window.points.iter_mut().zip(energies) {
-            let hi = index_of.get(p.host).copied().flatten();
-            for (r, e) in p.residuals.iter_mut().zip(es) {
-                let ti = index_of.get(r.target).copied().flatten();
-                match (e, hi, ti) {
-                    (Some(e), Some(hi), Some(ti)) => {
-                        r.energy = e;
+        let mut e = energies.iter();
+        for p in self.window.points.iter_mut() {
+            let hi = lookup(p.host);
+            for r in p.residuals.iter_mut() {
+                let energy = e.next().copied().flatten();
+                match (energy, hi, lookup(r.target)) {
+                    (Some(energy), Some(hi), Some(ti)) => {
+                        r.energy = energy;
                         // The larger of the two frames' thresholds; a frame without one yet
                         // does not constrain.
                         let known = |t: f64| if t.is_finite() { t } else { 0.0 };
                         let th = known(thresholds[hi]).max(known(thresholds[ti]));
-                        r.state = if th > 0.0 && e > th { ResidualState::Outlier } else { ResidualState::Inlier };
+                        r.state = if th > 0.0 && energy > th { ResidualState::Outlier } else { ResidualState::Inlier };
                     }
                     _ => r.state = ResidualState::OutOfBounds,
                 }
@@ -1072,7 +1053,11 @@ impl Odometry {
             coarse_level_downweight: self.settings.selection_level_downweight as f32,
             ..SelectionSettings::default()
         };
-        let sel = select_pixels(&kf.pyramid, 0, self.settings.candidates_per_keyframe, sel_settings, self.settings.seed.wrapping_add(id as u64));
+        let selector = PixelSelector::new(&kf.pyramid, 0, sel_settings, self.settings.seed.wrapping_add(id as u64));
+        let wanted = self.settings.candidates_per_keyframe;
+        let start = self.selection_block.unwrap_or_else(|| selector.initial_block_size(wanted));
+        let (sel, block) = selector.select_near(wanted, start);
+        self.selection_block = Some(block);
         let host = kf.pyramid.level(0);
         let mut n = 0;
         for p in sel {

@@ -115,8 +115,8 @@ impl RobustCost {
     /// `w·‖r‖_γ` (Huber ×2) and the weight to use in the normal equations.
     #[inline]
     pub fn evaluate(&self, r: f64, w: f64) -> (f64, f64) {
-        let a = r.abs();
-        let hw = if a <= self.huber { 1.0 } else { self.huber / a };
+        // min(1, γ/|r|) without a branch: inliers and outliers mix unpredictably.
+        let hw = (self.huber / r.abs()).min(1.0);
         (w * hw * r * r * (2.0 - hw), w * hw)
     }
 }
@@ -362,6 +362,173 @@ pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool>(
         }
     }
     Ok(out)
+}
+
+/// A host → target pair prepared for evaluating many points (the window's hot loop): the
+/// current projection in pixel form, `x = K R K⁻¹ (u, v, 1)ᵀ + K t ρ`, `p' = (x₀, x₁) / x₂`, the
+/// First-Estimate geometry for the Jacobians, the brightness transfer and the image bounds.
+#[derive(Debug, Clone, Copy)]
+pub struct PairProjection {
+    krki: Matrix3<f64>,
+    kt: Vector3<f64>,
+    /// The First-Estimate geometry the Jacobians are evaluated at.
+    pub fej: PairGeometry,
+    pub transfer: BrightnessTransfer,
+    /// Projections must land in `[lo, hi_u] × [lo, hi_v]` (the margin from the border).
+    lo: f64,
+    hi_u: f64,
+    hi_v: f64,
+}
+
+impl PairProjection {
+    pub fn new(current: &PairGeometry, fej: &PairGeometry, transfer: BrightnessTransfer, margin: f64) -> Self {
+        let c = &current.camera;
+        let k = c.k();
+        let k_inv = Matrix3::new(1.0 / c.fx, 0.0, -c.cx / c.fx, 0.0, 1.0 / c.fy, -c.cy / c.fy, 0.0, 0.0, 1.0);
+        PairProjection {
+            krki: k * current.rotation * k_inv,
+            kt: k * current.translation,
+            fej: *fej,
+            transfer,
+            // Within the margin, all four bilinear neighbours exist (margin ≥ 0 ⇒ u ≤ w − 1).
+            lo: margin.max(0.0),
+            hi_u: c.width as f64 - 1.0 - margin.max(1e-3),
+            hi_v: c.height as f64 - 1.0 - margin.max(1e-3),
+        }
+    }
+}
+
+/// The geometric Jacobian of a point's projection at its pattern centre, at the First-Estimate
+/// linearization point: `d(u', v')/dδ` for a left increment of `T_th` (translation first),
+/// `d(u', v')/dρ` and, when asked for, `d(u', v')/d(fx, fy, cx, cy)`. Rows are u' and v'.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CenterJacobian {
+    pub pose: [[f64; 6]; 2],
+    pub idepth: [f64; 2],
+    pub intrinsics: [[f64; 4]; 2],
+}
+
+/// [`CenterJacobian`] of host pixel (u, v) with inverse depth ρ (the formulas of
+/// [`evaluate_patch_fej`], without the image gradient).
+pub fn center_jacobian(fej: &PairGeometry, u: f64, v: f64, idepth: f64, intrinsics: bool) -> CenterJacobian {
+    let (r, t) = (&fej.rotation, &fej.translation);
+    let (fx, fy) = (fej.camera.fx, fej.camera.fy);
+    let ray = fej.camera.ray(u, v);
+    let q = r * ray + t * idepth;
+    let iz = 1.0 / q.z.max(1e-9);
+    let (un, vn) = (q.x * iz, q.y * iz);
+    let rho = idepth * iz;
+    let mut j = CenterJacobian {
+        pose: [
+            [fx * rho, 0.0, -fx * rho * un, -fx * un * vn, fx * (1.0 + un * un), -fx * vn],
+            [0.0, fy * rho, -fy * rho * vn, -fy * (1.0 + vn * vn), fy * un * vn, fy * un],
+        ],
+        idepth: [fx * (t.x - un * t.z) * iz, fy * (t.y - vn * t.z) * iz],
+        intrinsics: [[0.0; 4]; 2],
+    };
+    if intrinsics {
+        let (a, b) = (ray.x, ray.y);
+        let c0: Vector3<f64> = r.column(0).into_owned();
+        let c1: Vector3<f64> = r.column(1).into_owned();
+        let duq = Vector3::new(fx * iz, 0.0, -fx * un * iz);
+        let dvq = Vector3::new(0.0, fy * iz, -fy * vn * iz);
+        let (du_c0, du_c1) = (duq.dot(&c0), duq.dot(&c1));
+        let (dv_c0, dv_c1) = (dvq.dot(&c0), dvq.dot(&c1));
+        let (da_dfx, da_dcx, db_dfy, db_dcy) = (-a / fx, -1.0 / fx, -b / fy, -1.0 / fy);
+        j.intrinsics = [
+            [un + du_c0 * da_dfx, du_c1 * db_dfy, 1.0 + du_c0 * da_dcx, du_c1 * db_dcy],
+            [dv_c0 * da_dfx, vn + dv_c1 * db_dfy, dv_c0 * da_dcx, 1.0 + dv_c1 * db_dcy],
+        ];
+    }
+    j
+}
+
+/// What the normal equations need from one patch residual, summed over its pattern pixels with
+/// their IRLS weights `w`: DSO's form of the Gauss-Newton products. The geometric Jacobian
+/// ([`CenterJacobian`]) is shared by the pattern; image gradients `g`, residuals `r` and the
+/// brightness terms `sh = scale · (I_h − b_h)` are per pixel, so `Σ w JᵀJ` follows from these
+/// moments exactly for that shared Jacobian.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PatchMoments {
+    /// Robust energy of the pattern.
+    pub energy: f64,
+    /// `Σ w g gᵀ` as `(xx, xy, yy)`.
+    pub gg: [f64; 3],
+    /// `Σ w g r`.
+    pub gr: [f64; 2],
+    /// `Σ w g sh`.
+    pub g_sh: [f64; 2],
+    /// `Σ w g`.
+    pub g: [f64; 2],
+    /// `Σ w sh²`, `Σ w sh`, `Σ w`.
+    pub sh_sh: f64,
+    pub sh: f64,
+    pub w: f64,
+    /// `Σ w sh r`, `Σ w r`.
+    pub sh_r: f64,
+    pub r: f64,
+    /// The brightness transfer's scale (the affine Jacobians' `∂r/∂b_h`).
+    pub scale: f64,
+}
+
+impl PairProjection {
+    /// Where the centre of a patch with inverse depth `idepth` lands in the target (`None`
+    /// behind it).
+    #[inline]
+    pub fn project_center(&self, patch: &HostPatch, idepth: f64) -> Option<(f64, f64)> {
+        let x = self.krki * Vector3::new(patch.u, patch.v, 1.0) + self.kt * idepth;
+        (x.z > 1e-9).then(|| (x.x / x.z, x.y / x.z))
+    }
+}
+
+/// Evaluate a patch in a target through a prepared pair: the energy and, with `JAC`, the
+/// [`PatchMoments`]. Fails when the point is behind the target or a pattern pixel leaves the
+/// bounds.
+#[inline]
+pub fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
+    let x = pair.krki * Vector3::new(patch.u, patch.v, 1.0) + pair.kt * idepth;
+    let (c0, c1) = (pair.krki.column(0), pair.krki.column(1));
+    let tr = &pair.transfer;
+    let mut m = PatchMoments { scale: tr.scale, ..PatchMoments::default() };
+    for k in 0..patch.len {
+        let (du, dv) = (patch.offsets[k][0], patch.offsets[k][1]);
+        let z = x.z + c0.z * du + c1.z * dv;
+        if z <= 1e-9 {
+            return Err(ProjectionFailure::BehindCamera);
+        }
+        let iz = 1.0 / z;
+        let u = (x.x + c0.x * du + c1.x * dv) * iz;
+        let v = (x.y + c0.y * du + c1.y * dv) * iz;
+        if !(u >= pair.lo && v >= pair.lo && u <= pair.hi_u && v <= pair.hi_v) {
+            return Err(ProjectionFailure::OutOfImage);
+        }
+        let s = target.sample_unchecked(u, v);
+        let host_centered = patch.intensity[k] - tr.host_b;
+        let sh = tr.scale * host_centered;
+        let r = s[0] - sh - tr.target_b;
+        let (e, w) = cost.evaluate(r, patch.weight[k]);
+        m.energy += e;
+        if JAC {
+            let (gx, gy) = (s[1], s[2]);
+            let (wgx, wgy) = (w * gx, w * gy);
+            m.gg[0] += wgx * gx;
+            m.gg[1] += wgx * gy;
+            m.gg[2] += wgy * gy;
+            m.gr[0] += wgx * r;
+            m.gr[1] += wgy * r;
+            m.g_sh[0] += wgx * sh;
+            m.g_sh[1] += wgy * sh;
+            m.g[0] += wgx;
+            m.g[1] += wgy;
+            let wsh = w * sh;
+            m.sh_sh += wsh * sh;
+            m.sh += wsh;
+            m.w += w;
+            m.sh_r += wsh * r;
+            m.r += w * r;
+        }
+    }
+    Ok(m)
 }
 
 #[cfg(test)]

@@ -77,10 +77,18 @@ pub fn region_thresholds(level: &ImageLevel, add: f32) -> (Vec<f32>, usize, usiz
     (smoothed, rw, rh)
 }
 
-/// 16 unit directions over the half circle (a gradient and its negative are equivalent).
+/// 16 unit directions over the half circle (a gradient and its negative are equivalent):
+/// `(cos, sin)` of `k π / 16` in f32, computed once (not per block).
+#[inline]
 fn direction(k: u64) -> (f32, f32) {
-    let angle = (k % 16) as f32 * std::f32::consts::PI / 16.0;
-    (angle.cos(), angle.sin())
+    static DIRECTIONS: std::sync::OnceLock<[(f32, f32); 16]> = std::sync::OnceLock::new();
+    let table = DIRECTIONS.get_or_init(|| {
+        std::array::from_fn(|k| {
+            let angle = k as f32 * std::f32::consts::PI / 16.0;
+            (angle.cos(), angle.sin())
+        })
+    });
+    table[(k % 16) as usize]
 }
 
 /// A deterministic hash of a block and the seed, choosing the block's random direction.
@@ -229,30 +237,78 @@ impl<'a> PixelSelector<'a> {
     /// thinned at random (deterministically) down to `wanted`. A weakly textured image may give
     /// fewer.
     pub fn select(&self, wanted: usize) -> Vec<SelectedPixel> {
-        if wanted == 0 {
-            return Vec::new();
-        }
+        self.select_near(wanted, self.initial_block_size(wanted)).0
+    }
+
+    /// A first guess of the block size for `wanted` pixels: each block of d² pixels yields at
+    /// most one, and about half the blocks do.
+    pub fn initial_block_size(&self, wanted: usize) -> usize {
         let l0 = self.levels[0];
-        let area = (l0.width * l0.height) as f64;
-        // Each block of d² pixels yields at most one point: start from d = sqrt(area / wanted).
-        let mut lo = 1usize;
-        let mut hi = ((area / wanted as f64).sqrt().ceil() as usize).max(1) * 2;
-        let mut best = self.select_with_block(lo);
-        if best.len() <= wanted {
-            return best;
+        (((l0.width * l0.height) as f64 / (2.0 * wanted.max(1) as f64)).sqrt().round() as usize).max(1)
+    }
+
+    /// [`Self::select`], searching the block size from `start` (e.g. the last keyframe's: the
+    /// count changes little between keyframes, so two passes usually suffice). Returns the
+    /// pixels and the block size found.
+    pub fn select_near(&self, wanted: usize, start: usize) -> (Vec<SelectedPixel>, usize) {
+        if wanted == 0 {
+            return (Vec::new(), start.max(1));
         }
-        // Invariant: count(lo) > wanted; find the largest d with count(d) ≥ wanted.
+        // Bracket the boundary count(lo) ≥ wanted > count(hi) by galloping from `start`, then
+        // bisect (the count falls as the block size grows).
+        // Blocks larger than the image all see the whole image: no larger size is needed.
+        let largest = self.levels[0].width.max(self.levels[0].height).max(1);
+        let mut d = start.clamp(1, largest);
+        let mut sel = self.select_with_block(d);
+        let (mut lo, mut best, mut hi);
+        if sel.len() >= wanted {
+            lo = d;
+            best = sel;
+            let mut step = 1;
+            loop {
+                if lo == largest {
+                    return (thin(best, wanted, self.seed), lo);
+                }
+                let next = (lo + step).min(largest);
+                let probe = self.select_with_block(next);
+                if probe.len() < wanted {
+                    hi = next;
+                    break;
+                }
+                lo = next;
+                best = probe;
+                step *= 2;
+            }
+        } else {
+            hi = d;
+            let mut step = 1;
+            loop {
+                if d == 1 {
+                    // Too little texture for `wanted` even with the finest blocks.
+                    return (sel, 1);
+                }
+                d = d.saturating_sub(step).max(1);
+                sel = self.select_with_block(d);
+                if sel.len() >= wanted {
+                    lo = d;
+                    best = sel;
+                    break;
+                }
+                hi = d;
+                step *= 2;
+            }
+        }
         while hi - lo > 1 {
             let mid = (lo + hi) / 2;
-            let sel = self.select_with_block(mid);
-            if sel.len() >= wanted {
+            let probe = self.select_with_block(mid);
+            if probe.len() >= wanted {
                 lo = mid;
-                best = sel;
+                best = probe;
             } else {
                 hi = mid;
             }
         }
-        thin(best, wanted, self.seed)
+        (thin(best, wanted, self.seed), lo)
     }
 }
 
@@ -360,6 +416,22 @@ mod tests {
         let far_from_edge = sel.iter().filter(|p| p.x < 200).count();
         assert!(far_from_edge > sel.len() / 3, "{far_from_edge} of {}", sel.len());
         assert!(sel.iter().any(|p| p.kind > 1), "no coarse-level picks");
+    }
+
+    #[test]
+    fn any_image_size_and_count_terminates() {
+        // Tiny images, where every block size sees the whole image, and counts above and below
+        // what the image offers.
+        for (w, h) in [(1, 1), (2, 3), (9, 9), (12, 40), (64, 48)] {
+            let pyr = Pyramid::new(&textured(w, h), 5);
+            let s = PixelSelector::new(&pyr, 0, SelectionSettings::default(), 2);
+            for wanted in [1, 2, 5, 100, 10_000] {
+                for start in [1, 3, 1000, usize::MAX / 4] {
+                    let (sel, d) = s.select_near(wanted, start);
+                    assert!(sel.len() <= wanted.max(1) && d >= 1);
+                }
+            }
+        }
     }
 
     #[test]

@@ -134,7 +134,11 @@ pub struct Scene {
 /// `1 + depth_noise·u` (u uniform in [−1, 1]), poses after the first perturbed by
 /// `rot_deg` degrees and `trans_frac` of their translation.
 pub fn corridor_window(n: usize, per_frame: usize, depth_noise: f64, rot_deg: f64, trans_frac: f64, seed: u64) -> Scene {
-    let cam = window_camera();
+    corridor_window_with(window_camera(), n, per_frame, depth_noise, rot_deg, trans_frac, seed)
+}
+
+/// [`corridor_window`] seen through another camera (e.g. at KITTI's size, for benchmarks).
+pub fn corridor_window_with(cam: PinholeCamera, n: usize, per_frame: usize, depth_noise: f64, rot_deg: f64, trans_frac: f64, seed: u64) -> Scene {
     let cost = RobustCost::default();
     let mut rng = TestRng::new(seed);
     let mut window = Window::new(cam);

@@ -14,7 +14,7 @@ use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 use rayon::prelude::*;
 
 use super::{robust_cost, Matrix8, PairState, ResidualState, Vector8, Window, WindowOptions, WindowPoint, FRAME_DIM, INTRINSICS_DIM, PAIR_DIM};
-use crate::residual::evaluate_patch_fej;
+use crate::residual::{center_jacobian, patch_moments, CenterJacobian, PatchMoments, RobustCost};
 
 pub type PairMatrix = SMatrix<f64, PAIR_DIM, PAIR_DIM>;
 pub type PairVector = SVector<f64, PAIR_DIM>;
@@ -63,6 +63,20 @@ impl FrameSystem {
             **slot += m.transpose();
         } else {
             **slot += m;
+        }
+    }
+
+    /// Add the outer product `a bᵀ` to block (i, j) (and its transpose to (j, i)), in place.
+    #[inline]
+    pub fn add_outer(&mut self, i: usize, j: usize, a: &Vector8, b: &Vector8) {
+        let (r, c, t) = if i <= j { (i, j, false) } else { (j, i, true) };
+        let m = self.blocks[r * self.frames + c].get_or_insert_with(|| Box::new(Matrix8::zeros()));
+        let (a, b) = if t { (b, a) } else { (a, b) };
+        for col in 0..FRAME_DIM {
+            let bc = b[col];
+            for row in 0..FRAME_DIM {
+                m[(row, col)] += a[row] * bc;
+            }
         }
     }
 
@@ -169,13 +183,17 @@ impl FrameSystem {
 }
 
 /// One point's share of the linearization: its inverse-depth Hessian and gradient, and its
-/// coupling with the frame variables (`H_fp`, sparse over the frames that observe it).
+/// coupling with the frame variables (`H_fp`, sparse over the frames that observe it; the
+/// blocks are in [`Linearization::couplings`]).
 #[derive(Debug, Clone, Default)]
 pub struct PointLinearization {
     pub hpp: f64,
     pub gp: f64,
-    /// `(window index, 8-vector)` for the host and each target with an inlier residual.
-    pub coupling: Vec<(usize, Vector8)>,
+    /// Where this point's `(window index, 8-vector)` coupling blocks start in
+    /// [`Linearization::couplings`], and how many there are (the host and each target with an
+    /// inlier residual).
+    pub coupling_start: usize,
+    pub coupling_len: usize,
     pub coupling_intrinsics: Vector4,
     /// Residual pixels that contributed.
     pub pixels: usize,
@@ -187,8 +205,23 @@ pub struct PointLinearization {
 pub struct Linearization {
     pub frames: FrameSystem,
     pub points: Vec<PointLinearization>,
+    /// Every point's coupling blocks, point after point (one allocation, not one per point).
+    pub couplings: Vec<(usize, Vector8)>,
+    /// Photometric energy at this state (see [`photometric_energy`]), inverse-depth priors
+    /// included: what the optimizer compares to accept or reject a step.
     pub energy: f64,
     pub pixels: usize,
+    /// The energy of every residual of every point, in order (outliers too), `None` where it
+    /// did not project into its target: what the outlier decisions look at.
+    pub residual_energies: Vec<Option<f64>>,
+}
+
+impl Linearization {
+    /// A point's coupling blocks `(window index, H_fp block)`.
+    #[inline]
+    pub fn coupling(&self, p: &PointLinearization) -> &[(usize, Vector8)] {
+        &self.couplings[p.coupling_start..p.coupling_start + p.coupling_len]
+    }
 }
 
 /// Per-chunk accumulator: pair blocks and point shares.
@@ -196,6 +229,8 @@ pub struct Linearization {
 struct ChunkAccumulator {
     pairs: Vec<Option<Box<(PairMatrix, PairVector)>>>,
     points: Vec<PointLinearization>,
+    couplings: Vec<(usize, Vector8)>,
+    residual_energies: Vec<Option<f64>>,
     energy: f64,
     pixels: usize,
 }
@@ -236,79 +271,164 @@ pub(crate) fn chunk_size(points: usize) -> usize {
     points.div_ceil(32).max(256)
 }
 
+/// Energy a residual costs when it no longer projects into its target: the target's outlier
+/// threshold, so that a step cannot lower the energy by pushing points out of view.
+#[inline]
+fn out_of_view_energy(window: &Window, target: usize, cost: &RobustCost) -> f64 {
+    let th = window.keyframes[target].energy_threshold;
+    if th.is_finite() {
+        th
+    } else {
+        cost.evaluate(cost.huber * 3.0, 1.0).0 * 8.0
+    }
+}
+
+/// Add one residual's Gauss-Newton products, from its pattern moments and the shared geometric
+/// Jacobian, to its pair's z-space block `(H, g)`, to the point's coupling `b` (z-space,
+/// `Σ w J_z J_ρ`) and to its depth terms.
+#[inline]
+pub(crate) fn add_residual(block: &mut (PairMatrix, PairVector), coupling: &mut PairVector, hpp: &mut f64, gp: &mut f64, m: &PatchMoments, jc: &CenterJacobian, intrinsics: bool) {
+    // Geometric columns of the z-space: the relative pose (0..6) and the intrinsics (10..14),
+    // each a 2-vector d(u', v')/dθ.
+    let mut cols = [[0.0f64; 2]; 10];
+    let mut zi = [0usize; 10];
+    for i in 0..6 {
+        cols[i] = [jc.pose[0][i], jc.pose[1][i]];
+        zi[i] = i;
+    }
+    let n = if intrinsics {
+        for j in 0..4 {
+            cols[6 + j] = [jc.intrinsics[0][j], jc.intrinsics[1][j]];
+            zi[6 + j] = 10 + j;
+        }
+        10
+    } else {
+        6
+    };
+    let (h, g) = (&mut block.0, &mut block.1);
+    let mm = |d: &[f64; 2]| [m.gg[0] * d[0] + m.gg[1] * d[1], m.gg[1] * d[0] + m.gg[2] * d[1]];
+    let dot = |a: &[f64; 2], b: &[f64; 2]| a[0] * b[0] + a[1] * b[1];
+    // Σ w ∂r/∂a ∂r/∂(geo) per affine column: ∂r/∂(a_h, b_h, a_t, b_t) = (sh, scale, −sh, −1).
+    let s = m.scale;
+    let aff = [m.g_sh, [s * m.g[0], s * m.g[1]], [-m.g_sh[0], -m.g_sh[1]], [-m.g[0], -m.g[1]]];
+    let m_rho = mm(&jc.idepth);
+    for a in 0..n {
+        let md = mm(&cols[a]);
+        for b in a..n {
+            h[(zi[a], zi[b])] += dot(&cols[b], &md);
+        }
+        for (k, c) in aff.iter().enumerate() {
+            let (r, col) = if zi[a] < 6 { (zi[a], 6 + k) } else { (6 + k, zi[a]) };
+            h[(r, col)] += dot(&cols[a], c);
+        }
+        g[zi[a]] += dot(&cols[a], &m.gr);
+        coupling[zi[a]] += dot(&cols[a], &m_rho);
+    }
+    let haa = [[m.sh_sh, s * m.sh, -m.sh_sh, -m.sh], [0.0, s * s * m.w, -s * m.sh, -s * m.w], [0.0, 0.0, m.sh_sh, m.sh], [0.0, 0.0, 0.0, m.w]];
+    for a in 0..4 {
+        for b in a..4 {
+            h[(6 + a, 6 + b)] += haa[a][b];
+        }
+        coupling[6 + a] += dot(&aff[a], &jc.idepth);
+    }
+    let ga = [m.sh_r, s * m.r, -m.sh_r, -m.r];
+    for a in 0..4 {
+        g[6 + a] += ga[a];
+    }
+    *hpp += dot(&jc.idepth, &m_rho);
+    *gp += dot(&jc.idepth, &m.gr);
+}
+
+/// Prefetch the target pixels a point's residuals will read (see [`crate::image::ImageLevel::prefetch`]).
+#[inline]
+fn prefetch_residuals(window: &Window, pairs: &[PairState], lookup: &impl Fn(usize) -> Option<usize>, p: &WindowPoint) {
+    let k = window.keyframes.len();
+    let Some(hi) = lookup(p.host) else { return };
+    for res in &p.residuals {
+        if let Some(ti) = lookup(res.target).filter(|&ti| ti != hi) {
+            if let Some((u, v)) = pairs[hi * k + ti].projection.project_center(&p.patch, p.idepth) {
+                window.keyframes[ti].pyramid.level(0).prefetch(u, v, 2);
+            }
+        }
+    }
+}
+
 /// Linearize every inlier residual of the window at its current state, with First-Estimate
 /// Jacobians.
 pub fn linearize(window: &Window, options: &WindowOptions) -> Linearization {
     linearize_points(window, &window.points, options)
 }
 
-/// Linearize the inlier residuals of `points` (hosted in the window's keyframes).
+/// Linearize the inlier residuals of `points` (hosted in the window's keyframes), and evaluate
+/// the energy of all their residuals.
+///
+/// Per residual, the pattern's pixels are projected with the current estimate and their
+/// moments summed ([`patch_moments`]); the geometric Jacobian is the pattern centre's at the
+/// First-Estimate point ([`center_jacobian`]), as in DSO, which makes the products per residual
+/// instead of per pixel.
 pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &WindowOptions) -> Linearization {
     let k = window.keyframes.len();
-    let pairs = window.pair_geometry();
+    let pairs = window.pair_geometry(WINDOW_MARGIN);
     let cost = robust_cost(options);
-    let index: Vec<Option<usize>> = {
-        let max_id = window.keyframes.iter().map(|kf| kf.id).max().unwrap_or(0);
-        let mut v = vec![None; max_id + 1];
-        for (i, kf) in window.keyframes.iter().enumerate() {
-            v[kf.id] = Some(i);
-        }
-        v
-    };
-    let lookup = |id: usize| index.get(id).copied().flatten();
+    let intrinsics = window.optimize_intrinsics;
+    let lookup = window.index_by_id();
+    let lookup = |id: usize| lookup.get(id).copied().flatten();
     let chunk = chunk_size(points.len());
     let accumulate = |points: &[WindowPoint]| -> ChunkAccumulator {
-        let mut acc = ChunkAccumulator { pairs: vec![None; k * k], points: Vec::with_capacity(points.len()), energy: 0.0, pixels: 0 };
-        for p in points {
-            let mut lin = PointLinearization::default();
+        let mut acc = ChunkAccumulator {
+            pairs: vec![None; k * k],
+            points: Vec::with_capacity(points.len()),
+            couplings: Vec::with_capacity(points.len() * k),
+            residual_energies: Vec::with_capacity(points.len() * k),
+            energy: 0.0,
+            pixels: 0,
+        };
+        for (n, p) in points.iter().enumerate() {
+            // The next point's pattern neighbourhoods in its targets are fetched while this one
+            // is evaluated: the first lookup of a residual otherwise waits on memory.
+            if let Some(next) = points.get(n + 2) {
+                prefetch_residuals(window, &pairs, &lookup, next);
+            }
+            let mut lin = PointLinearization { coupling_start: acc.couplings.len(), ..PointLinearization::default() };
             let Some(hi) = lookup(p.host) else {
+                acc.residual_energies.extend(p.residuals.iter().map(|_| None));
                 acc.points.push(lin);
                 continue;
             };
             let mut host_coupling = Vector8::zeros();
-            for res in p.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
-                let Some(ti) = lookup(res.target) else { continue };
-                if ti == hi {
-                    continue;
-                }
-                let pair: &PairState = &pairs[hi * k + ti];
-                let target = window.keyframes[ti].pyramid.level(0);
-                let Ok(pr) = evaluate_patch_fej::<_, true>(&pair.current, &pair.fej, target, &p.patch, p.idepth, &pair.transfer, WINDOW_MARGIN) else {
+            for res in &p.residuals {
+                let Some(ti) = lookup(res.target).filter(|&ti| ti != hi) else {
+                    acc.residual_energies.push(None);
                     continue;
                 };
+                let pair: &PairState = &pairs[hi * k + ti];
+                let target = window.keyframes[ti].pyramid.level(0);
+                if res.state != ResidualState::Inlier {
+                    acc.residual_energies.push(patch_moments::<false>(&pair.projection, target, &p.patch, p.idepth, &cost).ok().map(|m| m.energy));
+                    continue;
+                }
+                let Ok(m) = patch_moments::<true>(&pair.projection, target, &p.patch, p.idepth, &cost) else {
+                    acc.residual_energies.push(None);
+                    acc.energy += out_of_view_energy(window, ti, &cost);
+                    continue;
+                };
+                acc.residual_energies.push(Some(m.energy));
+                acc.energy += m.energy;
+                acc.pixels += p.patch.len;
+                lin.pixels += p.patch.len;
+                let jc = center_jacobian(&pair.projection.fej, p.patch.u, p.patch.v, p.idepth, intrinsics);
                 let block = acc.pairs[hi * k + ti].get_or_insert_with(|| Box::new((PairMatrix::zeros(), PairVector::zeros())));
                 let mut b = PairVector::zeros();
-                for px in 0..pr.len {
-                    let r = pr.pixels[px].residual;
-                    let (e, w) = cost.evaluate(r, pr.pixels[px].weight);
-                    acc.energy += e;
-                    acc.pixels += 1;
-                    lin.pixels += 1;
-                    let j = &pr.jacobians[px];
-                    let jz: [f64; PAIR_DIM] = [
-                        j.pose[0], j.pose[1], j.pose[2], j.pose[3], j.pose[4], j.pose[5],
-                        j.affine[0], j.affine[1], j.affine[2], j.affine[3],
-                        j.intrinsics[0], j.intrinsics[1], j.intrinsics[2], j.intrinsics[3],
-                    ];
-                    for a in 0..PAIR_DIM {
-                        let wa = w * jz[a];
-                        block.1[a] += wa * r;
-                        b[a] += wa * j.idepth;
-                        for c in a..PAIR_DIM {
-                            block.0[(a, c)] += wa * jz[c];
-                        }
-                    }
-                    lin.hpp += w * j.idepth * j.idepth;
-                    lin.gp += w * j.idepth * r;
-                }
+                add_residual(block, &mut b, &mut lin.hpp, &mut lin.gp, &m, &jc, intrinsics);
                 let (hc, tc, cc) = split_pair_vector(&b, &pair.host_adjoint);
                 host_coupling += hc;
-                lin.coupling.push((ti, tc));
+                acc.couplings.push((ti, tc));
                 lin.coupling_intrinsics += cc;
             }
-            if !lin.coupling.is_empty() {
-                lin.coupling.push((hi, host_coupling));
+            if acc.couplings.len() > lin.coupling_start {
+                acc.couplings.push((hi, host_coupling));
             }
+            lin.coupling_len = acc.couplings.len() - lin.coupling_start;
             if let Some((target, weight)) = p.idepth_prior {
                 lin.hpp += weight;
                 lin.gp += weight * (p.idepth - target);
@@ -325,7 +445,9 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
     };
     // Ordered reduction of the pair blocks; point shares are concatenated in order.
     let mut pair_sum: Vec<Option<Box<(PairMatrix, PairVector)>>> = vec![None; k * k];
-    let mut point_lin = Vec::with_capacity(points.len());
+    let mut point_lin: Vec<PointLinearization> = Vec::with_capacity(points.len());
+    let mut couplings = Vec::with_capacity(points.len() * k);
+    let mut residual_energies = Vec::with_capacity(points.len() * k);
     let (mut energy, mut pixels) = (0.0, 0);
     for part in parts {
         for (sum, p) in pair_sum.iter_mut().zip(part.pairs) {
@@ -339,7 +461,13 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
                 }
             }
         }
-        point_lin.extend(part.points);
+        let offset = couplings.len();
+        point_lin.extend(part.points.into_iter().map(|mut p| {
+            p.coupling_start += offset;
+            p
+        }));
+        couplings.extend(part.couplings);
+        residual_energies.extend(part.residual_energies);
         energy += part.energy;
         pixels += part.pixels;
     }
@@ -356,7 +484,7 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
             stitch_pair(&mut frames, h, t, &hz, &gz, &pairs[h * k + t].host_adjoint);
         }
     }
-    Linearization { frames, points: point_lin, energy, pixels }
+    Linearization { frames, points: point_lin, couplings, energy, pixels, residual_energies }
 }
 
 /// Add one pair's z-space normal equations onto the frame system.
@@ -388,24 +516,25 @@ pub fn photometric_energy(window: &Window, options: &WindowOptions) -> f64 {
 /// [`photometric_energy`] of some points.
 pub fn photometric_energy_of(window: &Window, points: &[WindowPoint], options: &WindowOptions) -> f64 {
     let k = window.keyframes.len();
-    let pairs = window.pair_geometry();
+    let pairs = window.pair_geometry(WINDOW_MARGIN);
     let cost = robust_cost(options);
+    let lookup = window.index_by_id();
+    let lookup = |id: usize| lookup.get(id).copied().flatten();
     let chunk = chunk_size(points.len());
     let energy_of = |points: &[WindowPoint]| -> f64 {
         let mut e = 0.0;
-        for p in points {
-            let Some(hi) = window.index_of(p.host) else { continue };
+        for (n, p) in points.iter().enumerate() {
+            if let Some(next) = points.get(n + 2) {
+                prefetch_residuals(window, &pairs, &lookup, next);
+            }
+            let Some(hi) = lookup(p.host) else { continue };
             e += p.prior_energy();
             for res in p.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
-                let Some(ti) = window.index_of(res.target) else { continue };
-                let pair = &pairs[hi * k + ti];
+                let Some(ti) = lookup(res.target).filter(|&ti| ti != hi) else { continue };
                 let target = window.keyframes[ti].pyramid.level(0);
-                match evaluate_patch_fej::<_, false>(&pair.current, &pair.fej, target, &p.patch, p.idepth, &pair.transfer, WINDOW_MARGIN) {
-                    Ok(pr) => e += pr.energy(&cost),
-                    Err(_) => {
-                        let th = window.keyframes[ti].energy_threshold;
-                        e += if th.is_finite() { th } else { cost.evaluate(cost.huber * 3.0, 1.0).0 * 8.0 };
-                    }
+                match patch_moments::<false>(&pairs[hi * k + ti].projection, target, &p.patch, p.idepth, &cost) {
+                    Ok(m) => e += m.energy,
+                    Err(_) => e += out_of_view_energy(window, ti, &cost),
                 }
             }
         }
@@ -417,4 +546,42 @@ pub fn photometric_energy_of(window: &Window, points: &[WindowPoint], options: &
         points.chunks(chunk).map(energy_of).collect()
     };
     parts.iter().sum()
+}
+
+/// The energy of every residual of every window point at the current state, in order (outliers
+/// too), `None` where it does not project: [`Linearization::residual_energies`] without the
+/// linearization.
+pub fn residual_energies(window: &Window, options: &WindowOptions) -> Vec<Option<f64>> {
+    let k = window.keyframes.len();
+    let pairs = window.pair_geometry(WINDOW_MARGIN);
+    let cost = robust_cost(options);
+    let lookup = window.index_by_id();
+    let lookup = |id: usize| lookup.get(id).copied().flatten();
+    let chunk = chunk_size(window.points.len());
+    let energies_of = |points: &[WindowPoint]| -> Vec<Option<f64>> {
+        let mut out = Vec::with_capacity(points.len() * k);
+        for (n, p) in points.iter().enumerate() {
+            if let Some(next) = points.get(n + 2) {
+                prefetch_residuals(window, &pairs, &lookup, next);
+            }
+            let hi = lookup(p.host);
+            for res in &p.residuals {
+                let e = match (hi, lookup(res.target)) {
+                    (Some(hi), Some(ti)) if hi != ti => {
+                        let target = window.keyframes[ti].pyramid.level(0);
+                        patch_moments::<false>(&pairs[hi * k + ti].projection, target, &p.patch, p.idepth, &cost).ok().map(|m| m.energy)
+                    }
+                    _ => None,
+                };
+                out.push(e);
+            }
+        }
+        out
+    };
+    let parts: Vec<Vec<Option<f64>>> = if options.parallel && window.points.len() > chunk {
+        window.points.par_chunks(chunk).map(energies_of).collect()
+    } else {
+        window.points.chunks(chunk).map(energies_of).collect()
+    };
+    parts.concat()
 }

@@ -27,7 +27,7 @@ use nalgebra::SMatrix;
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::Pyramid;
-use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost};
+use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, PairProjection, RobustCost};
 
 pub use marginalize::MarginalizationPrior;
 pub use optimize::{optimize, OptimizationReport, WindowOptions};
@@ -183,27 +183,35 @@ impl Window {
         self.keyframes.iter().find(|k| k.id == id)
     }
 
+    /// Window index by keyframe id (`None` for ids not in the window).
+    pub fn index_by_id(&self) -> Vec<Option<usize>> {
+        let max_id = self.keyframes.iter().map(|kf| kf.id).max().unwrap_or(0);
+        let mut v = vec![None; max_id + 1];
+        for (i, kf) in self.keyframes.iter().enumerate() {
+            v[kf.id] = Some(i);
+        }
+        v
+    }
+
     /// Number of variables of the reduced (frame) system.
     pub fn frame_system_dim(&self) -> usize {
         self.keyframes.len() * FRAME_DIM + if self.optimize_intrinsics { INTRINSICS_DIM } else { 0 }
     }
 
-    /// Residual geometry of every (host, target) pair, by window indices `h * K + t`: current
-    /// and First-Estimate relative poses, brightness transfer and the adjoint that maps host
-    /// increments to relative ones.
-    pub(crate) fn pair_geometry(&self) -> Vec<PairState> {
+    /// Residual geometry of every (host, target) pair, by window indices `h * K + t`: the
+    /// current projection with the First-Estimate geometry for the Jacobians and the brightness
+    /// transfer, and the adjoint that maps host increments to relative ones.
+    pub(crate) fn pair_geometry(&self, margin: f64) -> Vec<PairState> {
         let k = self.keyframes.len();
         let mut out = Vec::with_capacity(k * k);
         for h in &self.keyframes {
             for t in &self.keyframes {
                 let rel = t.pose * h.pose.inverse();
                 let rel_fej = t.pose_fej * h.pose_fej.inverse();
-                out.push(PairState {
-                    current: PairGeometry::new(&rel, &self.camera),
-                    fej: PairGeometry::new(&rel_fej, &self.camera_fej),
-                    transfer: BrightnessTransfer::new(h.affine, h.exposure, t.affine, t.exposure),
-                    host_adjoint: rel_fej.adjoint(),
-                });
+                let current = PairGeometry::new(&rel, &self.camera);
+                let fej = PairGeometry::new(&rel_fej, &self.camera_fej);
+                let transfer = BrightnessTransfer::new(h.affine, h.exposure, t.affine, t.exposure);
+                out.push(PairState { projection: PairProjection::new(&current, &fej, transfer, margin), host_adjoint: rel_fej.adjoint() });
             }
         }
         out
@@ -213,9 +221,7 @@ impl Window {
 /// Precomputed per-pair quantities of one linearization.
 #[derive(Debug, Clone)]
 pub(crate) struct PairState {
-    pub current: PairGeometry,
-    pub fej: PairGeometry,
-    pub transfer: BrightnessTransfer,
+    pub projection: PairProjection,
     /// `Ad(T_th)` at the linearization point: `δξ_th = δξ_t − Ad · δξ_h`.
     pub host_adjoint: nalgebra::Matrix6<f64>,
 }

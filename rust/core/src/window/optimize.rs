@@ -73,6 +73,9 @@ pub struct OptimizationReport {
     pub pixels: usize,
     pub converged: bool,
     pub used_sparse: bool,
+    /// The energy of every residual at the final state, in window order (see
+    /// [`super::hessian::Linearization::residual_energies`]); empty when nothing was optimized.
+    pub residual_energies: Vec<Option<f64>>,
 }
 
 /// Add the per-frame priors: weak affine priors toward 0 on every keyframe and, with `anchor`,
@@ -168,6 +171,10 @@ fn apply_step(window: &mut Window, delta: &DVector<f64>, depth_steps: &[f64]) {
 }
 
 /// Optimize the window in place.
+///
+/// Levenberg-Marquardt in which every evaluation is a linearization: the energy of a step comes
+/// from linearizing at the new state, which, when the step is accepted, is also the next
+/// iteration's system (one pass over the residuals per iteration, as in DSO).
 pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut ReducedSolver) -> Result<OptimizationReport> {
     let mut report = OptimizationReport::default();
     if window.keyframes.len() < 2 || window.points.is_empty() {
@@ -179,15 +186,13 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
     solver.sparse_min_frames = options.sparse_min_frames;
     let scales = options.scales.diagonal(window.keyframes.len(), window.optimize_intrinsics);
     let basis = gauge_basis(window);
-    let mut energy = total_energy(window, options);
+    let mut lin = linearize(window, options);
+    let non_photometric = |w: &Window| frame_prior_energy(w, options) + w.prior.energy(w);
+    let mut energy = lin.energy + non_photometric(window);
     report.initial_energy = energy;
     let mut lambda = options.lambda_initial;
-    let mut hessians: Vec<f64> = Vec::new();
     for _ in 0..options.iterations {
         report.iterations += 1;
-        let lin = linearize(window, options);
-        report.pixels = lin.pixels;
-        hessians = lin.points.iter().map(|p| p.hpp).collect();
         let mut accepted = false;
         let mut small_step = false;
         for _attempt in 0..6 {
@@ -218,7 +223,8 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
             }
             let saved = backup(window);
             apply_step(window, &delta, &depth_steps);
-            let new_energy = total_energy(window, options);
+            let new_lin = linearize(window, options);
+            let new_energy = new_lin.energy + non_photometric(window);
             let frame_step = delta.component_div(&scales).amax();
             let depth_rms = {
                 let (mut s, mut n) = (0.0, 0usize);
@@ -233,6 +239,7 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
             small_step = frame_step < options.convergence_frames && depth_rms < options.convergence_depths;
             if new_energy.is_finite() && new_energy <= energy {
                 energy = new_energy;
+                lin = new_lin;
                 lambda = (lambda * 0.25).max(1e-10);
                 accepted = true;
                 report.accepted += 1;
@@ -250,12 +257,13 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
         }
     }
     report.final_energy = energy;
-    // Each point's depth information at the last linearization: what activation, outlier and
-    // marginalization decisions look at.
-    for (p, h) in window.points.iter_mut().zip(hessians) {
-        p.idepth_hessian = h;
+    // `lin` is the linearization at the final state: each point's depth information there is
+    // what activation, outlier and marginalization decisions look at.
+    for (p, l) in window.points.iter_mut().zip(&lin.points) {
+        p.idepth_hessian = l.hpp;
     }
-    let pixels = report.pixels.max(1);
-    report.rmse = (photometric_energy(window, options) / pixels as f64).sqrt();
+    report.pixels = lin.pixels;
+    report.rmse = (lin.energy / lin.pixels.max(1) as f64).sqrt();
+    report.residual_energies = lin.residual_energies;
     Ok(report)
 }

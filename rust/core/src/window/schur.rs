@@ -10,7 +10,7 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
 use super::hessian::{chunk_size, FrameSystem, Linearization, PointLinearization};
-use super::{FRAME_DIM, INTRINSICS_DIM};
+use super::{Vector8, FRAME_DIM, INTRINSICS_DIM};
 
 /// A point's damped depth Hessian (Levenberg-Marquardt on the depths too); `None` when the
 /// point carries no depth information and is left out of the step.
@@ -21,12 +21,13 @@ pub fn damped_hpp(p: &PointLinearization, lambda: f64) -> Option<f64> {
 }
 
 /// Subtract one point's `H_fp H_pp⁻¹ H_pf` and `H_fp H_pp⁻¹ g_p` from a frame system.
-fn eliminate_point(sys: &mut FrameSystem, p: &PointLinearization, hpp: f64) {
+fn eliminate_point(sys: &mut FrameSystem, coupling: &[(usize, Vector8)], p: &PointLinearization, hpp: f64) {
     let inv = 1.0 / hpp;
-    for (a, (ia, ca)) in p.coupling.iter().enumerate() {
-        for (ib, cb) in &p.coupling[a..] {
+    for (a, (ia, ca)) in coupling.iter().enumerate() {
+        let scaled = ca * (-inv);
+        for (ib, cb) in &coupling[a..] {
             // The coupling list holds each frame once: (ia, ia) is the diagonal block.
-            sys.add_block(*ia, *ib, &(ca * cb.transpose() * (-inv)));
+            sys.add_outer(*ia, *ib, &scaled, cb);
         }
         sys.g[*ia] -= ca * (p.gp * inv);
         if sys.intrinsics {
@@ -49,7 +50,7 @@ pub fn reduce(lin: &Linearization, lambda: f64, parallel: bool) -> FrameSystem {
         let mut sys = FrameSystem::new(k, intr);
         for p in points {
             if let Some(h) = damped_hpp(p, lambda) {
-                eliminate_point(&mut sys, p, h);
+                eliminate_point(&mut sys, lin.coupling(p), p, h);
             }
         }
         sys
@@ -74,7 +75,7 @@ pub fn back_substitute(lin: &Linearization, lambda: f64, delta: &DVector<f64>) -
         .map(|p| {
             let Some(h) = damped_hpp(p, lambda) else { return 0.0 };
             let mut coupled = p.gp;
-            for (i, c) in &p.coupling {
+            for (i, c) in lin.coupling(p) {
                 coupled += c.dot(&delta.fixed_rows::<FRAME_DIM>(i * FRAME_DIM));
             }
             if lin.frames.intrinsics {
@@ -106,7 +107,7 @@ pub fn full_system(lin: &Linearization, lambda: f64) -> (DMatrix<f64>, DVector<f
             }
         }
         g[col] = p.gp;
-        for (i, c) in &p.coupling {
+        for (i, c) in lin.coupling(p) {
             for r in 0..FRAME_DIM {
                 h[(i * FRAME_DIM + r, col)] += c[r];
                 h[(col, i * FRAME_DIM + r)] += c[r];

@@ -317,3 +317,129 @@ fn the_anchor_leaves_no_trace_in_the_marginalization_prior() {
     let (ba, bb) = (a.b.component_mul(&s), b.b.component_mul(&s));
     assert!((&ba - &bb).amax() <= 1e-9 * bb.amax().max(1e-12), "{ba} vs {bb}");
 }
+
+/// A host patch and pair of the corridor window, with the pieces the kernel needs.
+fn some_residuals(w: &Window, n: usize) -> Vec<(usize, usize, usize)> {
+    let mut out = Vec::new();
+    for (pi, p) in w.points.iter().enumerate().step_by(37) {
+        let hi = w.index_of(p.host).unwrap();
+        for r in &p.residuals {
+            out.push((pi, hi, w.index_of(r.target).unwrap()));
+        }
+        if out.len() >= n {
+            break;
+        }
+    }
+    out
+}
+
+#[test]
+fn centre_jacobian_matches_finite_differences() {
+    use crate::residual::center_jacobian;
+    let sc = corridor_window(3, 60, 0.0, 0.3, 0.02, 5);
+    let w = &sc.window;
+    for (pi, hi, ti) in some_residuals(w, 20) {
+        let p = &w.points[pi];
+        let (h, t) = (&w.keyframes[hi], &w.keyframes[ti]);
+        let rel = t.pose * h.pose.inverse();
+        let project = |rel: &Se3, rho: f64, cam: &crate::camera::PinholeCamera| {
+            let g = PairGeometry::new(rel, cam);
+            let (u, v, _) = g.project(p.patch.u, p.patch.v, rho).unwrap();
+            [u, v]
+        };
+        let jc = center_jacobian(&PairGeometry::new(&rel, &w.camera), p.patch.u, p.patch.v, p.idepth, true);
+        let eps = 1e-6;
+        for i in 0..6 {
+            let mut d = nalgebra::Vector6::zeros();
+            d[i] = eps;
+            let (a, b) = (project(&(Se3::exp(&d) * rel), p.idepth, &w.camera), project(&(Se3::exp(&-d) * rel), p.idepth, &w.camera));
+            for row in 0..2 {
+                let fd = (a[row] - b[row]) / (2.0 * eps);
+                assert!((fd - jc.pose[row][i]).abs() < 1e-4 * (1.0 + fd.abs()), "pose {i} row {row}: {fd} vs {}", jc.pose[row][i]);
+            }
+        }
+        let (a, b) = (project(&rel, p.idepth + eps, &w.camera), project(&rel, p.idepth - eps, &w.camera));
+        for row in 0..2 {
+            let fd = (a[row] - b[row]) / (2.0 * eps);
+            assert!((fd - jc.idepth[row]).abs() < 1e-4 * (1.0 + fd.abs()), "idepth row {row}: {fd} vs {}", jc.idepth[row]);
+        }
+        // Intrinsics act on the host ray and the target projection together.
+        for j in 0..4 {
+            let mut plus = w.camera;
+            let mut minus = w.camera;
+            let e = 1e-4;
+            match j {
+                0 => { plus.fx += e; minus.fx -= e; }
+                1 => { plus.fy += e; minus.fy -= e; }
+                2 => { plus.cx += e; minus.cx -= e; }
+                _ => { plus.cy += e; minus.cy -= e; }
+            }
+            let (a, b) = (project(&rel, p.idepth, &plus), project(&rel, p.idepth, &minus));
+            for row in 0..2 {
+                let fd = (a[row] - b[row]) / (2.0 * e);
+                assert!((fd - jc.intrinsics[row][j]).abs() < 1e-4 * (1.0 + fd.abs()), "intrinsic {j} row {row}: {fd} vs {}", jc.intrinsics[row][j]);
+            }
+        }
+    }
+}
+
+#[test]
+fn residual_moments_give_the_normal_equations_of_the_shared_jacobian() {
+    // The moments of a patch (summed over its pixels) must give exactly Σ_k w_k J_kᵀ J_k with
+    // J_k = g_kᵀ D (D: the pattern centre's geometric Jacobian) and the per-pixel brightness
+    // derivatives, for the relative pose, both affine pairs, the intrinsics and the depth.
+    use super::hessian::{add_residual, PairMatrix, PairVector};
+    use crate::residual::{center_jacobian, evaluate_patch, patch_moments, PairProjection, RobustCost};
+    let mut sc = corridor_window(3, 60, 0.05, 0.3, 0.02, 8);
+    sc.window.keyframes[1].affine = AffineBrightness::new(0.1, 3.0);
+    let w = &sc.window;
+    let cost = RobustCost::default();
+    for (pi, hi, ti) in some_residuals(w, 20) {
+        let p = &w.points[pi];
+        let (h, t) = (&w.keyframes[hi], &w.keyframes[ti]);
+        let geom = PairGeometry::new(&(t.pose * h.pose.inverse()), &w.camera);
+        let transfer = BrightnessTransfer::new(h.affine, h.exposure, t.affine, t.exposure);
+        let target = t.pyramid.level(0);
+        let pair = PairProjection::new(&geom, &geom, transfer, 2.0);
+        let (Ok(m), Ok(exact)) = (patch_moments::<true>(&pair, target, &p.patch, p.idepth, &cost), evaluate_patch::<_, true>(&geom, target, &p.patch, p.idepth, &transfer, 2.0)) else {
+            continue;
+        };
+        assert!((m.energy - exact.energy(&cost)).abs() < 1e-9 * (1.0 + m.energy), "energy {} vs {}", m.energy, exact.energy(&cost));
+        let jc = center_jacobian(&geom, p.patch.u, p.patch.v, p.idepth, true);
+        let mut block = (PairMatrix::zeros(), PairVector::zeros());
+        let (mut coupling, mut hpp, mut gp) = (PairVector::zeros(), 0.0, 0.0);
+        add_residual(&mut block, &mut coupling, &mut hpp, &mut gp, &m, &jc, true);
+        // Dense reference from the per-pixel residuals and gradients.
+        let (mut h_ref, mut g_ref, mut c_ref, mut hpp_ref, mut gp_ref) = (PairMatrix::zeros(), PairVector::zeros(), PairVector::zeros(), 0.0, 0.0);
+        for k in 0..exact.len {
+            let px = &exact.pixels[k];
+            let (_, wk) = cost.evaluate(px.residual, px.weight);
+            let g = px.gradient;
+            let geo = |d: [[f64; 6]; 2], i: usize| g[0] * d[0][i] + g[1] * d[1][i];
+            let sh = transfer.scale * px.host_centered;
+            let mut j = PairVector::zeros();
+            for i in 0..6 {
+                j[i] = geo(jc.pose, i);
+            }
+            j[6] = sh;
+            j[7] = transfer.scale;
+            j[8] = -sh;
+            j[9] = -1.0;
+            for i in 0..4 {
+                j[10 + i] = g[0] * jc.intrinsics[0][i] + g[1] * jc.intrinsics[1][i];
+            }
+            let jr = g[0] * jc.idepth[0] + g[1] * jc.idepth[1];
+            h_ref += j * j.transpose() * wk;
+            g_ref += j * (wk * px.residual);
+            c_ref += j * (wk * jr);
+            hpp_ref += wk * jr * jr;
+            gp_ref += wk * jr * px.residual;
+        }
+        let upper = |m: &PairMatrix| PairMatrix::from_fn(|r, c| if r <= c { m[(r, c)] } else { 0.0 });
+        let scale = h_ref.amax().max(1.0);
+        assert!((upper(&block.0) - upper(&h_ref)).amax() < 1e-9 * scale, "H differs by {:e}", (upper(&block.0) - upper(&h_ref)).amax());
+        assert!((block.1 - g_ref).amax() < 1e-9 * g_ref.amax().max(1.0));
+        assert!((coupling - c_ref).amax() < 1e-9 * c_ref.amax().max(1.0));
+        assert!((hpp - hpp_ref).abs() < 1e-9 * hpp_ref.max(1.0) && (gp - gp_ref).abs() < 1e-9 * gp_ref.abs().max(1.0));
+    }
+}
