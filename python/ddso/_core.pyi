@@ -227,6 +227,8 @@ class Settings:
     """Gauss-Newton iterations of the window optimization per keyframe."""
     window_lambda: float
     """Initial Levenberg-Marquardt λ of the window optimization."""
+    window_convergence_energy: float
+    """The window optimization stops when a step changes the energy by less than this fraction."""
     affine_prior_a: float
     """Weight of the prior pulling each keyframe's affine a toward 0."""
     affine_prior_b: float

@@ -105,22 +105,20 @@ impl ImageLevel {
     /// differences, zero on the one-pixel border, as [`Image::gradients`]).
     pub fn from_intensities(width: usize, height: usize, intensity: &[f32]) -> Self {
         assert_eq!(intensity.len(), width * height, "intensities do not match the level size");
-        let mut data = Vec::with_capacity(width * height);
-        let border_row = |row: &[f32], data: &mut Vec<[f32; 3]>| data.extend(row.iter().map(|&i| [i, 0.0, 0.0]));
+        let mut data: Vec<[f32; 3]> = intensity.iter().map(|&i| [i, 0.0, 0.0]).collect();
         if width < 3 || height < 3 {
-            border_row(intensity, &mut data);
             return ImageLevel { width, height, data };
         }
-        border_row(&intensity[..width], &mut data);
         for y in 1..height - 1 {
-            let (above, row, below) = (&intensity[(y - 1) * width..y * width], &intensity[y * width..(y + 1) * width], &intensity[(y + 1) * width..(y + 2) * width]);
-            data.push([row[0], 0.0, 0.0]);
-            for x in 1..width - 1 {
-                data.push([row[x], 0.5 * (row[x + 1] - row[x - 1]), 0.5 * (below[x] - above[x])]);
+            let above = &intensity[(y - 1) * width + 1..y * width - 1];
+            let below = &intensity[(y + 1) * width + 1..(y + 2) * width - 1];
+            let row = &intensity[y * width..(y + 1) * width];
+            let out = &mut data[y * width + 1..(y + 1) * width - 1];
+            for ((((o, left), right), a), b) in out.iter_mut().zip(&row[..width - 2]).zip(&row[2..]).zip(above).zip(below) {
+                o[1] = 0.5 * (right - left);
+                o[2] = 0.5 * (b - a);
             }
-            data.push([row[width - 1], 0.0, 0.0]);
         }
-        border_row(&intensity[(height - 1) * width..], &mut data);
         ImageLevel { width, height, data }
     }
 
@@ -132,10 +130,8 @@ impl ImageLevel {
         let src = &self.data;
         let mut intensity = Vec::with_capacity(w * h);
         for y in 0..h {
-            let (r0, r1) = (&src[2 * y * sw..(2 * y + 1) * sw], &src[(2 * y + 1) * sw..(2 * y + 2) * sw]);
-            for x in 0..w {
-                intensity.push(0.25 * (r0[2 * x][0] + r0[2 * x + 1][0] + r1[2 * x][0] + r1[2 * x + 1][0]));
-            }
+            let (r0, r1) = (&src[2 * y * sw..2 * y * sw + 2 * w], &src[(2 * y + 1) * sw..(2 * y + 1) * sw + 2 * w]);
+            intensity.extend(r0.chunks_exact(2).zip(r1.chunks_exact(2)).map(|(a, b)| 0.25 * (a[0][0] + a[1][0] + b[0][0] + b[1][0])));
         }
         ImageLevel::from_intensities(w, h, &intensity)
     }

@@ -21,7 +21,7 @@ use nalgebra::{SMatrix, SVector, Vector6};
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::Pyramid;
-use crate::points::{ImmaturePoint, TraceSettings, TraceStatus};
+use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
 use crate::track::mean_intensity;
 use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
@@ -370,8 +370,9 @@ impl Initializer {
         let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
         let target = frame.level(0);
         let cost = self.cost;
+        let pair = TraceProjection::new(pose, &cam);
         for c in self.candidates.iter_mut().flatten() {
-            c.trace(target, pose, &cam, &transfer, &cost, &trace);
+            c.trace(target, &pair, &transfer, &cost, &trace);
         }
         let t = pose.translation;
         let mut flows = Vec::new();

@@ -20,9 +20,9 @@ use crate::init::{InitFrame, InitStatus, Initializer};
 use crate::map::{MapPoint, PointMap};
 use crate::motion::MotionHistory;
 use crate::photometric::PhotometricCalibration;
-use crate::points::{optimize_candidate, ActivationTarget, ImmaturePoint, TraceSettings};
+use crate::points::{optimize_candidate, ActivationTarget, ImmaturePoint, TraceProjection, TraceSettings};
 use crate::prior::PriorScale;
-use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
+use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, PairProjection, RobustCost, PATTERN8};
 use crate::select::{PixelSelector, SelectionSettings};
 use crate::settings::Settings;
 use crate::track::{DepthSample, FrameTracker, TrackingReference};
@@ -488,6 +488,7 @@ impl Odometry {
             sparse_min_frames: s.sparse_min_keyframes,
             convergence_frames: 1e-4,
             convergence_depths: 1e-3,
+            convergence_energy: s.window_convergence_energy,
             parallel: s.threads != 1,
         }
     }
@@ -706,22 +707,23 @@ impl Odometry {
     /// Trace every candidate of the window in a frame with world-to-camera pose `pose_cw`.
     fn trace_candidates(&mut self, pyramid: &Pyramid, pose_cw: &Se3, affine: AffineBrightness, exposure: f64) {
         let trace = TraceSettings::from_settings(&self.settings);
-        let hosts: Vec<(usize, Se3, BrightnessTransfer)> = self
+        let cam = self.camera;
+        let hosts: Vec<(usize, TraceProjection, BrightnessTransfer)> = self
             .window
             .keyframes
             .iter()
-            .map(|k| (k.id, *pose_cw * k.pose.inverse(), BrightnessTransfer::new(k.affine, k.exposure, affine, exposure)))
+            .map(|k| (k.id, TraceProjection::new(&(*pose_cw * k.pose.inverse()), &cam), BrightnessTransfer::new(k.affine, k.exposure, affine, exposure)))
             .collect();
         let target = pyramid.level(0);
-        let (cam, cost) = (self.camera, self.cost);
+        let cost = self.cost;
         let parallel = self.settings.threads != 1;
         let work = |p: &mut ImmaturePoint| {
-            if let Some((_, t_th, transfer)) = hosts.iter().find(|h| h.0 == p.host) {
-                p.trace(target, t_th, &cam, transfer, &cost, &trace);
+            if let Some((_, pair, transfer)) = hosts.iter().find(|h| h.0 == p.host) {
+                p.trace(target, pair, transfer, &cost, &trace);
             }
         };
         if parallel {
-            self.candidates.par_iter_mut().for_each(work);
+            self.candidates.par_iter_mut().with_min_len(64).for_each(work);
         } else {
             self.candidates.iter_mut().for_each(work);
         }
@@ -1143,25 +1145,35 @@ impl Odometry {
         let window = &self.window;
         let cost = self.cost;
         let (iters, min_h) = (s.activation_iterations, s.activation_min_idepth_hessian);
-        let cam = self.camera;
+        // Every host's view of the other keyframes, once (not once per candidate).
+        let targets_of: Vec<(usize, Vec<ActivationTarget>)> = window
+            .keyframes
+            .iter()
+            .map(|host| {
+                let targets = window
+                    .keyframes
+                    .iter()
+                    .filter(|k| k.id != host.id)
+                    .map(|k| {
+                        let geometry = PairGeometry::new(&(k.pose * host.pose.inverse()), &self.camera);
+                        let transfer = BrightnessTransfer::new(host.affine, host.exposure, k.affine, k.exposure);
+                        ActivationTarget {
+                            id: k.id,
+                            image: k.pyramid.level(0),
+                            projection: PairProjection::new(&geometry, &geometry, transfer, 2.0),
+                            energy_threshold: if k.energy_threshold.is_finite() { k.energy_threshold } else { s.trace_outlier_energy * 8.0 },
+                        }
+                    })
+                    .collect();
+                (host.id, targets)
+            })
+            .collect();
         let results: Vec<Option<crate::points::ActivationResult>> = chosen
             .par_iter()
             .map(|&i| {
                 let c = &self.candidates[i];
-                let host = window.keyframe(c.host)?;
-                let targets: Vec<ActivationTarget> = window
-                    .keyframes
-                    .iter()
-                    .filter(|k| k.id != c.host)
-                    .map(|k| ActivationTarget {
-                        id: k.id,
-                        image: k.pyramid.level(0),
-                        t_th: k.pose * host.pose.inverse(),
-                        transfer: BrightnessTransfer::new(host.affine, host.exposure, k.affine, k.exposure),
-                        energy_threshold: if k.energy_threshold.is_finite() { k.energy_threshold } else { s.trace_outlier_energy * 8.0 },
-                    })
-                    .collect();
-                optimize_candidate(c, &cam, &targets, &cost, iters, min_h)
+                let (_, targets) = targets_of.iter().find(|(id, _)| *id == c.host)?;
+                optimize_candidate(c, targets, &cost, iters, min_h)
             })
             .collect();
         let mut remove = vec![false; self.candidates.len()];

@@ -16,7 +16,7 @@ use nalgebra::{Matrix3, Vector3};
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::ImageLevel;
-use crate::residual::{evaluate_patch, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
+use crate::residual::{center_jacobian, patch_moments, BrightnessTransfer, HostPatch, PairProjection, RobustCost, PATTERN8};
 
 /// Margin in pixels that traced positions keep from the border.
 const TRACE_MARGIN: f64 = 4.0;
@@ -87,6 +87,32 @@ impl Default for TraceSettings {
             second_best_radius: 2,
             outlier_energy_per_pixel: 144.0,
         }
+    }
+}
+
+/// A host → target pair prepared for tracing every candidate of the host in one frame: the
+/// projection `x = K R K⁻¹ (u, v, 1)ᵀ + K t ρ` and the pattern as it appears in the target
+/// (rotated and scaled by the in-plane part of `K R K⁻¹`), computed once per pair and frame.
+#[derive(Debug, Clone, Copy)]
+pub struct TraceProjection {
+    pub camera: PinholeCamera,
+    krki: Matrix3<f64>,
+    kt: Vector3<f64>,
+    offsets: [[f64; 2]; 8],
+}
+
+impl TraceProjection {
+    /// From `T_th` (host into target coordinates) and the camera.
+    pub fn new(t_th: &Se3, camera: &PinholeCamera) -> Self {
+        let k = camera.k();
+        let k_inv = Matrix3::new(1.0 / camera.fx, 0.0, -camera.cx / camera.fx, 0.0, 1.0 / camera.fy, -camera.cy / camera.fy, 0.0, 0.0, 1.0);
+        let krki = k * t_th.rotation.matrix() * k_inv;
+        let mut offsets = [[0.0f64; 2]; 8];
+        for (i, o) in PATTERN8.iter().enumerate() {
+            let (ox, oy) = (o[0] as f64, o[1] as f64);
+            offsets[i] = [krki[(0, 0)] * ox + krki[(0, 1)] * oy, krki[(1, 0)] * ox + krki[(1, 1)] * oy];
+        }
+        TraceProjection { camera: *camera, krki, kt: k * t_th.translation, offsets }
     }
 }
 
@@ -167,9 +193,9 @@ impl ImmaturePoint {
             && self.idepth_min + self.idepth_max > 0.0
     }
 
-    /// Search the epipolar segment in a target frame. `t_th` maps host into target coordinates.
-    pub fn trace(&mut self, target: &ImageLevel, t_th: &Se3, camera: &PinholeCamera, transfer: &BrightnessTransfer, cost: &RobustCost, s: &TraceSettings) -> TraceStatus {
-        let status = self.trace_inner(target, t_th, camera, transfer, cost, s);
+    /// Search the epipolar segment in a target frame (`pair`: the host → target projection).
+    pub fn trace(&mut self, target: &ImageLevel, pair: &TraceProjection, transfer: &BrightnessTransfer, cost: &RobustCost, s: &TraceSettings) -> TraceStatus {
+        let status = self.trace_inner(target, pair, transfer, cost, s);
         if status != TraceStatus::Skipped && status != TraceStatus::BadCondition {
             self.status = status;
         }
@@ -181,13 +207,11 @@ impl ImmaturePoint {
         status
     }
 
-    fn trace_inner(&mut self, target: &ImageLevel, t_th: &Se3, cam: &PinholeCamera, transfer: &BrightnessTransfer, cost: &RobustCost, s: &TraceSettings) -> TraceStatus {
-        let k = cam.k();
-        let r = t_th.rotation.matrix();
-        let ray = cam.ray(self.u, self.v);
+    fn trace_inner(&mut self, target: &ImageLevel, pair: &TraceProjection, transfer: &BrightnessTransfer, cost: &RobustCost, s: &TraceSettings) -> TraceStatus {
+        let cam = &pair.camera;
         // Homogeneous target pixel of depth ρ: (pr + kt·ρ), dehomogenized.
-        let pr: Vector3<f64> = k * r * ray;
-        let kt: Vector3<f64> = k * t_th.translation;
+        let pr: Vector3<f64> = pair.krki * Vector3::new(self.u, self.v, 1.0);
+        let kt: Vector3<f64> = pair.kt;
         let project = |rho: f64| -> Option<(f64, f64)> {
             let h = pr + kt * rho;
             (h.z > 1e-9).then(|| (h.x / h.z, h.y / h.z))
@@ -227,13 +251,7 @@ impl ImmaturePoint {
             return TraceStatus::BadCondition;
         }
         error_px = error_px.min(10.0);
-        // The pattern as it appears in the target: rotated by the in-plane part of K R K⁻¹.
-        let krki: Matrix3<f64> = k * r * cam.k().try_inverse().unwrap_or_else(Matrix3::identity);
-        let mut offsets = [[0.0f64; 2]; 8];
-        for (i, o) in PATTERN8.iter().enumerate() {
-            let (ox, oy) = (o[0] as f64, o[1] as f64);
-            offsets[i] = [krki[(0, 0)] * ox + krki[(0, 1)] * oy, krki[(1, 0)] * ox + krki[(1, 1)] * oy];
-        }
+        let offsets = &pair.offsets;
         let predicted: [f64; 8] = std::array::from_fn(|i| transfer.apply(self.patch.intensity[i]));
         let energy_at = |x: f64, y: f64| -> f64 {
             let mut e = 0.0;
@@ -252,11 +270,20 @@ impl ImmaturePoint {
             n_steps = s.max_steps;
             step = dist / (n_steps - 1) as f64;
         }
-        let mut energies = Vec::with_capacity(n_steps);
-        for i in 0..n_steps {
+        // The energies along the segment, on the stack for the usual step counts.
+        let mut on_stack = [0.0f64; 128];
+        let mut on_heap = Vec::new();
+        let energies: &mut [f64] = if n_steps <= on_stack.len() {
+            &mut on_stack[..n_steps]
+        } else {
+            on_heap.resize(n_steps, 0.0);
+            &mut on_heap
+        };
+        for (i, e) in energies.iter_mut().enumerate() {
             let t = (i as f64 * step).min(dist + s.step);
-            energies.push(energy_at(p_min.0 + dirx * t, p_min.1 + diry * t));
+            *e = energy_at(p_min.0 + dirx * t, p_min.1 + diry * t);
         }
+        let energies: &[f64] = energies;
         let (best_i, best_e) = energies.iter().enumerate().fold((0, f64::INFINITY), |b, (i, &e)| if e < b.1 { (i, e) } else { b });
         let second = energies
             .iter()
@@ -353,13 +380,12 @@ impl ImmaturePoint {
     }
 }
 
-/// One keyframe's view for activation: its image, the relative pose host→target and the
-/// brightness transfer.
+/// One keyframe's view for activation: its image and the host → target projection (with the
+/// brightness transfer).
 pub struct ActivationTarget<'a> {
     pub id: usize,
     pub image: &'a ImageLevel,
-    pub t_th: Se3,
-    pub transfer: BrightnessTransfer,
+    pub projection: PairProjection,
     pub energy_threshold: f64,
 }
 
@@ -375,33 +401,28 @@ pub struct ActivationResult {
 }
 
 /// Gauss-Newton on a candidate's inverse depth against every other keyframe (DSO:
-/// `optimizeImmaturePoint`). `None` if it ends up behind a camera, unconstrained, or without any
+/// `optimizeImmaturePoint`), with the window's residual model (pattern moments, the pattern
+/// centre's depth Jacobian). `None` if it ends up behind a camera, unconstrained, or without any
 /// inlier residual.
-pub fn optimize_candidate(point: &ImmaturePoint, camera: &PinholeCamera, targets: &[ActivationTarget], cost: &RobustCost, iterations: usize, min_hessian: f64) -> Option<ActivationResult> {
+pub fn optimize_candidate(point: &ImmaturePoint, targets: &[ActivationTarget], cost: &RobustCost, iterations: usize, min_hessian: f64) -> Option<ActivationResult> {
     let mut idepth = point.idepth_estimate();
     if !(idepth.is_finite() && idepth > 0.0) {
         return None;
     }
-    let geoms: Vec<PairGeometry> = targets.iter().map(|t| PairGeometry::new(&t.t_th, camera)).collect();
     let evaluate = |rho: f64| -> (f64, f64, f64, usize) {
         let (mut e, mut h, mut b, mut n) = (0.0, 0.0, 0.0, 0);
-        for (t, g) in targets.iter().zip(&geoms) {
-            let Ok(res) = evaluate_patch::<_, true>(g, t.image, &point.patch, rho, &t.transfer, 2.0) else { continue };
-            let energy = res.energy(cost);
-            if energy > t.energy_threshold {
+        for t in targets {
+            let Ok(m) = patch_moments::<true>(&t.projection, t.image, &point.patch, rho, cost) else { continue };
+            if m.energy > t.energy_threshold {
                 // An outlier counts at the threshold, without gradient.
                 e += t.energy_threshold;
                 continue;
             }
             n += 1;
-            for k in 0..res.len {
-                let px = &res.pixels[k];
-                let (ek, w) = cost.evaluate(px.residual, px.weight);
-                e += ek;
-                let j = res.jacobians[k].idepth;
-                h += w * j * j;
-                b += w * j * px.residual;
-            }
+            e += m.energy;
+            let d = center_jacobian(&t.projection.fej, point.patch.u, point.patch.v, rho, false).idepth;
+            h += d[0] * (m.gg[0] * d[0] + m.gg[1] * d[1]) + d[1] * (m.gg[1] * d[0] + m.gg[2] * d[1]);
+            b += d[0] * m.gr[0] + d[1] * m.gr[1];
         }
         (e, h, b, n)
     };
@@ -436,9 +457,9 @@ pub fn optimize_candidate(point: &ImmaturePoint, camera: &PinholeCamera, targets
     }
     let mut inlier_targets = Vec::new();
     let mut outlier_targets = Vec::new();
-    for (t, g) in targets.iter().zip(&geoms) {
-        if let Ok(res) = evaluate_patch::<_, false>(g, t.image, &point.patch, idepth, &t.transfer, 2.0) {
-            if res.energy(cost) <= t.energy_threshold {
+    for t in targets {
+        if let Ok(m) = patch_moments::<false>(&t.projection, t.image, &point.patch, idepth, cost) {
+            if m.energy <= t.energy_threshold {
                 inlier_targets.push(t.id);
             } else {
                 outlier_targets.push(t.id);
@@ -479,7 +500,7 @@ mod tests {
             let target = Pyramid::new(&img, 5);
             good_last = 0;
             for p in points.iter_mut() {
-                if p.trace(target.level(0), &(t_cw * host_pose.inverse()), &cam, &BrightnessTransfer::identity(), &cost, &s) == TraceStatus::Good {
+                if p.trace(target.level(0), &TraceProjection::new(&(t_cw * host_pose.inverse()), &cam), &BrightnessTransfer::identity(), &cost, &s) == TraceStatus::Good {
                     good_last += 1;
                 }
             }

@@ -271,6 +271,9 @@ define_settings! {
     window_iterations: usize = 6,
     /// Initial Levenberg-Marquardt λ of the window optimization.
     window_lambda: f64 = 1e-4,
+    /// The window optimization stops when a step changes the energy by less than this
+    /// fraction (0 = only the iteration cap and small increments stop it).
+    window_convergence_energy: f64 = 1e-3,
     /// Weight of the prior pulling each keyframe's affine a toward 0.
     affine_prior_a: f64 = 1e3,
     /// Weight of the prior pulling each keyframe's affine b toward 0.
@@ -391,6 +394,7 @@ impl Settings {
             ("affine_prior_a", self.affine_prior_a),
             ("affine_prior_b", self.affine_prior_b),
             ("anchor_prior", self.anchor_prior),
+            ("window_convergence_energy", self.window_convergence_energy),
             ("activation_min_quality", self.activation_min_quality),
             ("activation_min_idepth_hessian", self.activation_min_idepth_hessian),
             ("map_min_idepth_hessian", self.map_min_idepth_hessian),

@@ -7,7 +7,7 @@
 //! its affine brightness are found by Levenberg-Marquardt on each level, coarse to fine, from
 //! each initial hypothesis in turn until one's RMSE is close to the last frame's.
 
-use nalgebra::{SMatrix, SVector};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use crate::camera::PinholeCamera;
 use crate::error::{Error, Result};
@@ -15,17 +15,22 @@ use crate::geometry::Se3;
 use crate::image::Pyramid;
 use crate::motion::{hypotheses, MotionHistory};
 use crate::normal_equations::{chunked_reduce, NormalEquations};
-use crate::residual::{evaluate_patch, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost};
+use crate::residual::{AffineBrightness, BrightnessTransfer, RobustCost};
 use crate::settings::Settings;
 
 /// Distance in pixels that a projected reference point keeps from the border.
 const PROJECTION_MARGIN: f64 = 2.0;
 
-/// One reference pixel on one level: a single-pixel host patch and its inverse depth.
-#[derive(Debug, Clone)]
+/// One reference pixel on one level: its position, inverse depth, intensity and gradient weight
+/// (a single-pixel residual; compact, because tracking sweeps thousands of them per iteration).
+#[derive(Debug, Clone, Copy)]
 pub struct ReferencePoint {
-    pub patch: HostPatch,
+    pub u: f64,
+    pub v: f64,
     pub idepth: f64,
+    pub intensity: f64,
+    /// Gradient weight `c² / (c² + |∇I|²)` of the reference pixel.
+    pub weight: f64,
 }
 
 /// The keyframe side of tracking: reference points on every level, the keyframe's brightness
@@ -53,6 +58,13 @@ pub struct DepthSample {
 
 impl TrackingReference {
     /// Build the per-level reference from the keyframe's pyramid and its depth samples.
+    ///
+    /// Samples are rounded to level-0 pixels (several in one pixel averaged with their
+    /// weights); each coarser level sums its four children; then every level is dilated once —
+    /// an empty cell takes the sum of its occupied diagonal neighbours on the two finest levels,
+    /// of its direct neighbours on the coarser ones — so coarse levels see a dense enough map.
+    /// The cells are kept as sorted sparse lists: the work is proportional to the samples, not
+    /// to the image.
     pub fn new(
         pyramid: &Pyramid,
         camera: &PinholeCamera,
@@ -63,82 +75,48 @@ impl TrackingReference {
     ) -> Result<Self> {
         let l0 = pyramid.level(0);
         camera.check_image_size(l0.width, l0.height)?;
-        let n_levels = pyramid.len();
-        // Level-0 grid of weighted inverse-depth sums.
-        let mut grids: Vec<(usize, usize, Vec<f64>, Vec<f64>)> = Vec::with_capacity(n_levels);
-        let (w0, h0) = (l0.width, l0.height);
-        let mut sum_id = vec![0.0; w0 * h0];
-        let mut sum_w = vec![0.0; w0 * h0];
-        for s in samples {
-            if !(s.idepth.is_finite() && s.idepth > 0.0 && s.weight.is_finite() && s.weight > 0.0) {
-                continue;
-            }
-            let (x, y) = (s.u.round(), s.v.round());
-            if x < 0.0 || y < 0.0 || x >= w0 as f64 || y >= h0 as f64 {
-                continue;
-            }
-            let i = y as usize * w0 + x as usize;
-            sum_id[i] += s.idepth * s.weight;
-            sum_w[i] += s.weight;
-        }
-        grids.push((w0, h0, sum_id, sum_w));
-        // Coarser levels sum their four children (before dilation, so coarse cells average the
-        // real samples).
-        for l in 1..n_levels {
+        // (cell index, Σ ρ·w, Σ w) in row-major order of level 0.
+        let mut cells: Vec<(usize, f64, f64)> = samples
+            .iter()
+            .filter(|s| s.idepth.is_finite() && s.idepth > 0.0 && s.weight.is_finite() && s.weight > 0.0)
+            .filter_map(|s| {
+                let (x, y) = (s.u.round(), s.v.round());
+                (x >= 0.0 && y >= 0.0 && x < l0.width as f64 && y < l0.height as f64).then(|| (y as usize * l0.width + x as usize, s.idepth * s.weight, s.weight))
+            })
+            .collect();
+        let mut levels = Vec::with_capacity(pyramid.len());
+        for l in 0..pyramid.len() {
             let lvl = pyramid.level(l);
             let (w, h) = (lvl.width, lvl.height);
-            let (pw, _, ref pid, ref pwt) = grids[l - 1];
-            let mut id = vec![0.0; w * h];
-            let mut wt = vec![0.0; w * h];
-            for y in 0..h {
-                for x in 0..w {
-                    let c = 2 * y * pw + 2 * x;
-                    for k in [c, c + 1, c + pw, c + pw + 1] {
-                        id[y * w + x] += pid[k];
-                        wt[y * w + x] += pwt[k];
-                    }
+            if l > 0 {
+                // Sum the four children of each cell of the previous level.
+                let pw = pyramid.level(l - 1).width;
+                for c in &mut cells {
+                    let (x, y) = (c.0 % pw / 2, c.0 / pw / 2);
+                    c.0 = if x < w && y < h { y * w + x } else { usize::MAX };
                 }
+                cells.retain(|c| c.0 != usize::MAX);
             }
-            grids.push((w, h, id, wt));
-        }
-        // Dilate once: diagonal neighbours on the two finest levels, direct neighbours on the
-        // coarser ones, so that every level has a dense enough set of reference pixels.
-        for (l, grid) in grids.iter_mut().enumerate() {
-            let (w, h) = (grid.0, grid.1);
-            let (id, wt) = (grid.2.clone(), grid.3.clone());
-            let neighbours: [(isize, isize); 4] =
-                if l < 2 { [(-1, -1), (1, -1), (-1, 1), (1, 1)] } else { [(-1, 0), (1, 0), (0, -1), (0, 1)] };
-            for y in 1..h.saturating_sub(1) {
-                for x in 1..w.saturating_sub(1) {
-                    let i = y * w + x;
-                    if wt[i] > 0.0 {
-                        continue;
-                    }
-                    for (dx, dy) in neighbours {
-                        let j = (y as isize + dy) as usize * w + (x as isize + dx) as usize;
-                        grid.2[i] += id[j];
-                        grid.3[i] += wt[j];
-                    }
-                }
-            }
-        }
-        let mut levels = Vec::with_capacity(n_levels);
-        for (l, (w, h, id, wt)) in grids.iter().enumerate() {
-            let lvl = pyramid.level(l);
+            merge_cells(&mut cells);
+            let dilated = dilate(&cells, w, h, l < 2);
             let margin = 2usize;
-            let mut points = Vec::new();
-            for y in margin..h.saturating_sub(margin) {
-                for x in margin..w.saturating_sub(margin) {
-                    let i = y * w + x;
-                    if wt[i] <= 0.0 {
-                        continue;
-                    }
+            let mut points = Vec::with_capacity(cells.len() + dilated.len());
+            let mut push = |&(i, id, wt): &(usize, f64, f64)| {
+                let (x, y) = (i % w, i / w);
+                if wt > 0.0 && x >= margin && y >= margin && x + margin < w && y + margin < h {
                     let d = lvl.data[i];
                     let weight = cost.gradient_weight((d[1] * d[1] + d[2] * d[2]) as f64);
-                    points.push(ReferencePoint {
-                        patch: HostPatch::single(x as f64, y as f64, d[0] as f64, weight),
-                        idepth: id[i] / wt[i],
-                    });
+                    points.push(ReferencePoint { u: x as f64, v: y as f64, idepth: id / wt, intensity: d[0] as f64, weight });
+                }
+            };
+            // Row-major order of both lists together.
+            let (mut a, mut b) = (cells.iter().peekable(), dilated.iter().peekable());
+            loop {
+                match (a.peek(), b.peek()) {
+                    (Some(x), Some(y)) if x.0 < y.0 => push(a.next().unwrap()),
+                    (Some(_), Some(_)) | (None, Some(_)) => push(b.next().unwrap()),
+                    (Some(_), None) => push(a.next().unwrap()),
+                    (None, None) => break,
                 }
             }
             levels.push(points);
@@ -149,6 +127,63 @@ impl TrackingReference {
     pub fn level_count(&self) -> usize {
         self.levels.len()
     }
+}
+
+/// Sort cells by index and sum the entries of equal cells (in their original order).
+fn merge_cells(cells: &mut Vec<(usize, f64, f64)>) {
+    cells.sort_by_key(|c| c.0); // stable: equal cells keep their order
+    let mut out: Vec<(usize, f64, f64)> = Vec::with_capacity(cells.len());
+    for &c in cells.iter() {
+        match out.last_mut() {
+            Some(last) if last.0 == c.0 => {
+                last.1 += c.1;
+                last.2 += c.2;
+            }
+            _ => out.push(c),
+        }
+    }
+    *cells = out;
+}
+
+/// The dilation of occupied `cells` (sorted, merged) on a `w × h` grid: every empty cell off the
+/// one-pixel border receives the sum of its occupied neighbours (diagonal or direct ones).
+fn dilate(cells: &[(usize, f64, f64)], w: usize, h: usize, diagonal: bool) -> Vec<(usize, f64, f64)> {
+    if w < 3 || h < 3 || cells.is_empty() {
+        return Vec::new();
+    }
+    let mut occupied = vec![false; w * h];
+    for c in cells {
+        occupied[c.0] = true;
+    }
+    // A cell's neighbours in the order their contributions are summed.
+    let neighbours: [(isize, isize); 4] = if diagonal { [(-1, -1), (1, -1), (-1, 1), (1, 1)] } else { [(-1, 0), (1, 0), (0, -1), (0, 1)] };
+    let mut out: Vec<(usize, usize, f64, f64)> = Vec::with_capacity(cells.len() * 4);
+    for &(i, id, wt) in cells {
+        let (x, y) = ((i % w) as isize, (i / w) as isize);
+        for (k, (dx, dy)) in neighbours.iter().enumerate() {
+            // The empty cell whose neighbour k is this one.
+            let (tx, ty) = (x - dx, y - dy);
+            if tx < 1 || ty < 1 || tx >= w as isize - 1 || ty >= h as isize - 1 {
+                continue;
+            }
+            let t = ty as usize * w + tx as usize;
+            if !occupied[t] {
+                out.push((t, k, id, wt));
+            }
+        }
+    }
+    out.sort_by_key(|c| (c.0, c.1));
+    let mut merged: Vec<(usize, f64, f64)> = Vec::with_capacity(out.len());
+    for (t, _, id, wt) in out {
+        match merged.last_mut() {
+            Some(last) if last.0 == t => {
+                last.1 += id;
+                last.2 += wt;
+            }
+            _ => merged.push((t, id, wt)),
+        }
+    }
+    merged
 }
 
 /// Optical-flow magnitudes of the reference points under the tracked pose, used for keyframe
@@ -224,41 +259,57 @@ impl FrameTracker {
     /// Normal equations of one level at a pose, with saturation `cutoff`.
     fn accumulate(&self, frame: &Pyramid, level: usize, pose: &Se3, affine: AffineBrightness, exposure: f64, cutoff: f64) -> NormalEquations<8> {
         let cam = self.reference.camera.at_level(level);
-        let geometry = PairGeometry::new(pose, &cam);
         let transfer = BrightnessTransfer::new(self.reference.affine, self.reference.exposure, affine, exposure);
         let target = frame.level(level);
         let scales = self.scales();
         let cost = self.cost;
         let (cap_energy, _) = cost.evaluate(cutoff, 1.0);
+        // The projection in pixel form, x = K R K⁻¹ (u, v, 1)ᵀ + K t ρ, once per level.
+        let k = cam.k();
+        let k_inv = Matrix3::new(1.0 / cam.fx, 0.0, -cam.cx / cam.fx, 0.0, 1.0 / cam.fy, -cam.cy / cam.fy, 0.0, 0.0, 1.0);
+        let krki = k * pose.rotation.matrix() * k_inv;
+        let kt = k * pose.translation;
+        let (lo, hi_u, hi_v) = (PROJECTION_MARGIN, cam.width as f64 - 1.0 - PROJECTION_MARGIN, cam.height as f64 - 1.0 - PROJECTION_MARGIN);
         let mut ne = chunked_reduce(
             &self.reference.levels[level],
             self.parallel,
             NormalEquations::<8>::default(),
             |acc, p| {
-                let Ok(res) = evaluate_patch::<_, true>(&geometry, target, &p.patch, p.idepth, &transfer, PROJECTION_MARGIN) else {
+                let x = krki * Vector3::new(p.u, p.v, 1.0) + kt * p.idepth;
+                if x.z <= 1e-9 {
                     return;
-                };
-                let px = &res.pixels[0];
+                }
+                let iz = 1.0 / x.z;
+                let (u, v) = (x.x * iz, x.y * iz);
+                if !(u >= lo && v >= lo && u <= hi_u && v <= hi_v) {
+                    return;
+                }
+                let s = target.sample_unchecked(u, v);
+                let residual = s[0] - transfer.scale * (p.intensity - transfer.host_b) - transfer.target_b;
                 acc.terms += 1;
-                if px.residual.abs() > cutoff {
-                    acc.energy += cap_energy * px.weight;
+                if residual.abs() > cutoff {
+                    acc.energy += cap_energy * p.weight;
                     acc.saturated += 1;
                     return;
                 }
-                let (e, w) = cost.evaluate(px.residual, px.weight);
+                let (e, w) = cost.evaluate(residual, p.weight);
                 acc.energy += e;
-                let j = &res.jacobians[0];
+                // d(u, v)/dδ for a left increment of T_frame_ref (DSO paper, eq. 8 ff.); the
+                // target brightness derivatives are −scale·(I_r − b_r) and −1.
+                let (gx, gy) = (s[1] * cam.fx, s[2] * cam.fy);
+                let (un, vn) = ((u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy);
+                let rho = p.idepth * iz;
                 let row = [
-                    j.pose[0] * scales[0],
-                    j.pose[1] * scales[1],
-                    j.pose[2] * scales[2],
-                    j.pose[3] * scales[3],
-                    j.pose[4] * scales[4],
-                    j.pose[5] * scales[5],
-                    j.affine[2] * scales[6],
-                    j.affine[3] * scales[7],
+                    gx * rho * scales[0],
+                    gy * rho * scales[1],
+                    -(gx * un + gy * vn) * rho * scales[2],
+                    (-gx * un * vn - gy * (1.0 + vn * vn)) * scales[3],
+                    (gx * (1.0 + un * un) + gy * un * vn) * scales[4],
+                    (-gx * vn + gy * un) * scales[5],
+                    -transfer.scale * (p.intensity - transfer.host_b) * scales[6],
+                    -scales[7],
                 ];
-                acc.add(&row, px.residual, w);
+                acc.add(&row, residual, w);
             },
             |a, b| a.merge(b),
         );
@@ -272,7 +323,7 @@ impl FrameTracker {
         let t = pose.translation;
         let (mut full, mut trans, mut rot, mut n) = (0.0, 0.0, 0.0, 0usize);
         for p in &self.reference.levels[0] {
-            let (u, v) = (p.patch.u, p.patch.v);
+            let (u, v) = (p.u, p.v);
             let ray = cam.ray(u, v);
             let project = |q: nalgebra::Vector3<f64>| -> Option<(f64, f64)> {
                 if q.z <= 1e-9 {
@@ -539,6 +590,122 @@ mod tests {
     fn errors(est: &Se3, gt: &Se3) -> (f64, f64) {
         let d = *est * gt.inverse();
         (d.rotation.angle().to_degrees(), (est.translation - gt.translation).norm())
+    }
+
+    /// The dense construction of the reference (the definition), for comparison.
+    fn dense_reference(pyramid: &Pyramid, samples: &[DepthSample], cost: &RobustCost) -> Vec<Vec<(f64, f64, f64)>> {
+        let l0 = pyramid.level(0);
+        
+        let n_levels = pyramid.len();
+        // Level-0 grid of weighted inverse-depth sums.
+        let mut grids: Vec<(usize, usize, Vec<f64>, Vec<f64>)> = Vec::with_capacity(n_levels);
+        let (w0, h0) = (l0.width, l0.height);
+        let mut sum_id = vec![0.0; w0 * h0];
+        let mut sum_w = vec![0.0; w0 * h0];
+        for s in samples {
+            if !(s.idepth.is_finite() && s.idepth > 0.0 && s.weight.is_finite() && s.weight > 0.0) {
+                continue;
+            }
+            let (x, y) = (s.u.round(), s.v.round());
+            if x < 0.0 || y < 0.0 || x >= w0 as f64 || y >= h0 as f64 {
+                continue;
+            }
+            let i = y as usize * w0 + x as usize;
+            sum_id[i] += s.idepth * s.weight;
+            sum_w[i] += s.weight;
+        }
+        grids.push((w0, h0, sum_id, sum_w));
+        // Coarser levels sum their four children (before dilation, so coarse cells average the
+        // real samples).
+        for l in 1..n_levels {
+            let lvl = pyramid.level(l);
+            let (w, h) = (lvl.width, lvl.height);
+            let (pw, _, ref pid, ref pwt) = grids[l - 1];
+            let mut id = vec![0.0; w * h];
+            let mut wt = vec![0.0; w * h];
+            for y in 0..h {
+                for x in 0..w {
+                    let c = 2 * y * pw + 2 * x;
+                    for k in [c, c + 1, c + pw, c + pw + 1] {
+                        id[y * w + x] += pid[k];
+                        wt[y * w + x] += pwt[k];
+                    }
+                }
+            }
+            grids.push((w, h, id, wt));
+        }
+        // Dilate once: diagonal neighbours on the two finest levels, direct neighbours on the
+        // coarser ones, so that every level has a dense enough set of reference pixels.
+        for (l, grid) in grids.iter_mut().enumerate() {
+            let (w, h) = (grid.0, grid.1);
+            let (id, wt) = (grid.2.clone(), grid.3.clone());
+            let neighbours: [(isize, isize); 4] =
+                if l < 2 { [(-1, -1), (1, -1), (-1, 1), (1, 1)] } else { [(-1, 0), (1, 0), (0, -1), (0, 1)] };
+            for y in 1..h.saturating_sub(1) {
+                for x in 1..w.saturating_sub(1) {
+                    let i = y * w + x;
+                    if wt[i] > 0.0 {
+                        continue;
+                    }
+                    for (dx, dy) in neighbours {
+                        let j = (y as isize + dy) as usize * w + (x as isize + dx) as usize;
+                        grid.2[i] += id[j];
+                        grid.3[i] += wt[j];
+                    }
+                }
+            }
+        }
+        let mut levels = Vec::with_capacity(n_levels);
+        for (l, (w, h, id, wt)) in grids.iter().enumerate() {
+            let lvl = pyramid.level(l);
+            let margin = 2usize;
+            let mut points = Vec::new();
+            for y in margin..h.saturating_sub(margin) {
+                for x in margin..w.saturating_sub(margin) {
+                    let i = y * w + x;
+                    if wt[i] <= 0.0 {
+                        continue;
+                    }
+                    let d = lvl.data[i];
+                    let weight = cost.gradient_weight((d[1] * d[1] + d[2] * d[2]) as f64);
+                    let _ = weight;
+                    points.push((x as f64, y as f64, id[i] / wt[i]));
+                }
+            }
+            levels.push(points);
+        }
+        levels
+    }
+
+    #[test]
+    fn sparse_reference_equals_the_dense_construction() {
+        let settings = Settings::default();
+        let cam = camera();
+        let (img, depth) = render_corridor(&cam, &Se3::identity(), 1.0);
+        let pyr = Pyramid::new(&img, settings.pyramid_levels);
+        let mut rng = TestRng::new(4);
+        // Clustered and duplicated samples, some outside the image or invalid.
+        let mut samples: Vec<DepthSample> = select_pixels(&pyr, 0, 1500, SelectionSettings::default(), 2)
+            .iter()
+            .map(|p| DepthSample { u: p.x as f64 + rng.range(-0.6, 0.6), v: p.y as f64 + rng.range(-0.6, 0.6), idepth: 1.0 / depth[p.y * cam.width + p.x], weight: rng.range(0.5, 2.0) })
+            .collect();
+        samples.extend((0..200).map(|i| DepthSample { u: 100.0 + (i % 7) as f64, v: 50.0 + (i % 5) as f64, idepth: 0.3 + 0.001 * i as f64, weight: 1.0 }));
+        samples.push(DepthSample { u: -3.0, v: 5.0, idepth: 1.0, weight: 1.0 });
+        samples.push(DepthSample { u: 30.0, v: 5000.0, idepth: 1.0, weight: 1.0 });
+        samples.push(DepthSample { u: 30.0, v: 50.0, idepth: f64::NAN, weight: 1.0 });
+        samples.push(DepthSample { u: 31.0, v: 50.0, idepth: 0.5, weight: 0.0 });
+        let cost = RobustCost::default();
+        let sparse = TrackingReference::new(&pyr, &cam, &samples, AffineBrightness::default(), 1.0, &cost).unwrap();
+        let dense = dense_reference(&pyr, &samples, &cost);
+        assert_eq!(sparse.levels.len(), dense.len());
+        for (l, (s, d)) in sparse.levels.iter().zip(&dense).enumerate() {
+            assert_eq!(s.len(), d.len(), "level {l}");
+            assert!(s.len() > 50, "level {l} has {} points", s.len());
+            for (a, b) in s.iter().zip(d) {
+                assert_eq!((a.u, a.v), (b.0, b.1), "level {l}");
+                assert!((a.idepth - b.2).abs() <= 1e-12 * b.2, "level {l}: {} vs {}", a.idepth, b.2);
+            }
+        }
     }
 
     #[test]

@@ -36,6 +36,10 @@ pub struct WindowOptions {
     pub convergence_frames: f64,
     /// … and the RMS relative inverse-depth increment below this.
     pub convergence_depths: f64,
+    /// Also converged when a step changes the total energy by less than this fraction (up or
+    /// down): the rest is below what the linearization resolves, and each further attempt costs
+    /// a pass over every residual.
+    pub convergence_energy: f64,
     /// Accumulate in parallel (results do not depend on it).
     pub parallel: bool,
 }
@@ -56,6 +60,7 @@ impl Default for WindowOptions {
             sparse_min_frames: 24,
             convergence_frames: 1e-4,
             convergence_depths: 1e-3,
+            convergence_energy: 1e-3,
             parallel: true,
         }
     }
@@ -236,7 +241,8 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
                 }
                 if n > 0 { (s / n as f64).sqrt() } else { 0.0 }
             };
-            small_step = frame_step < options.convergence_frames && depth_rms < options.convergence_depths;
+            let flat = (new_energy - energy).abs() < options.convergence_energy * energy.abs();
+            small_step = (frame_step < options.convergence_frames && depth_rms < options.convergence_depths) || flat;
             if new_energy.is_finite() && new_energy <= energy {
                 energy = new_energy;
                 lin = new_lin;
