@@ -277,6 +277,8 @@ class Settings:
     """Most map points kept (0 = no limit); the oldest are dropped first."""
     threads: int
     """Worker threads for residual and Hessian accumulation (0 = one per core)."""
+    concurrent_mapping: bool
+    """Run the window work on a mapping thread while the next frames are tracked (not deterministic)."""
     seed: int
     """Seed of the pixel selector's random directions."""
     def validate(self) -> None:
@@ -381,6 +383,8 @@ class Odometry:
         are serialized."""
     def reset(self) -> None:
         """Forget everything."""
+    def flush(self) -> None:
+        """Wait until the mapping thread has finished every queued frame (concurrent mapping)."""
     def trajectory(self) -> dict[str, Any]:
         """Every frame: ``index``, ``timestamp``, ``pose`` (N, 4, 4 camera-to-world, NaN where unknown),
         ``status``, ``is_keyframe``, ``segment``, ``from_initializer``."""

@@ -27,6 +27,10 @@ PriorCallable = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]
 
 STATUSES = ("initializing", "tracking", "lost", "reinitialized")
 
+#: Where the window work runs: on the caller's thread in order (deterministic), or on a mapping
+#: thread of its own while the next frames are tracked (faster on two or more cores).
+MAPPING_MODES = ("sequential", "concurrent")
+
 
 @dataclass(frozen=True)
 class TrackResult:
@@ -141,6 +145,15 @@ class Tracker:
         photometric: a :class:`ddso.photometric.PhotometricCalibration` (inverse response and
             vignette, DSO's ``pcalib.txt`` / ``vignette.png``) to undo on every frame; datasets
             that have one expose it as ``dataset.photometric``.
+        intensity_scale: the factor taking pixel values to 0..255 units (default: 1 for uint8
+            and floats, 1/257 for uint16).
+        mapping: ``"sequential"`` (the default: everything in order on the caller's thread,
+            bit-identical between runs) or ``"concurrent"``: window optimization,
+            marginalization and candidate tracing run on a mapping thread while the next frames
+            are tracked against the latest finished keyframe. No frame is dropped, but while the
+            mapper is busy, of several frames that ask to become keyframes only the newest does;
+            :meth:`track` may return before a keyframe is optimized (``trajectory()`` reflects it
+            once done; :meth:`flush` waits).
 
     Example::
 
@@ -156,12 +169,17 @@ class Tracker:
     """
 
     def __init__(self, camera: Camera, prior: PriorCallable | None = None, settings: Settings | Mapping[str, Any] | None = None,
-                 photometric: Any = None, intensity_scale: float | None = None) -> None:
+                 photometric: Any = None, intensity_scale: float | None = None, mapping: str | None = None) -> None:
         if not isinstance(camera, Camera):
             raise CalibrationError(f"camera must be a ddso.Camera, got {type(camera).__name__}")
         self._prior = _bind_prior(prior, camera)
         if isinstance(settings, Mapping):
             settings = Settings(**dict(settings))
+        if mapping is not None:
+            if mapping not in MAPPING_MODES:
+                raise InvalidInput(f"mapping must be one of {', '.join(MAPPING_MODES)}, got {mapping!r}")
+            settings = Settings() if settings is None else settings.copy()
+            settings.concurrent_mapping = mapping == "concurrent"
         if intensity_scale is not None:
             try:
                 intensity_scale = float(intensity_scale)
@@ -192,6 +210,19 @@ class Tracker:
     def prior(self) -> PriorCallable | None:
         """The prior as this tracker uses it (bound to its camera; see ``for_camera``)."""
         return self._prior
+
+    @property
+    def mapping(self) -> str:
+        """``"concurrent"`` when the window work runs on a mapping thread, else ``"sequential"``."""
+        return "concurrent" if self.settings.concurrent_mapping else "sequential"
+
+    def flush(self) -> None:
+        """Wait until the mapping thread has finished every frame given so far, so that
+        :meth:`trajectory` and :meth:`point_cloud` include its latest refinements (no effect in
+        sequential mapping). The trajectory is always complete; without a flush the last
+        keyframes may still be refined."""
+        with self._lock:
+            self._odometry.flush()
 
     @property
     def intensity_scale(self) -> float | None:

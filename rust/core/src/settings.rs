@@ -326,6 +326,11 @@ define_settings! {
     // --- parallelism / determinism ---
     /// Worker threads for residual and Hessian accumulation (0 = one per core).
     threads: usize = 0,
+    /// Run the window work (optimization, marginalization, activation, tracing) on a mapping
+    /// thread while the next frames are tracked against the latest finished keyframe. Faster
+    /// on two or more cores, but not deterministic; off, everything runs in order on the
+    /// caller's thread and results are bit-identical between runs.
+    concurrent_mapping: bool = false,
     /// Seed of the pixel selector's random directions.
     seed: u64 = 0,
 }

@@ -317,7 +317,8 @@ impl FrameTracker {
         ne
     }
 
-    fn flow(&self, pose: &Se3) -> FlowIndicators {
+    /// The optical flow of the reference points under `pose` (`T_frame_ref`).
+    pub fn flow(&self, pose: &Se3) -> FlowIndicators {
         let cam = self.reference.camera;
         let r = pose.rotation.matrix();
         let t = pose.translation;

@@ -180,12 +180,27 @@ impl PyOdometry {
     /// Forget everything and start again with the next frame.
     fn reset(&self, py: Python<'_>) -> PyResult<()> {
         boundary(|| {
-            self.with(py, |o| {
-                o.reset();
-                Ok(())
-            })?;
+            self.with(py, |o| o.reset())?;
             self.broken.store(false, Ordering::SeqCst);
             Ok(())
+        })
+    }
+
+    /// Wait until the mapping thread has finished every queued frame (concurrent mapping), so
+    /// that :meth:`trajectory` and :meth:`point_cloud` include them; no effect otherwise.
+    fn flush(&self, py: Python<'_>) -> PyResult<()> {
+        boundary(|| {
+            self.check_usable()?;
+            let result = self.with(py, |o| {
+                o.flush();
+                Ok(())
+            });
+            if let Err(e) = &result {
+                if e.is_instance_of::<InternalError>(py) {
+                    self.broken.store(true, Ordering::SeqCst);
+                }
+            }
+            result
         })
     }
 
@@ -243,9 +258,10 @@ impl PyOdometry {
     /// Counters and per-stage timings (seconds, cumulative).
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         boundary(|| {
-            let (t, frames, keyframes, init, lost, active, candidates, map) = self.with(py, |o| {
+            let (t, mapping, frames, keyframes, init, lost, active, candidates, map) = self.with(py, |o| {
                 Ok((
                     o.timings(),
+                    o.mapping_seconds(),
                     o.frame_count(),
                     o.keyframe_count(),
                     o.initialized_at(),
@@ -263,6 +279,7 @@ impl PyOdometry {
             d.set_item("active_points", active)?;
             d.set_item("candidates", candidates)?;
             d.set_item("map_points", map)?;
+            d.set_item("mapping_seconds", mapping)?;
             let s = PyDict::new(py);
             s.set_item("pyramid", t.pyramid)?;
             s.set_item("initialization", t.initialization)?;

@@ -3,6 +3,7 @@
 use nalgebra::Vector3;
 
 use super::*;
+use crate::map::PointMap;
 use crate::geometry::So3;
 use crate::testing::render_corridor;
 
@@ -180,35 +181,37 @@ fn keyframe_criterion_weighs_flow_brightness_and_rmse() {
     let reference = |exposure: f64, affine: AffineBrightness| Keyframe::new(0, 0, 0.0, pyramid.clone(), exposure, Se3::identity(), affine);
     let kf = reference(10.0, AffineBrightness::default());
     let still = still_alignment();
-    assert!(!keyframe_needed(&s, &cam, &kf, &still, 10.0, Some(4.0)));
+    assert!(!keyframe_needed(&s, &cam, kf.affine, kf.exposure, &still, 10.0, Some(4.0)));
     // Weights at 640×480 scale: translational flow 0.04·(w+h) px … (here w+h = 736).
     let scale = 1120.0 / 736.0;
     let mut a = still.clone();
     a.flow.translation = 0.98 / (s.keyframe_translation_weight * scale);
-    assert!(!keyframe_needed(&s, &cam, &kf, &a, 10.0, None));
+    assert!(!keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, None));
     a.flow.translation = 1.02 / (s.keyframe_translation_weight * scale);
-    assert!(keyframe_needed(&s, &cam, &kf, &a, 10.0, None));
+    assert!(keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, None));
     // … full flow 0.02·(w+h) …
     let mut a = still.clone();
     a.flow.full = 1.02 / (s.keyframe_flow_weight * scale);
-    assert!(keyframe_needed(&s, &cam, &kf, &a, 10.0, None));
+    assert!(keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, None));
     // … and the brightness change, exposure included: twice the exposure explained by the affine
     // a is no change; the same exposure with a changed by ln 2 is (2 · ln 2 > 1).
     let mut a = still.clone();
     a.affine = AffineBrightness::new(-(2.0f64).ln(), 0.0);
-    assert!(!keyframe_needed(&s, &cam, &kf, &a, 20.0, None));
-    assert!(keyframe_needed(&s, &cam, &kf, &a, 10.0, None));
+    assert!(!keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 20.0, None));
+    assert!(keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, None));
     // A tracking RMSE that doubled against the first frame on this reference.
     let mut a = still.clone();
     a.rmse[0] = 8.1;
-    assert!(keyframe_needed(&s, &cam, &kf, &a, 10.0, Some(4.0)));
-    assert!(!keyframe_needed(&s, &cam, &kf, &a, 10.0, Some(4.1)));
+    assert!(keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, Some(4.0)));
+    assert!(!keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, Some(4.1)));
 }
 
-/// An odometry holding a rendered window of `n` keyframes, each with `created` points recorded.
-fn odometry_with_window(n: usize) -> Odometry {
+/// A mapper holding a rendered window of `n` keyframes, each with its points recorded as
+/// created.
+fn odometry_with_window(n: usize) -> Mapper {
     let sc = crate::testing::corridor_window(n, 200, 0.0, 0.0, 0.0, 3);
-    let mut odo = Odometry::new(sc.window.camera, Settings::default()).unwrap();
+    let store = Arc::new(RwLock::new(TrajectoryStore::default()));
+    let mut odo = Mapper::new(&Settings::default(), sc.window.camera, store);
     for (i, kf) in sc.window.keyframes.iter().enumerate() {
         odo.new_keyframe_id(i, kf.pose);
     }
@@ -220,7 +223,7 @@ fn odometry_with_window(n: usize) -> Odometry {
 }
 
 /// A pose one step further along the window's path than its newest keyframe.
-fn next_pose(odo: &Odometry) -> Se3 {
+fn next_pose(odo: &Mapper) -> Se3 {
     let k = &odo.window.keyframes;
     let (a, b) = (k[k.len() - 2].pose, k[k.len() - 1].pose);
     (b * a.inverse()) * b
@@ -276,7 +279,7 @@ fn a_reference_that_cannot_be_built_loses_the_frame_and_tracking_recovers() {
     let mut statuses = Vec::new();
     for i in 0..45 {
         if i == 20 {
-            odo.fail_next_reference = true;
+            odo.mapping.with(|m| m.fail_next_reference = true);
         }
         let (img, _) = render_corridor(&cam, &gt_pose(i), 1.0);
         let r = odo.track(&img, i as f64 * 0.1, None, None).expect("a frame is never refused for an internal failure");

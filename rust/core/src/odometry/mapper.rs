@@ -1,0 +1,711 @@
+//! The mapping side of the odometry: the sliding window, candidate points, the map, and the
+//! work a keyframe brings (DSO paper, sections 3.2 and 4): tracing candidates in every frame,
+//! activating them, the window optimization, outlier removal, marginalization and new
+//! candidates. It runs on the tracking thread (sequential mapping) or on its own thread
+//! (concurrent mapping, see [`super::mapping`]); either way it hands the tracking side a new
+//! [`TrackingReference`] after each keyframe.
+
+use std::sync::{Arc, RwLock};
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::camera::PinholeCamera;
+#[cfg(test)]
+use crate::error::Error;
+use crate::geometry::Se3;
+use crate::image::Pyramid;
+use crate::map::{MapPoint, PointMap};
+use crate::points::{optimize_candidate, ActivationTarget, ImmaturePoint, TraceProjection, TraceSettings};
+use crate::residual::{AffineBrightness, BrightnessTransfer, PairGeometry, PairProjection, RobustCost};
+use crate::select::{PixelSelector, SelectionSettings};
+use crate::settings::Settings;
+use crate::track::{DepthSample, TrackingReference};
+use crate::window::hessian::residual_energies;
+use crate::window::marginalize::{marginalize_keyframe, marginalize_points, remove_points};
+use crate::window::solve::{ConditioningScales, ReducedSolver, SolverChoice};
+use crate::window::{optimize, Keyframe, PointResidual, ResidualState, Window, WindowOptions, WindowPoint};
+
+use super::store::{PoseLink, TrajectoryStore};
+use super::StageTimings;
+
+/// Per-keyframe bookkeeping for the marginalization decision.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct KeyframeStats {
+    pub points_created: usize,
+}
+
+/// A tracked frame that is to become a keyframe (its pose is read from the store when the
+/// mapper takes it: the reference keyframe may have been refined since it was tracked).
+#[derive(Debug, Clone)]
+pub(crate) struct KeyframeJob {
+    pub index: usize,
+    pub timestamp: f64,
+    pub pyramid: Arc<Pyramid>,
+    pub exposure: f64,
+    pub affine: AffineBrightness,
+}
+
+/// What the tracking side needs after a keyframe: the new reference to track against.
+pub(crate) struct ReferenceUpdate {
+    pub reference: TrackingReference,
+    /// The keyframe id and the frame it was made from.
+    pub keyframe: usize,
+    pub frame_index: usize,
+    /// Its window estimate `T_kw` and affine brightness.
+    pub pose: Se3,
+    pub affine: AffineBrightness,
+    /// The map is still young (its first keyframes, whose RMSE checks can reject it).
+    pub young: bool,
+    /// Active points and keyframes in the window after the keyframe.
+    pub active_points: usize,
+    pub keyframes_in_window: usize,
+}
+
+/// The result of making a keyframe.
+pub(crate) enum Outcome {
+    /// The window took the keyframe; track against its reference from now on.
+    Reference(ReferenceUpdate),
+    /// The window broke down or its reference could not be built: the map segment ends at this
+    /// frame.
+    Lost { index: usize },
+    /// A young map failed its RMSE check: initialization starts again from this frame.
+    FailedInitialization(KeyframeJob),
+}
+
+/// The mapping state.
+pub(crate) struct Mapper {
+    settings: Settings,
+    camera: PinholeCamera,
+    cost: RobustCost,
+    store: Arc<RwLock<TrajectoryStore>>,
+    pub window: Window,
+    pub candidates: Vec<ImmaturePoint>,
+    pub map: PointMap,
+    solver: ReducedSolver,
+    pub(crate) keyframe_stats: Vec<KeyframeStats>,
+    /// Map segment (a new one starts after each loss) and its keyframe count.
+    segment: usize,
+    pub segment_keyframes: usize,
+    min_activation_distance: f64,
+    /// The pixel selector's block size at the last keyframe: where the next search starts.
+    selection_block: Option<usize>,
+    pub timings: StageTimings,
+    /// Fault injection for the tests: the next tracking-reference build fails.
+    #[cfg(test)]
+    pub fail_next_reference: bool,
+}
+
+impl Mapper {
+    pub fn new(settings: &Settings, camera: PinholeCamera, store: Arc<RwLock<TrajectoryStore>>) -> Self {
+        Mapper {
+            cost: RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c },
+            window: Self::empty_window(settings, camera),
+            map: PointMap::new(settings.map_max_points),
+            solver: ReducedSolver::new(SolverChoice::Auto, settings.sparse_min_keyframes),
+            settings: settings.clone(),
+            camera,
+            store,
+            candidates: Vec::new(),
+            keyframe_stats: Vec::new(),
+            segment: 0,
+            segment_keyframes: 0,
+            min_activation_distance: 2.0,
+            selection_block: None,
+            timings: StageTimings::default(),
+            #[cfg(test)]
+            fail_next_reference: false,
+        }
+    }
+
+    fn empty_window(settings: &Settings, camera: PinholeCamera) -> Window {
+        let mut window = Window::new(camera);
+        window.optimize_intrinsics = settings.optimize_intrinsics;
+        window
+    }
+
+    fn store(&self) -> std::sync::RwLockReadGuard<'_, TrajectoryStore> {
+        self.store.read().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    fn store_mut(&self) -> std::sync::RwLockWriteGuard<'_, TrajectoryStore> {
+        self.store.write().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// A new keyframe id (the store's) with its statistics slot.
+    pub fn new_keyframe_id(&mut self, frame_index: usize, pose: Se3) -> usize {
+        let id = self.store_mut().new_keyframe(frame_index, pose);
+        if self.keyframe_stats.len() <= id {
+            self.keyframe_stats.resize(id + 1, KeyframeStats::default());
+        }
+        id
+    }
+
+    /// A new map from the initializer: its first keyframe and points.
+    pub fn start_map(&mut self, first: Keyframe, points: Vec<WindowPoint>) {
+        let id = first.id;
+        self.window.keyframes.push(first);
+        self.keyframe_stats[id].points_created = points.len();
+        self.window.points = points;
+        self.segment_keyframes = 1;
+    }
+
+    /// The map segment ends (after a loss): the window's keyframes keep their latest estimates,
+    /// its well-constrained points go to the map, and the next map starts empty.
+    pub fn end_segment(&mut self) {
+        {
+            let mut store = self.store_mut();
+            for kf in &self.window.keyframes {
+                store.keyframe_poses[kf.id] = kf.pose;
+            }
+        }
+        if self.settings.keep_map {
+            for p in &self.window.points {
+                if p.idepth_hessian >= self.settings.map_min_idepth_hessian {
+                    if let Some(kf) = self.window.keyframe(p.host) {
+                        self.map.add(p, &kf.pose, &self.camera, self.segment);
+                    }
+                }
+            }
+        }
+        self.clear_segment();
+        self.segment += 1;
+    }
+
+    /// Drop the young map of a failed initialization (same segment).
+    pub fn clear_segment(&mut self) {
+        self.window = Self::empty_window(&self.settings, self.camera);
+        self.candidates.clear();
+        self.segment_keyframes = 0;
+    }
+
+    /// Trace the candidates in a tracked frame that does not become a keyframe.
+    pub fn trace(&mut self, index: usize, pyramid: &Pyramid, affine: AffineBrightness, exposure: f64) {
+        let Some(pose_cw) = self.store().pose_of(index) else { return };
+        let t0 = Instant::now();
+        self.trace_candidates(pyramid, &pose_cw, affine, exposure);
+        self.timings.tracing += t0.elapsed().as_secs_f64();
+    }
+
+    pub fn window_options(&self) -> WindowOptions {
+        let s = &self.settings;
+        let young = self.segment_keyframes <= 4;
+        WindowOptions {
+            huber_threshold: s.huber_threshold,
+            gradient_weight_c: s.gradient_weight_c,
+            iterations: s.window_iterations,
+            lambda_initial: s.window_lambda,
+            affine_prior_a: if young { s.init_affine_prior_a } else { s.affine_prior_a },
+            affine_prior_b: if young { s.init_affine_prior_b } else { s.affine_prior_b },
+            anchor_prior: s.anchor_prior,
+            project_gauge: true,
+            scales: ConditioningScales {
+                translation: s.scale_translation,
+                rotation: s.scale_rotation,
+                affine_a: s.scale_affine_a,
+                affine_b: s.scale_affine_b,
+                ..ConditioningScales::default()
+            },
+            solver: SolverChoice::Auto,
+            sparse_min_frames: s.sparse_min_keyframes,
+            convergence_frames: 1e-4,
+            convergence_depths: 1e-3,
+            convergence_energy: s.window_convergence_energy,
+            parallel: s.threads != 1,
+        }
+    }
+
+    /// Trace every candidate of the window in a frame with world-to-camera pose `pose_cw`.
+    fn trace_candidates(&mut self, pyramid: &Pyramid, pose_cw: &Se3, affine: AffineBrightness, exposure: f64) {
+        let trace = TraceSettings::from_settings(&self.settings);
+        let cam = self.camera;
+        let hosts: Vec<(usize, TraceProjection, BrightnessTransfer)> = self
+            .window
+            .keyframes
+            .iter()
+            .map(|k| (k.id, TraceProjection::new(&(*pose_cw * k.pose.inverse()), &cam), BrightnessTransfer::new(k.affine, k.exposure, affine, exposure)))
+            .collect();
+        let target = pyramid.level(0);
+        let cost = self.cost;
+        let parallel = self.settings.threads != 1;
+        let work = |p: &mut ImmaturePoint| {
+            if let Some((_, pair, transfer)) = hosts.iter().find(|h| h.0 == p.host) {
+                p.trace(target, pair, transfer, &cost, &trace);
+            }
+        };
+        if parallel {
+            self.candidates.par_iter_mut().with_min_len(64).for_each(work);
+        } else {
+            self.candidates.iter_mut().for_each(work);
+        }
+        self.candidates.retain(|p| !p.is_dead());
+    }
+
+    /// Make the frame a keyframe (DSO's `makeKeyFrame`).
+    pub fn make_keyframe(&mut self, job: &KeyframeJob) -> Outcome {
+        let KeyframeJob { index, timestamp, ref pyramid, exposure, affine } = *job;
+        let Some(pose_cw) = self.store().pose_of(index) else { return Outcome::Lost { index } };
+        self.timings.keyframes += 1;
+        let t0 = Instant::now();
+        self.trace_candidates(&pyramid, &pose_cw, affine, exposure);
+        self.timings.tracing += t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let to_marginalize = self.flag_keyframes_for_marginalization(&pose_cw, affine, exposure);
+        let id = self.new_keyframe_id(index, pose_cw);
+        self.window.keyframes.push(Keyframe::new(id, index, timestamp, pyramid.clone(), exposure, pose_cw, affine));
+        self.segment_keyframes += 1;
+        {
+            let mut store = self.store_mut();
+            let rec = &mut store.frames[index];
+            rec.is_keyframe = true;
+            rec.link = PoseLink::Keyframe { kf: id, t_frame_kf: Se3::identity() };
+        }
+        for p in &mut self.window.points {
+            p.residuals.push(PointResidual { target: id, state: ResidualState::Inlier, energy: 0.0 });
+        }
+        self.timings.keyframe_other += t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let before = self.window.points.len();
+        self.activate_candidates();
+        let activated = self.window.points.len() - before;
+        self.timings.activation += t2.elapsed().as_secs_f64();
+        let t3 = Instant::now();
+        let options = self.window_options();
+        let energies = residual_energies(&self.window, &options);
+        self.update_residual_states(&energies, true);
+        let report = match optimize(&mut self.window, &options, &mut self.solver) {
+            Ok(r) => r,
+            Err(_) => {
+                // The window broke down numerically: treat it as a tracking loss.
+                self.timings.optimization += t3.elapsed().as_secs_f64();
+                return Outcome::Lost { index };
+            }
+        };
+        if report.residual_energies.is_empty() {
+            let energies = residual_energies(&self.window, &options);
+            self.update_residual_states(&energies, false);
+        } else {
+            self.update_residual_states(&report.residual_energies, false);
+        }
+        self.timings.optimization += t3.elapsed().as_secs_f64();
+        // A young map whose window RMSE is too high is a failed initialization: start again.
+        let limit = match self.segment_keyframes {
+            2 => self.settings.init_rmse_keyframe2,
+            3 => self.settings.init_rmse_keyframe3,
+            4 => self.settings.init_rmse_keyframe4,
+            _ => f64::INFINITY,
+        };
+        if crate::diagnostics::enabled() {
+            let (mut inl, mut outl, mut oob) = (0, 0, 0);
+            for p in &self.window.points {
+                for r in &p.residuals {
+                    match r.state {
+                        ResidualState::Inlier => inl += 1,
+                        ResidualState::Outlier => outl += 1,
+                        ResidualState::OutOfBounds => oob += 1,
+                    }
+                }
+            }
+            let mut ids: Vec<f64> = self.window.points.iter().map(|p| p.idepth).collect();
+            ids.sort_by(|a, b| a.total_cmp(b));
+            if !ids.is_empty() {
+                let q = |f: f64| ids[((ids.len() - 1) as f64 * f) as usize];
+                eprintln!("  idepth quantiles 0/50/90/99/100: {:.3} {:.3} {:.3} {:.3} {:.3}", q(0.0), q(0.5), q(0.9), q(0.99), q(1.0));
+            }
+            let moved = self.window.keyframes.last().map(|k| ((k.pose * pose_cw.inverse()).rotation.angle().to_degrees(), (k.pose.inverse().translation - pose_cw.inverse().translation).norm())).unwrap_or_default();
+            eprintln!("  newest keyframe moved by the window: {:.2}° / {:.3}", moved.0, moved.1);
+            eprintln!(
+                "kf {id} frame {index}: window {} kfs, {} pts (+{activated}), {} cands, rmse {:.2}, E {:.0}->{:.0}, it {} acc {}, res in/out/oob {inl}/{outl}/{oob}, th {:.0}",
+                self.window.keyframes.len(), self.window.points.len(), self.candidates.len(), report.rmse,
+                report.initial_energy, report.final_energy, report.iterations, report.accepted, self.window.keyframes.last().unwrap().energy_threshold
+            );
+        }
+        if report.rmse > limit || !report.rmse.is_finite() {
+            return Outcome::FailedInitialization(job.clone());
+        }
+        let t4 = Instant::now();
+        {
+            let mut store = self.store_mut();
+            for kf in &self.window.keyframes {
+                store.keyframe_poses[kf.id] = kf.pose;
+            }
+        }
+        self.remove_outlier_points();
+        let Some(reference) = self.tracking_reference() else {
+            // Later frames could not be tracked against this map: end it now and say so.
+            self.timings.marginalization += t4.elapsed().as_secs_f64();
+            return Outcome::Lost { index };
+        };
+        let newest = self.window.keyframes.last().expect("the keyframe was just added");
+        let update = ReferenceUpdate {
+            reference,
+            keyframe: newest.id,
+            frame_index: index,
+            pose: newest.pose,
+            affine: newest.affine,
+            young: self.segment_keyframes <= 4,
+            active_points: 0,
+            keyframes_in_window: 0,
+        };
+        self.marginalize_points();
+        for kf_id in to_marginalize {
+            self.marginalize_keyframe(kf_id);
+        }
+        self.timings.marginalization += t4.elapsed().as_secs_f64();
+        let t5 = Instant::now();
+        self.make_candidates(id);
+        self.timings.keyframe_other += t5.elapsed().as_secs_f64();
+        let mut update = update;
+        update.active_points = self.window.points.len();
+        update.keyframes_in_window = self.window.keyframes.len();
+        Outcome::Reference(update)
+    }
+
+    /// DSO's `flagFramesForMarginalization`: keyframes with few points left or a large
+    /// brightness change go; if the window is still too full, the one with the highest distance
+    /// score (far from the newest, close to the others), never one of the two newest.
+    pub(crate) fn flag_keyframes_for_marginalization(&self, new_pose: &Se3, new_affine: AffineBrightness, new_exposure: f64) -> Vec<usize> {
+        let s = &self.settings;
+        let kfs = &self.window.keyframes;
+        let total = kfs.len() + 1;
+        let mut flagged = Vec::new();
+        for kf in kfs {
+            let created = self.keyframe_stats[kf.id].points_created.max(1);
+            let remaining = self.window.points.iter().filter(|p| p.host == kf.id).count() + self.candidates.iter().filter(|p| p.host == kf.id).count();
+            let transfer = BrightnessTransfer::new(AffineBrightness::new(new_affine.a, new_affine.b), new_exposure, kf.affine, kf.exposure);
+            let few = (remaining as f64) < s.marginalize_min_points_fraction * created as f64;
+            let dark = transfer.scale.ln().abs() > s.marginalize_max_log_affine;
+            if (few || dark) && total - flagged.len() > s.window_min_keyframes && kf.id != kfs[kfs.len() - 1].id {
+                flagged.push(kf.id);
+            }
+        }
+        if total - flagged.len() > s.window_max_keyframes {
+            let centre = |t: &Se3| t.inverse().translation;
+            let newest = centre(new_pose);
+            let latest_old = kfs[kfs.len() - 1].id;
+            let mut best: Option<(f64, usize)> = None;
+            for kf in kfs.iter().filter(|k| k.id != latest_old && !flagged.contains(&k.id)) {
+                let c = centre(&kf.pose);
+                let mut sum = 0.0;
+                for other in kfs.iter().filter(|o| o.id != kf.id && o.id != latest_old) {
+                    sum += 1.0 / (1e-5 + (c - centre(&other.pose)).norm());
+                }
+                let score = (c - newest).norm().sqrt() * sum;
+                if best.is_none_or(|(b, _)| score > b) {
+                    best = Some((score, kf.id));
+                }
+            }
+            if let Some((_, id)) = best {
+                flagged.push(id);
+            }
+        }
+        flagged
+    }
+
+    /// Mark every residual from its energy at the current state (`energies`: one per residual
+    /// of every window point, in order, `None` where it does not project): out-of-bounds, and
+    /// outliers when the energy is above the larger of host's and target's thresholds. With
+    /// `set_thresholds`, the newest keyframe's threshold is first set from its residuals (DSO: a
+    /// quantile of the energies, mixed with a constant).
+    fn update_residual_states(&mut self, energies: &[Option<f64>], set_thresholds: bool) {
+        let k = self.window.keyframes.len();
+        let index_of = self.window.index_by_id();
+        let lookup = |id: usize| index_of.get(id).copied().flatten();
+        if set_thresholds {
+            let newest = self.window.keyframes[k - 1].id;
+            let mut rms: Vec<f64> = Vec::new();
+            let mut e = energies.iter();
+            for p in &self.window.points {
+                for r in &p.residuals {
+                    if let Some(Some(energy)) = e.next() {
+                        if r.target == newest {
+                            rms.push(energy.sqrt());
+                        }
+                    }
+                }
+            }
+            let th = if rms.is_empty() {
+                f64::INFINITY
+            } else {
+                rms.sort_by(|a, b| a.total_cmp(b));
+                let q = rms[((rms.len() - 1) as f64 * self.settings.outlier_quantile) as usize];
+                let mixed = 0.5 * self.settings.outlier_constant + 0.5 * self.settings.outlier_factor * q;
+                mixed * mixed
+            };
+            self.window.keyframes[k - 1].energy_threshold = th;
+        }
+        let thresholds: Vec<f64> = self.window.keyframes.iter().map(|k| k.energy_threshold).collect();
+        let mut e = energies.iter();
+        for p in self.window.points.iter_mut() {
+            let hi = lookup(p.host);
+            for r in p.residuals.iter_mut() {
+                let energy = e.next().copied().flatten();
+                match (energy, hi, lookup(r.target)) {
+                    (Some(energy), Some(hi), Some(ti)) => {
+                        r.energy = energy;
+                        // The larger of the two frames' thresholds; a frame without one yet
+                        // does not constrain.
+                        let known = |t: f64| if t.is_finite() { t } else { 0.0 };
+                        let th = known(thresholds[hi]).max(known(thresholds[ti]));
+                        r.state = if th > 0.0 && energy > th { ResidualState::Outlier } else { ResidualState::Inlier };
+                    }
+                    _ => r.state = ResidualState::OutOfBounds,
+                }
+            }
+        }
+    }
+
+    /// Drop outlier residuals and points left without observations.
+    fn remove_outlier_points(&mut self) {
+        let mut dead = Vec::new();
+        for (i, p) in self.window.points.iter_mut().enumerate() {
+            p.residuals.retain(|r| r.state == ResidualState::Inlier || r.state == ResidualState::OutOfBounds);
+            if !p.residuals.iter().any(|r| r.state == ResidualState::Inlier) {
+                dead.push(i);
+            }
+        }
+        remove_points(&mut self.window, &dead);
+    }
+
+    /// The newest keyframe as a tracking reference, with every active point projected into it;
+    /// `None` when it cannot be built.
+    fn tracking_reference(&mut self) -> Option<TrackingReference> {
+        let newest = self.window.keyframes.last()?;
+        let mut samples = Vec::with_capacity(self.window.points.len());
+        for p in &self.window.points {
+            let Some(host) = self.window.keyframe(p.host) else { continue };
+            let rel = newest.pose * host.pose.inverse();
+            let geom = PairGeometry::new(&rel, &self.camera);
+            if let Some((u, v, rho)) = geom.project(p.patch.u, p.patch.v, p.idepth) {
+                if self.camera.contains(u, v, 1.0) && rho > 0.0 {
+                    samples.push(DepthSample { u, v, idepth: rho, weight: 1.0 });
+                }
+            }
+        }
+        let built = TrackingReference::new(&newest.pyramid, &self.camera, &samples, newest.affine, newest.exposure, &self.cost);
+        #[cfg(test)]
+        let built = if std::mem::take(&mut self.fail_next_reference) { Err(Error::numerical("injected")) } else { built };
+        built.ok()
+    }
+
+    /// Points that left the newest keyframe's view, or whose host is about to go, are
+    /// marginalized when well constrained (and enter the map) or dropped.
+    fn marginalize_points(&mut self) {
+        let newest = self.window.keyframes.last().map(|k| k.id).unwrap_or(0);
+        let left_view = |p: &WindowPoint| {
+            p.host != newest && p.residuals.iter().find(|r| r.target == newest).is_none_or(|r| r.state == ResidualState::OutOfBounds)
+        };
+        let marg: Vec<usize> = self
+            .window
+            .points
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| left_view(p) && p.idepth_hessian >= self.settings.map_min_idepth_hessian && p.inliers() > 0)
+            .map(|(i, _)| i)
+            .collect();
+        let options = self.window_options();
+        let gone = marginalize_points(&mut self.window, &marg, &options);
+        if self.settings.keep_map {
+            for p in &gone {
+                if let Some(kf) = self.window.keyframe(p.host) {
+                    self.map.add(p, &kf.pose, &self.camera, self.segment);
+                }
+            }
+        }
+        // The rest of those that left the view are not constrained enough for the map.
+        let drop: Vec<usize> = self.window.points.iter().enumerate().filter(|(_, p)| left_view(p)).map(|(i, _)| i).collect();
+        remove_points(&mut self.window, &drop);
+        // Out-of-bounds residuals carry nothing: drop them.
+        for p in &mut self.window.points {
+            p.residuals.retain(|r| r.state != ResidualState::OutOfBounds);
+        }
+    }
+
+    fn marginalize_keyframe(&mut self, id: usize) {
+        let options = self.window_options();
+        let host_pose = {
+            let mut store = self.store_mut();
+            if let Some(kf) = self.window.keyframe(id) {
+                store.keyframe_poses[id] = kf.pose;
+            }
+            store.keyframe_poses[id]
+        };
+        let out = marginalize_keyframe(&mut self.window, id, &options, self.settings.map_min_idepth_hessian);
+        if self.settings.keep_map {
+            for p in &out.points {
+                self.map.add(p, &host_pose, &self.camera, self.segment);
+            }
+        }
+        self.candidates.retain(|c| c.host != id);
+    }
+
+    /// New candidates on a keyframe (DSO's `makeNewTraces`).
+    fn make_candidates(&mut self, id: usize) {
+        let Some(kf) = self.window.keyframe(id) else { return };
+        let sel_settings = SelectionSettings {
+            gradient_threshold_add: self.settings.selection_gradient_add as f32,
+            coarse_level_downweight: self.settings.selection_level_downweight as f32,
+            ..SelectionSettings::default()
+        };
+        let selector = PixelSelector::new(&kf.pyramid, 0, sel_settings, self.settings.seed.wrapping_add(id as u64));
+        let wanted = self.settings.candidates_per_keyframe;
+        let start = self.selection_block.unwrap_or_else(|| selector.initial_block_size(wanted));
+        let (sel, block) = selector.select_near(wanted, start);
+        self.selection_block = Some(block);
+        let host = kf.pyramid.level(0);
+        let mut n = 0;
+        for p in sel {
+            if let Some(c) = ImmaturePoint::new(id, host, p.x as f64, p.y as f64, p.kind, &self.cost) {
+                self.candidates.push(c);
+                n += 1;
+            }
+        }
+        self.keyframe_stats[id].points_created += n;
+    }
+
+    /// DSO's `activatePointsMT`: candidates ready for activation and far enough from existing
+    /// points (in the newest keyframe) have their depth optimized against the window and join it.
+    fn activate_candidates(&mut self) {
+        let s = &self.settings;
+        let n_active = self.window.points.len();
+        let wanted = s.active_points;
+        // Adapt the spacing to hold about `wanted` active points.
+        if (n_active as f64) < 0.66 * wanted as f64 {
+            self.min_activation_distance -= 0.8;
+        } else if (n_active as f64) < 0.8 * wanted as f64 {
+            self.min_activation_distance -= 0.5;
+        } else if (n_active as f64) < 0.9 * wanted as f64 {
+            self.min_activation_distance -= 0.2;
+        } else if (n_active as f64) > 1.5 * wanted as f64 {
+            self.min_activation_distance += 0.8;
+        } else if (n_active as f64) > 1.2 * wanted as f64 {
+            self.min_activation_distance += 0.5;
+        }
+        self.min_activation_distance = self.min_activation_distance.clamp(0.0, 4.0);
+        let Some(newest) = self.window.keyframes.last() else { return };
+        let newest_pose = newest.pose;
+        // Occupancy of active points in the newest keyframe, at half resolution.
+        let (gw, gh) = (self.camera.width / 2 + 1, self.camera.height / 2 + 1);
+        let mut occupied = vec![false; gw * gh];
+        let to_cell = |u: f64, v: f64| -> Option<usize> {
+            let (x, y) = (((u + 0.5) * 0.5 - 0.5).round(), ((v + 0.5) * 0.5 - 0.5).round());
+            (x >= 0.0 && y >= 0.0 && (x as usize) < gw && (y as usize) < gh).then(|| y as usize * gw + x as usize)
+        };
+        for p in &self.window.points {
+            let Some(host) = self.window.keyframe(p.host) else { continue };
+            let geom = PairGeometry::new(&(newest_pose * host.pose.inverse()), &self.camera);
+            if let Some((u, v, _)) = geom.project(p.patch.u, p.patch.v, p.idepth) {
+                if let Some(c) = to_cell(u, v) {
+                    occupied[c] = true;
+                }
+            }
+        }
+        let free_within = |occupied: &[bool], c: usize, r: usize| -> bool {
+            let (cx, cy) = ((c % gw) as isize, (c / gw) as isize);
+            let r = r as isize;
+            for y in (cy - r).max(0)..=(cy + r).min(gh as isize - 1) {
+                for x in (cx - r).max(0)..=(cx + r).min(gw as isize - 1) {
+                    if occupied[y as usize * gw + x as usize] {
+                        return false;
+                    }
+                }
+            }
+            true
+        };
+        let mut chosen = Vec::new();
+        let budget = wanted.saturating_sub(n_active);
+        for (i, c) in self.candidates.iter().enumerate() {
+            if chosen.len() >= budget {
+                break;
+            }
+            if !c.can_activate(s.activation_max_pixel_interval, s.activation_min_quality) {
+                continue;
+            }
+            let Some(host) = self.window.keyframe(c.host) else { continue };
+            let geom = PairGeometry::new(&(newest_pose * host.pose.inverse()), &self.camera);
+            let Some((u, v, _)) = geom.project(c.u, c.v, c.idepth_estimate()) else { continue };
+            let Some(cell) = to_cell(u, v) else { continue };
+            let radius = (self.min_activation_distance * c.kind as f64).floor() as usize;
+            if !occupied[cell] && free_within(&occupied, cell, radius) {
+                occupied[cell] = true;
+                chosen.push(i);
+            }
+        }
+        if chosen.is_empty() {
+            return;
+        }
+        let window = &self.window;
+        let cost = self.cost;
+        let (iters, min_h) = (s.activation_iterations, s.activation_min_idepth_hessian);
+        // Every host's view of the other keyframes, once (not once per candidate).
+        let targets_of: Vec<(usize, Vec<ActivationTarget>)> = window
+            .keyframes
+            .iter()
+            .map(|host| {
+                let targets = window
+                    .keyframes
+                    .iter()
+                    .filter(|k| k.id != host.id)
+                    .map(|k| {
+                        let geometry = PairGeometry::new(&(k.pose * host.pose.inverse()), &self.camera);
+                        let transfer = BrightnessTransfer::new(host.affine, host.exposure, k.affine, k.exposure);
+                        ActivationTarget {
+                            id: k.id,
+                            image: k.pyramid.level(0),
+                            projection: PairProjection::new(&geometry, &geometry, transfer, 2.0),
+                            energy_threshold: if k.energy_threshold.is_finite() { k.energy_threshold } else { s.trace_outlier_energy * 8.0 },
+                        }
+                    })
+                    .collect();
+                (host.id, targets)
+            })
+            .collect();
+        let results: Vec<Option<crate::points::ActivationResult>> = chosen
+            .par_iter()
+            .map(|&i| {
+                let c = &self.candidates[i];
+                let (_, targets) = targets_of.iter().find(|(id, _)| *id == c.host)?;
+                optimize_candidate(c, targets, &cost, iters, min_h)
+            })
+            .collect();
+        let mut remove = vec![false; self.candidates.len()];
+        for (&i, r) in chosen.iter().zip(results) {
+            // Activated or failed: either way the candidate is used up.
+            remove[i] = true;
+            if let Some(r) = r {
+                let c = &self.candidates[i];
+                let mut p = WindowPoint::new(c.host, c.patch.clone(), r.idepth);
+                p.idepth_hessian = r.hessian;
+                for t in r.inlier_targets {
+                    p.residuals.push(PointResidual { target: t, state: ResidualState::Inlier, energy: 0.0 });
+                }
+                self.window.points.push(p);
+            }
+        }
+        let mut k = 0;
+        self.candidates.retain(|_| {
+            k += 1;
+            !remove[k - 1]
+        });
+    }
+
+    /// The point cloud: marginalized points, and with `include_active` the window's points too.
+    pub fn point_cloud(&self, include_active: bool) -> Vec<MapPoint> {
+        let mut out: Vec<MapPoint> = self.map.iter().copied().collect();
+        if include_active {
+            for p in &self.window.points {
+                if let Some(kf) = self.window.keyframe(p.host) {
+                    if p.idepth > 0.0 {
+                        out.push(MapPoint {
+                            position: PointMap::world_position(p, &kf.pose, &self.camera),
+                            intensity: p.patch.intensity[4] as f32,
+                            keyframe: p.host,
+                            segment: self.segment,
+                        });
+                    }
+                }
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,856 @@
+//! The per-frame state machine of the odometry (DSO paper, section 4 "Frame Management").
+//!
+//! The tracking side lives here: initialization, frame tracking against the latest keyframe,
+//! keyframe decisions and loss handling. The mapping side ([`mapper`]: candidates, activation,
+//! window optimization, marginalization, the map) runs inline or on its own thread
+//! ([`mapping`]); the two share the [`store`] of frame records and keyframe poses. Several
+//! odometries can run side by side.
+//!
+//! Every input frame gets a record: its status and, once it has one, its pose relative to a
+//! reference keyframe — so when the window refines a keyframe, the frames attached to it move
+//! with it, and [`Odometry::trajectory`] always reports the latest estimates.
+
+mod mapper;
+mod mapping;
+mod store;
+
+use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
+use std::time::Instant;
+
+use crate::camera::PinholeCamera;
+use crate::error::{Error, Result};
+use crate::geometry::Se3;
+use crate::image::{Image, Pyramid};
+use crate::init::{InitFrame, InitStatus, Initializer};
+use crate::map::MapPoint;
+use crate::motion::MotionHistory;
+use crate::photometric::PhotometricCalibration;
+use crate::prior::PriorScale;
+use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, RobustCost, PATTERN8};
+use crate::settings::Settings;
+use crate::track::{DepthSample, FrameTracker, TrackingReference};
+use crate::window::{Keyframe, WindowPoint};
+
+use mapper::{KeyframeJob, Mapper, Outcome, ReferenceUpdate};
+use mapping::{Job, Mapping};
+use store::{FrameRecord, PoseLink, TrajectoryStore};
+
+/// What happened to a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameStatus {
+    /// Consumed by the initializer (the map does not exist yet).
+    Initializing,
+    /// Tracked against the map.
+    Tracking,
+    /// Tracking failed on this frame; the map was reset and a new segment starts.
+    Lost,
+    /// Initialization of a new map completed on this frame, after an earlier loss.
+    Reinitialized,
+}
+
+impl FrameStatus {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            FrameStatus::Initializing => "initializing",
+            FrameStatus::Tracking => "tracking",
+            FrameStatus::Lost => "lost",
+            FrameStatus::Reinitialized => "reinitialized",
+        }
+    }
+}
+
+/// One frame of [`Odometry::trajectory`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajectoryEntry {
+    pub index: usize,
+    pub timestamp: f64,
+    /// Camera-to-world pose `T_wc`, when known.
+    pub pose: Option<Se3>,
+    pub status: FrameStatus,
+    pub is_keyframe: bool,
+    pub segment: usize,
+    pub from_initializer: bool,
+}
+
+/// One keyframe of [`Odometry::keyframes`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframeEntry {
+    pub id: usize,
+    /// Index of the input frame it was made from.
+    pub frame_index: usize,
+    pub timestamp: f64,
+    /// Camera-to-world pose `T_wc`.
+    pub pose: Se3,
+}
+
+/// The result of [`Odometry::track`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameResult {
+    pub index: usize,
+    pub status: FrameStatus,
+    pub is_keyframe: bool,
+    /// Camera-to-world pose `T_wc` of this frame (None while initializing or when lost).
+    pub pose: Option<Se3>,
+    /// Finest-level tracking RMSE (NaN when not tracked).
+    pub rmse: f64,
+    /// Which tracking hypothesis won (0 = the prior when one was given).
+    pub hypothesis: usize,
+    /// Hypotheses tried.
+    pub tried: usize,
+    pub active_points: usize,
+    pub keyframes_in_window: usize,
+}
+
+/// Cumulative wall time per stage, in seconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimings {
+    pub pyramid: f64,
+    pub initialization: f64,
+    pub tracking: f64,
+    pub tracing: f64,
+    pub activation: f64,
+    pub optimization: f64,
+    pub marginalization: f64,
+    pub keyframe_other: f64,
+    pub frames: usize,
+    pub keyframes: usize,
+}
+
+impl StageTimings {
+    /// The sum of two sets of timings (the tracking and the mapping side's).
+    fn plus(&self, o: &StageTimings) -> StageTimings {
+        StageTimings {
+            pyramid: self.pyramid + o.pyramid,
+            initialization: self.initialization + o.initialization,
+            tracking: self.tracking + o.tracking,
+            tracing: self.tracing + o.tracing,
+            activation: self.activation + o.activation,
+            optimization: self.optimization + o.optimization,
+            marginalization: self.marginalization + o.marginalization,
+            keyframe_other: self.keyframe_other + o.keyframe_other,
+            frames: self.frames + o.frames,
+            keyframes: self.keyframes + o.keyframes,
+        }
+    }
+}
+
+enum Phase {
+    /// Waiting for a textured first frame.
+    Empty,
+    Initializing(Box<Initializer>),
+    Tracking,
+}
+
+/// Monocular direct sparse odometry.
+pub struct Odometry {
+    settings: Settings,
+    camera: PinholeCamera,
+    pool: Option<Arc<rayon::ThreadPool>>,
+    store: Arc<RwLock<TrajectoryStore>>,
+    mapping: Mapping,
+    /// The raw prior `T_{t,t−1}` given with each frame (kept to give poses to frames that
+    /// preceded a successful initialization).
+    priors: Vec<Option<Se3>>,
+    phase: Phase,
+    tracker: Option<FrameTracker>,
+    /// The keyframe `tracker` tracks against.
+    reference: usize,
+    motion: MotionHistory,
+    last_affine: AffineBrightness,
+    last_rmse: Option<f64>,
+    first_rmse: Option<f64>,
+    prior_scale: PriorScale,
+    segment: usize,
+    /// The map is young (its first keyframes): keyframes are made before the next frame is
+    /// tracked even with concurrent mapping, because the RMSE checks may still reject the map.
+    map_young: bool,
+    /// World-to-camera pose given to the first keyframe of the next map segment.
+    segment_origin: Se3,
+    last_pose_cw: Option<Se3>,
+    /// The last frame tracked against the map.
+    last_tracked: Option<usize>,
+    /// Active points and keyframes in the window after the last keyframe.
+    window_size: (usize, usize),
+    /// A keyframe was handed to the mapping thread and its outcome has not come back.
+    keyframe_in_flight: bool,
+    last_timestamp: Option<f64>,
+    initialized_at: Option<usize>,
+    lost_events: usize,
+    reinit_pending: bool,
+    /// The tracking side's stage timings (the mapper keeps its own).
+    timings: StageTimings,
+    cost: RobustCost,
+    photometric: Option<PhotometricCalibration>,
+}
+
+impl Odometry {
+    pub fn new(camera: PinholeCamera, settings: Settings) -> Result<Self> {
+        settings.validate()?;
+        if camera.width < 32 || camera.height < 32 {
+            return Err(Error::calibration(format!(
+                "images of {}x{} are too small for direct odometry (at least 32x32)",
+                camera.width, camera.height
+            )));
+        }
+        let pool = if settings.threads > 0 {
+            Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(settings.threads)
+                    .build()
+                    .map_err(|e| Error::state(format!("could not start {} worker threads: {e}", settings.threads)))?,
+            ))
+        } else {
+            None
+        };
+        Self::with_pool(camera, settings, pool)
+    }
+
+    /// A fresh odometry from validated settings, on the given worker pool.
+    fn with_pool(camera: PinholeCamera, settings: Settings, pool: Option<Arc<rayon::ThreadPool>>) -> Result<Self> {
+        let store = Arc::new(RwLock::new(TrajectoryStore::default()));
+        let mapper = Mapper::new(&settings, camera, store.clone());
+        let mapping = if settings.concurrent_mapping {
+            Mapping::concurrent(mapper, pool.clone()).map_err(|e| Error::state(format!("could not start the mapping thread: {e}")))?
+        } else {
+            Mapping::sequential(mapper)
+        };
+        Ok(Odometry {
+            cost: RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c },
+            settings,
+            camera,
+            pool,
+            store,
+            mapping,
+            priors: Vec::new(),
+            phase: Phase::Empty,
+            tracker: None,
+            reference: 0,
+            motion: MotionHistory { last_to_ref: Se3::identity(), last_motion: Se3::identity() },
+            last_affine: AffineBrightness::default(),
+            last_rmse: None,
+            first_rmse: None,
+            prior_scale: PriorScale::default(),
+            segment: 0,
+            map_young: true,
+            segment_origin: Se3::identity(),
+            last_pose_cw: None,
+            last_tracked: None,
+            window_size: (0, 0),
+            keyframe_in_flight: false,
+            last_timestamp: None,
+            initialized_at: None,
+            lost_events: 0,
+            reinit_pending: false,
+            timings: StageTimings::default(),
+            photometric: None,
+        })
+    }
+
+    fn store(&self) -> RwLockReadGuard<'_, TrajectoryStore> {
+        self.store.read().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    fn store_mut(&self) -> RwLockWriteGuard<'_, TrajectoryStore> {
+        self.store.write().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Use a photometric calibration (inverse response and vignette) on every frame from now
+    /// on; `None` removes it.
+    pub fn set_photometric_calibration(&mut self, calibration: Option<PhotometricCalibration>) -> Result<()> {
+        if let Some(c) = &calibration {
+            if let Some((w, h)) = c.vignette_size() {
+                if (w, h) != (self.camera.width, self.camera.height) {
+                    return Err(Error::calibration(format!(
+                        "the vignette is {w}x{h} but the camera is {}x{}; crop it like the images",
+                        self.camera.width, self.camera.height
+                    )));
+                }
+            }
+        }
+        self.photometric = calibration;
+        Ok(())
+    }
+
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    pub fn camera(&self) -> &PinholeCamera {
+        &self.camera
+    }
+
+    /// Whether the window work runs on a mapping thread of its own.
+    pub fn is_concurrent(&self) -> bool {
+        self.mapping.is_concurrent()
+    }
+
+    /// Index of the first frame whose status became tracking (None if never).
+    pub fn initialized_at(&self) -> Option<usize> {
+        self.initialized_at
+    }
+
+    pub fn lost_events(&self) -> usize {
+        self.lost_events
+    }
+
+    /// Cumulative time per stage, both sides together (in concurrent mapping, the mapping
+    /// thread's stages overlap with tracking).
+    pub fn timings(&self) -> StageTimings {
+        let mapper = self.mapping.read(|m| m.timings);
+        self.timings.plus(&mapper)
+    }
+
+    /// Seconds the mapping thread has worked (0 in sequential mapping).
+    pub fn mapping_seconds(&self) -> f64 {
+        self.mapping.busy_seconds()
+    }
+
+    pub fn frame_count(&self) -> usize {
+        self.store().frames.len()
+    }
+
+    pub fn keyframe_count(&self) -> usize {
+        self.store().keyframe_poses.len()
+    }
+
+    /// Forget everything: the next frame starts a new initialization (segment numbering and
+    /// statistics restart too). The worker pool and the photometric calibration are kept.
+    pub fn reset(&mut self) -> Result<()> {
+        let photometric = self.photometric.take();
+        *self = Self::with_pool(self.camera, self.settings.clone(), self.pool.clone())?;
+        self.photometric = photometric;
+        Ok(())
+    }
+
+    /// Wait until the mapping thread has finished every queued frame, so that
+    /// [`Self::trajectory`] and the map include them (no effect in sequential mapping).
+    pub fn flush(&mut self) {
+        let outcomes = self.mapping.drain();
+        self.apply_outcomes(outcomes);
+    }
+
+    /// Check a frame's size, timestamp and exposure as [`Self::track`] would, without tracking
+    /// it: callers that do work per frame before tracking (e.g. run a pose prior) refuse a bad
+    /// frame first.
+    pub fn check_frame(&self, width: usize, height: usize, timestamp: f64, exposure: Option<f64>) -> Result<()> {
+        self.camera.check_image_size(width, height)?;
+        if !timestamp.is_finite() {
+            return Err(Error::input(format!("timestamp must be finite, got {timestamp}")));
+        }
+        if let Some(last) = self.last_timestamp {
+            if timestamp <= last {
+                return Err(Error::input(format!(
+                    "timestamps must increase: got {timestamp} after {last} (frame {})",
+                    self.frame_count()
+                )));
+            }
+        }
+        if let Some(e) = exposure {
+            if !(e.is_finite() && e > 0.0) {
+                return Err(Error::input(format!("exposure must be a positive number, got {e}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Track one frame. `exposure` is the exposure time when known; `prior` is a relative pose
+    /// `T_{t,t−1}` from a pose prior (in the prior's own translation unit: it is rescaled).
+    ///
+    /// A frame that is refused (an `Err`) leaves the odometry exactly as it was: every check and
+    /// every fallible step runs before any state changes, and what follows cannot fail (a
+    /// breakdown of the map is reported as a `Lost` frame, never as an error).
+    pub fn track(&mut self, image: &Image, timestamp: f64, exposure: Option<f64>, prior: Option<Se3>) -> Result<FrameResult> {
+        self.check_frame(image.width, image.height, timestamp, exposure)?;
+        let exposure = exposure.unwrap_or(1.0);
+        if let Some(p) = &prior {
+            if p.translation.iter().any(|v| !v.is_finite()) {
+                return Err(Error::input("prior pose contains NaN or infinity"));
+            }
+        }
+        // Sequential mapping runs everything inside the worker pool. With concurrent mapping the
+        // pool is the mapping thread's, and tracking stays on the caller's thread (a pool worker
+        // waiting for the mapper could otherwise take the worker the mapper needs).
+        let pool = self.pool.clone().filter(|_| !self.mapping.is_concurrent());
+        match &pool {
+            Some(p) => p.install(|| self.track_frame(image, timestamp, exposure, prior)),
+            None => self.track_frame(image, timestamp, exposure, prior),
+        }
+    }
+
+    fn track_frame(&mut self, image: &Image, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
+        let t0 = Instant::now();
+        let pyramid = match &self.photometric {
+            Some(p) => Arc::new(Pyramid::new(&p.apply(image)?, self.settings.pyramid_levels)),
+            None => Arc::new(Pyramid::new(image, self.settings.pyramid_levels)),
+        };
+        // Nothing below fails: the frame is now recorded.
+        self.timings.pyramid += t0.elapsed().as_secs_f64();
+        self.timings.frames += 1;
+        self.last_timestamp = Some(timestamp);
+        self.priors.push(prior);
+        let index = {
+            let mut store = self.store_mut();
+            let index = store.frames.len();
+            store.frames.push(FrameRecord {
+                index,
+                timestamp,
+                status: FrameStatus::Initializing,
+                is_keyframe: false,
+                segment: self.segment,
+                link: PoseLink::None,
+                from_initializer: false,
+            });
+            index
+        };
+        // Keyframes the mapping thread finished meanwhile: track against the newest map.
+        let outcomes = self.mapping.poll();
+        self.apply_outcomes(outcomes);
+        Ok(match std::mem::replace(&mut self.phase, Phase::Empty) {
+            Phase::Empty => {
+                self.start_initializer(index, timestamp, pyramid, exposure);
+                self.result(index, f64::NAN, 0, 0, false)
+            }
+            Phase::Initializing(init) => self.initialize_frame(init, index, timestamp, pyramid, exposure, prior),
+            Phase::Tracking => {
+                self.phase = Phase::Tracking;
+                self.track_against_map(index, timestamp, pyramid, exposure, prior)
+            }
+        })
+    }
+
+    /// `queued_keyframe`: the frame was handed to the mapping thread as a keyframe and is not one
+    /// in the store yet.
+    fn result(&self, index: usize, rmse: f64, hypothesis: usize, tried: usize, queued_keyframe: bool) -> FrameResult {
+        let store = self.store();
+        let rec = &store.frames[index];
+        FrameResult {
+            index,
+            status: rec.status,
+            is_keyframe: rec.is_keyframe || queued_keyframe,
+            pose: store.frame_pose(rec).map(|t| t.inverse()),
+            rmse,
+            hypothesis,
+            tried,
+            active_points: self.window_size.0,
+            keyframes_in_window: self.window_size.1,
+        }
+    }
+
+    fn start_initializer(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64) {
+        let t0 = Instant::now();
+        let first = InitFrame { index, timestamp, pyramid, exposure };
+        self.phase = match Initializer::new(first, &self.camera, &self.settings) {
+            Some(init) => Phase::Initializing(Box::new(init)),
+            None => Phase::Empty, // too little texture: try the next frame
+        };
+        self.timings.initialization += t0.elapsed().as_secs_f64();
+    }
+
+    fn initialize_frame(&mut self, mut init: Box<Initializer>, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> FrameResult {
+        let t0 = Instant::now();
+        let previous = init.pose;
+        let status = init.track(index, &pyramid, exposure, prior);
+        if crate::diagnostics::enabled() {
+            eprintln!("init frame {index}: {status:?} snapped {} flow {:.1} rmse {:.2}", init.snapped, init.last_flow, init.last_rmse);
+        }
+        if let (Some(p), true) = (&prior, init.snapped) {
+            // Ratios in the initializer's unit; rescaled with the map when it is made.
+            let step = init.pose * previous.inverse();
+            self.prior_scale.observe(step.translation.norm(), p.translation.norm());
+        }
+        self.timings.initialization += t0.elapsed().as_secs_f64();
+        match status {
+            InitStatus::Initializing => {
+                self.phase = Phase::Initializing(init);
+                self.result(index, init_rmse(&self.phase), 0, 0, false)
+            }
+            InitStatus::Failed => {
+                // Start over from this frame.
+                self.prior_scale.clear();
+                self.start_initializer(index, timestamp, pyramid, exposure);
+                self.result(index, f64::NAN, 0, 0, false)
+            }
+            InitStatus::Done => {
+                self.initialize_map(&init, index, timestamp, pyramid, exposure);
+                self.result(index, init.last_rmse, 0, 0, false)
+            }
+        }
+    }
+
+    /// The initializer is done: its first frame becomes the first keyframe with the
+    /// initializer's depths, and the current frame the second.
+    fn initialize_map(&mut self, init: &Initializer, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64) {
+        let res = init.result();
+        let origin = self.segment_origin;
+        let first = &init.first;
+        let kf0 = self.mapping.with(|m| m.new_keyframe_id(first.index, origin));
+        let mut keyframe = Keyframe::new(kf0, first.index, first.timestamp, first.pyramid.clone(), first.exposure, origin, AffineBrightness::default());
+        keyframe.anchored = true;
+        {
+            // The first frame's record becomes the keyframe; frames consumed by the initializer
+            // get its estimates.
+            let mut store = self.store_mut();
+            let rec = &mut store.frames[first.index];
+            rec.is_keyframe = true;
+            rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: Se3::identity() };
+            rec.from_initializer = true;
+            for (i, t, _) in &res.frame_poses {
+                if *i != index {
+                    let rec = &mut store.frames[*i];
+                    rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: *t };
+                    rec.from_initializer = true;
+                }
+            }
+        }
+        // Frames of this segment before the successful attempt (earlier attempts that failed)
+        // get poses from the prior chain, walking back from the first keyframe.
+        self.prior_scale.rescale(1.0 / res.scale);
+        {
+            let mut store = self.store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
+            let mut t_next_first = Se3::identity(); // T_{j+1, first}
+            for j in (0..first.index).rev() {
+                if store.frames[j].segment != self.segment {
+                    break;
+                }
+                let Some(p) = self.priors[j + 1] else { break };
+                if self.prior_scale.ratio().is_none() {
+                    break;
+                }
+                t_next_first = self.prior_scale.apply(&p).inverse() * t_next_first;
+                let rec = &mut store.frames[j];
+                if rec.link == PoseLink::None {
+                    rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: t_next_first };
+                    rec.from_initializer = true;
+                }
+            }
+        }
+        // Frames the initializer consumed are tracked again against the new map (the first
+        // keyframe and its depths), from the initializer's estimates: their poses then agree
+        // with the map rather than with the initializer's regularized early guesses.
+        let mut last_pose = res.pose;
+        {
+            let samples: Vec<DepthSample> = res.points.iter().map(|&(u, v, rho, _)| DepthSample { u, v, idepth: rho, weight: 1.0 }).collect();
+            if let Ok(reference) = TrackingReference::new(&first.pyramid, &self.camera, &samples, AffineBrightness::default(), first.exposure, &self.cost) {
+                let tracker = FrameTracker::new(&self.settings, reference);
+                let estimates: std::collections::HashMap<usize, (Se3, AffineBrightness)> =
+                    res.frame_poses.iter().map(|(i, t, a)| (*i, (*t, *a))).collect();
+                for (j, pyramid, exposure) in init.kept_frames() {
+                    if *j == first.index {
+                        continue;
+                    }
+                    let Some((start, affine)) = estimates.get(j) else { continue };
+                    // A second start, constant velocity between the first frame and the current
+                    // one: an intermediate estimate (e.g. from a poor prior's chain) can be far
+                    // off while the endpoints agree with the map.
+                    let fraction = (*j - first.index) as f64 / (index - first.index).max(1) as f64;
+                    let interpolated = Se3::exp(&(res.pose.log() * fraction));
+                    let starts = if *j == index { vec![*start] } else { vec![*start, interpolated] };
+                    let tracked = tracker.track_at_least(pyramid, &starts, starts.len(), *affine, *exposure, None).ok().filter(|r| !r.lost);
+                    let link = |t| PoseLink::Keyframe { kf: kf0, t_frame_kf: t };
+                    match tracked {
+                        Some(r) if *j == index => last_pose = r.alignment.pose, // the second keyframe's start
+                        Some(r) => self.store_mut().frames[*j].link = link(r.alignment.pose),
+                        None if *j != index => self.store_mut().frames[*j].link = link(interpolated),
+                        None => {}
+                    }
+                }
+            }
+        }
+        // Points: the initializer's depths, held by a prior during the first optimizations.
+        let host = first.pyramid.level(0);
+        let wanted = self.settings.active_points;
+        let step = (res.points.len() as f64 / wanted as f64).max(1.0);
+        let mut points = Vec::new();
+        let mut k = 0.0;
+        while (k as usize) < res.points.len() {
+            let (u, v, rho, _) = res.points[k as usize];
+            k += step;
+            let Some(patch) = HostPatch::new(host, u, v, &PATTERN8, &self.cost) else { continue };
+            let mut p = WindowPoint::new(kf0, patch, rho);
+            p.idepth_prior = Some((rho, self.settings.init_depth_prior));
+            points.push(p);
+        }
+        self.mapping.with(|m| m.start_map(keyframe, points));
+        // The current frame: second keyframe, at the re-tracked pose relative to the first.
+        let status = if self.reinit_pending { FrameStatus::Reinitialized } else { FrameStatus::Tracking };
+        self.reinit_pending = false;
+        if self.initialized_at.is_none() {
+            self.initialized_at = Some(index);
+        }
+        {
+            let mut store = self.store_mut();
+            let rec = &mut store.frames[index];
+            rec.status = status;
+            rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: last_pose };
+        }
+        self.reference = kf0;
+        self.motion = MotionHistory {
+            last_to_ref: last_pose,
+            last_motion: res.frame_poses.len().checked_sub(2).map_or(last_pose, |j| last_pose * res.frame_poses[j].1.inverse()),
+        };
+        self.phase = Phase::Tracking;
+        self.map_young = true;
+        self.last_tracked = Some(index);
+        self.last_pose_cw = Some(last_pose * origin);
+        let job = KeyframeJob { index, timestamp, pyramid, exposure, affine: res.affine };
+        let outcomes = self.mapping.submit(Job::Keyframe(job), true);
+        self.apply_outcomes(outcomes);
+    }
+
+    fn track_against_map(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> FrameResult {
+        let t0 = Instant::now();
+        // The map always has a tracking reference (a keyframe whose reference cannot be built
+        // ends the segment); without one, or if tracking itself refuses the frame, the frame
+        // is lost rather than the call failing.
+        let scaled_prior = prior.map(|p| self.prior_scale.apply(&p));
+        let tracked = self
+            .tracker
+            .as_ref()
+            .and_then(|tracker| tracker.track_next(&pyramid, &self.motion, scaled_prior.as_ref(), self.last_affine, exposure, self.last_rmse).ok());
+        self.timings.tracking += t0.elapsed().as_secs_f64();
+        let Some(result) = tracked else {
+            self.lose_track(index);
+            return self.result(index, f64::NAN, 0, 0, false);
+        };
+        let a = &result.alignment;
+        if crate::diagnostics::enabled() {
+            eprintln!(
+                "frame {index}: rmse {:?} hyp {} tried {} sat {:.2} pts {:?} flow {:.1}/{:.1} lost {}",
+                a.rmse.map(|v| (v * 100.0).round() / 100.0), result.hypothesis, result.tried, a.saturated_fraction, a.points, a.flow.translation, a.flow.full, result.lost
+            );
+        }
+        if result.lost {
+            self.lose_track(index);
+            return self.result(index, a.rmse[0], result.hypothesis, result.tried, false);
+        }
+        let t_frame_ref = a.pose;
+        let motion = t_frame_ref * self.motion.last_to_ref.inverse();
+        if let Some(p) = &prior {
+            self.prior_scale.observe(motion.translation.norm(), p.translation.norm());
+        }
+        self.motion = MotionHistory { last_to_ref: t_frame_ref, last_motion: motion };
+        self.last_affine = a.affine;
+        self.last_rmse = Some(a.rmse[0]);
+        if self.first_rmse.is_none() {
+            self.first_rmse = Some(a.rmse[0]);
+        }
+        let pose_cw = {
+            let mut store = self.store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
+            let rec = &mut store.frames[index];
+            rec.status = FrameStatus::Tracking;
+            rec.link = PoseLink::Keyframe { kf: self.reference, t_frame_kf: t_frame_ref };
+            t_frame_ref * store.keyframe_poses[self.reference]
+        };
+        self.last_pose_cw = Some(pose_cw);
+        self.last_tracked = Some(index);
+        let mut wants_keyframe = self.needs_keyframe(&result, exposure);
+        if wants_keyframe && self.keyframe_in_flight {
+            // One keyframe at a time: wait for the mapper's, then ask again relative to it (the
+            // decisions stay those of sequential mapping; only the frames in between were
+            // tracked against the older keyframe).
+            let outcomes = self.mapping.drain();
+            self.apply_outcomes(outcomes);
+            if self.tracker.is_none() {
+                return self.result(index, a.rmse[0], result.hypothesis, result.tried, false); // the map ended
+            }
+            wants_keyframe = self.still_needs_keyframe(index, a.affine, exposure);
+        }
+        let job = if wants_keyframe {
+            Job::Keyframe(KeyframeJob { index, timestamp, pyramid, exposure, affine: a.affine })
+        } else {
+            Job::Trace { index, pyramid, affine: a.affine, exposure }
+        };
+        let (rmse, hypothesis, tried) = (a.rmse[0], result.hypothesis, result.tried);
+        // A young map's keyframes are finished before the next frame; otherwise the mapping
+        // thread takes the frame when it is free.
+        let wait = self.map_young || !self.mapping.is_concurrent();
+        self.keyframe_in_flight |= wants_keyframe && !wait;
+        let outcomes = self.mapping.submit(job, wait);
+        self.apply_outcomes(outcomes);
+        self.result(index, rmse, hypothesis, tried, wants_keyframe && !wait)
+    }
+
+    /// The keyframe criterion for an already tracked frame against the reference that replaced
+    /// the one it was tracked against (flow and brightness; the RMSE criterion needs a frame
+    /// tracked against the new reference).
+    fn still_needs_keyframe(&self, index: usize, affine: AffineBrightness, exposure: f64) -> bool {
+        let Some(tracker) = &self.tracker else { return false };
+        let pose = {
+            let store = self.store();
+            match store.pose_of(index) {
+                Some(p) => p * store.keyframe_poses[self.reference].inverse(),
+                None => return true,
+            }
+        };
+        let reference = tracker.reference();
+        let alignment = crate::track::Alignment {
+            pose,
+            affine,
+            rmse: [f64::NAN; 5],
+            iterations: [0; 5],
+            points: [0; 5],
+            saturated_fraction: 0.0,
+            flow: tracker.flow(&pose),
+            aborted: false,
+        };
+        keyframe_needed(&self.settings, &self.camera, reference.affine, reference.exposure, &alignment, exposure, None)
+    }
+
+    /// DSO's keyframe criterion: weighted optical flow (translation-only and full) and brightness
+    /// change relative to the reference, or a tracking RMSE that doubled.
+    fn needs_keyframe(&self, result: &crate::track::TrackResult, exposure: f64) -> bool {
+        let Some(tracker) = &self.tracker else { return true };
+        let reference = tracker.reference();
+        keyframe_needed(&self.settings, &self.camera, reference.affine, reference.exposure, &result.alignment, exposure, self.first_rmse)
+    }
+
+    /// What the mapper finished: new tracking references, or the end of the map.
+    fn apply_outcomes(&mut self, outcomes: Vec<Outcome>) {
+        for outcome in outcomes {
+            self.keyframe_in_flight = false;
+            match outcome {
+                Outcome::Reference(update) => self.use_reference(update),
+                Outcome::Lost { index } => {
+                    self.lose_track(index);
+                    return; // anything after it belonged to the ended map
+                }
+                Outcome::FailedInitialization(job) => {
+                    self.reset_failed_initialization(job);
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Track against a new keyframe from now on, with the motion history re-expressed
+    /// relative to it.
+    fn use_reference(&mut self, update: ReferenceUpdate) {
+        let old_ref = self.store().keyframe_poses[self.reference];
+        let last_w = self.motion.last_to_ref * old_ref;
+        self.motion.last_to_ref = last_w * update.pose.inverse();
+        self.reference = update.keyframe;
+        if self.last_tracked == Some(update.frame_index) {
+            // The last tracked frame itself became the keyframe: its window estimate is the
+            // better one.
+            self.last_affine = update.affine;
+            self.last_pose_cw = Some(update.pose);
+        }
+        self.first_rmse = None;
+        self.map_young = update.young;
+        self.window_size = (update.active_points, update.keyframes_in_window);
+        self.tracker = Some(FrameTracker::new(&self.settings, update.reference));
+    }
+
+    /// Tracking failed (or the map broke down) at frame `index`: report it, keep every earlier
+    /// pose, and start a new map segment from the next frames.
+    fn lose_track(&mut self, index: usize) {
+        self.lost_events += 1;
+        self.store_mut().frames[index].status = FrameStatus::Lost;
+        self.end_segment();
+    }
+
+    fn end_segment(&mut self) {
+        // Frames still queued belong to this map; then the mapper closes it.
+        let _ = self.mapping.drain();
+        self.mapping.with(|m| m.end_segment());
+        self.segment_origin = self.last_pose_cw.unwrap_or(self.segment_origin);
+        self.tracker = None;
+        self.phase = Phase::Empty;
+        self.segment += 1;
+        self.map_young = true;
+        self.window_size = (0, 0);
+        self.reinit_pending = true;
+        self.prior_scale.clear();
+        self.last_rmse = None;
+        self.first_rmse = None;
+        self.last_affine = AffineBrightness::default();
+    }
+
+    /// The window RMSE check failed: drop the young map (its frames lose their poses) and start
+    /// initializing again from the keyframe's frame.
+    fn reset_failed_initialization(&mut self, job: KeyframeJob) {
+        let initialized_in_segment = {
+            let mut store = self.store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
+            let segment = self.segment;
+            for rec in store.frames.iter_mut().filter(|r| r.segment == segment) {
+                rec.link = PoseLink::None;
+                rec.is_keyframe = false;
+                rec.status = FrameStatus::Initializing;
+                rec.from_initializer = false;
+            }
+            self.initialized_at.is_some_and(|i| store.frames[i].segment == segment)
+        };
+        if initialized_in_segment {
+            self.initialized_at = None;
+        }
+        // A restart after a loss still reports "reinitialized" when it finally succeeds.
+        self.reinit_pending = self.segment > 0;
+        let _ = self.mapping.drain();
+        self.mapping.with(|m| m.clear_segment());
+        self.tracker = None;
+        self.map_young = true;
+        self.window_size = (0, 0);
+        self.prior_scale.clear();
+        self.last_rmse = None;
+        self.first_rmse = None;
+        self.last_affine = AffineBrightness::default();
+        self.start_initializer(job.index, job.timestamp, job.pyramid, job.exposure);
+    }
+
+    /// Every frame so far, with its latest pose estimate (camera-to-world).
+    pub fn trajectory(&self) -> Vec<TrajectoryEntry> {
+        self.store().trajectory()
+    }
+
+    /// Keyframes so far (those of abandoned initializations excluded), with their latest poses.
+    pub fn keyframes(&self) -> Vec<KeyframeEntry> {
+        self.store().keyframes()
+    }
+
+    /// The point cloud: marginalized points, and with `include_active` the window's points too.
+    pub fn point_cloud(&self, include_active: bool) -> Vec<MapPoint> {
+        self.mapping.read(|m| m.point_cloud(include_active))
+    }
+
+    /// Candidates (immature points) currently traced.
+    pub fn candidate_count(&self) -> usize {
+        self.mapping.read(|m| m.candidates.len())
+    }
+
+    /// Active points in the window.
+    pub fn active_point_count(&self) -> usize {
+        self.mapping.read(|m| m.window.points.len())
+    }
+
+    /// Map points kept.
+    pub fn map_point_count(&self) -> usize {
+        self.mapping.read(|m| m.map.len())
+    }
+}
+
+/// DSO's keyframe criterion for a frame tracked against a reference keyframe with affine
+/// brightness `reference_affine` and exposure `reference_exposure`: the weighted mean-square
+/// optical flow (translation-only and full) and the brightness change `|ln(e^{a_f − a_r} t_f /
+/// t_r)|` (with the exposure times `t`) exceed 1, or the tracking RMSE doubled against the first
+/// frame tracked on this reference.
+fn keyframe_needed(s: &Settings, camera: &PinholeCamera, reference_affine: AffineBrightness, reference_exposure: f64, a: &crate::track::Alignment, exposure: f64, first_rmse: Option<f64>) -> bool {
+    let size = (camera.width + camera.height) as f64;
+    let scale = 1120.0 / size; // weights are given for 640×480
+    let transfer = BrightnessTransfer::new(reference_affine, reference_exposure, a.affine, exposure);
+    let delta = s.keyframe_density
+        * (s.keyframe_translation_weight * scale * a.flow.translation
+            + s.keyframe_flow_weight * scale * a.flow.full
+            + s.keyframe_affine_weight * transfer.scale.ln().abs());
+    let rmse_jump = first_rmse.is_some_and(|f| a.rmse[0] > s.keyframe_rmse_factor * f);
+    delta > 1.0 || rmse_jump
+}
+
+fn init_rmse(phase: &Phase) -> f64 {
+    match phase {
+        Phase::Initializing(i) => i.last_rmse,
+        _ => f64::NAN,
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,91 @@
+//! The trajectory store: every input frame's record and every keyframe's latest pose.
+//!
+//! It is shared between the tracking side (which records frames and links them to their
+//! reference keyframe), the mapping side (which makes keyframes and refines their poses) and
+//! readers of the trajectory, behind one `RwLock`: in concurrent mapping those are different
+//! threads.
+
+use crate::geometry::Se3;
+
+use super::{FrameStatus, KeyframeEntry, TrajectoryEntry};
+
+/// How a frame's pose is known.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum PoseLink {
+    /// No pose (yet).
+    None,
+    /// `T_frame_kf` relative to keyframe `kf`.
+    Keyframe { kf: usize, t_frame_kf: Se3 },
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct FrameRecord {
+    pub index: usize,
+    pub timestamp: f64,
+    pub status: FrameStatus,
+    pub is_keyframe: bool,
+    pub segment: usize,
+    pub link: PoseLink,
+    /// The pose came from the initializer's estimates (frames before the map existed).
+    pub from_initializer: bool,
+}
+
+/// Frame records and keyframe poses.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct TrajectoryStore {
+    pub frames: Vec<FrameRecord>,
+    /// Latest `T_kw` of every keyframe ever made, by id.
+    pub keyframe_poses: Vec<Se3>,
+    /// The frame each keyframe was made from, by id.
+    pub keyframe_frames: Vec<usize>,
+}
+
+impl TrajectoryStore {
+    /// A new keyframe id for frame `frame_index` with world-to-camera pose `pose`.
+    pub fn new_keyframe(&mut self, frame_index: usize, pose: Se3) -> usize {
+        let id = self.keyframe_poses.len();
+        self.keyframe_poses.push(pose);
+        self.keyframe_frames.push(frame_index);
+        id
+    }
+
+    /// World-to-camera pose of a frame from its link.
+    pub fn frame_pose(&self, rec: &FrameRecord) -> Option<Se3> {
+        match rec.link {
+            PoseLink::None => None,
+            PoseLink::Keyframe { kf, t_frame_kf } => self.keyframe_poses.get(kf).map(|t_kw| t_frame_kf * *t_kw),
+        }
+    }
+
+    /// World-to-camera pose of frame `index`.
+    pub fn pose_of(&self, index: usize) -> Option<Se3> {
+        self.frames.get(index).and_then(|r| self.frame_pose(r))
+    }
+
+    pub fn trajectory(&self) -> Vec<TrajectoryEntry> {
+        self.frames
+            .iter()
+            .map(|r| TrajectoryEntry {
+                index: r.index,
+                timestamp: r.timestamp,
+                pose: self.frame_pose(r).map(|t| t.inverse()),
+                status: r.status,
+                is_keyframe: r.is_keyframe,
+                segment: r.segment,
+                from_initializer: r.from_initializer,
+            })
+            .collect()
+    }
+
+    /// Keyframes (those of abandoned initializations excluded), with their latest poses.
+    pub fn keyframes(&self) -> Vec<KeyframeEntry> {
+        self.keyframe_poses
+            .iter()
+            .enumerate()
+            .filter_map(|(id, t)| {
+                let rec = &self.frames[self.keyframe_frames[id]];
+                rec.is_keyframe.then(|| KeyframeEntry { id, frame_index: rec.index, timestamp: rec.timestamp, pose: t.inverse() })
+            })
+            .collect()
+    }
+}
