@@ -199,6 +199,26 @@ impl ImageLevel {
         out
     }
 
+    /// Bilinear interpolation of the intensity alone, without the bounds check (as
+    /// [`Self::sample_unchecked`]: positions outside are clamped, never read out of bounds).
+    #[inline]
+    pub fn intensity_unchecked(&self, u: f64, v: f64) -> f32 {
+        let (w, h) = (self.width, self.height);
+        let x0 = (u as i64).clamp(0, w as i64 - 2) as usize;
+        let y0 = (v as i64).clamp(0, h as i64 - 2) as usize;
+        let fx = (u - x0 as f64) as f32;
+        let fy = (v - y0 as f64) as f32;
+        let i = y0 * w + x0;
+        debug_assert!(w >= 2 && h >= 2 && i + w + 1 < self.data.len());
+        // SAFETY: as in `sample_unchecked`, i + w + 1 < data.len().
+        let (a, b, c, d) = unsafe {
+            (self.data.get_unchecked(i)[0], self.data.get_unchecked(i + 1)[0], self.data.get_unchecked(i + w)[0], self.data.get_unchecked(i + w + 1)[0])
+        };
+        let top = a + fx * (b - a);
+        let bottom = c + fx * (d - c);
+        top + fy * (bottom - top)
+    }
+
     /// Ask the CPU to fetch the pixels a bilinear lookup within `radius` of (u, v) will read
     /// (a residual pattern's neighbourhood), so that the memory latency of the next lookups
     /// overlaps with current work. A hint only: no effect on results, none off x86-64.
@@ -326,6 +346,24 @@ mod tests {
                 assert_eq!(level.data[i], [current.data[i], gx[i], gy[i]], "level {l}, pixel {i}");
             }
         }
+    }
+
+    #[test]
+    fn intensity_lookups_agree_with_full_samples() {
+        let img = Image::from_fn(40, 30, |x, y| ((x * 37 + y * 91) % 251) as f32);
+        let lvl = ImageLevel::from_image(&img);
+        let mut rng = crate::testing::TestRng::new(3);
+        for _ in 0..500 {
+            let (u, v) = (rng.range(0.0, 38.999), rng.range(0.0, 28.999));
+            let full = lvl.sample(u, v).unwrap();
+            assert!((lvl.intensity_unchecked(u, v) as f64 - full[0]).abs() < 1e-3, "({u}, {v})");
+            assert_eq!(lvl.sample_unchecked(u, v), full);
+        }
+        // Outside the image: clamped, never read out of bounds (NaN in, NaN out).
+        for (u, v) in [(-5.0, 3.0), (100.0, 100.0), (39.5, 29.5), (1e5, -1e5)] {
+            assert!(lvl.intensity_unchecked(u, v).is_finite() && lvl.sample_unchecked(u, v)[0].is_finite());
+        }
+        assert!(lvl.intensity_unchecked(f64::NAN, 1.0).is_nan());
     }
 
     #[test]

@@ -99,6 +99,9 @@ pub struct TraceProjection {
     krki: Matrix3<f64>,
     kt: Vector3<f64>,
     offsets: [[f64; 2]; 8],
+    /// The largest |offset| component: a search position this far inside the image has every
+    /// pattern pixel inside.
+    reach: f64,
 }
 
 impl TraceProjection {
@@ -112,7 +115,8 @@ impl TraceProjection {
             let (ox, oy) = (o[0] as f64, o[1] as f64);
             offsets[i] = [krki[(0, 0)] * ox + krki[(0, 1)] * oy, krki[(1, 0)] * ox + krki[(1, 1)] * oy];
         }
-        TraceProjection { camera: *camera, krki, kt: k * t_th.translation, offsets }
+        let reach = offsets.iter().flat_map(|o| [o[0].abs(), o[1].abs()]).fold(0.0, f64::max);
+        TraceProjection { camera: *camera, krki, kt: k * t_th.translation, offsets, reach }
     }
 }
 
@@ -253,8 +257,17 @@ impl ImmaturePoint {
         error_px = error_px.min(10.0);
         let offsets = &pair.offsets;
         let predicted: [f64; 8] = std::array::from_fn(|i| transfer.apply(self.patch.intensity[i]));
+        let (lo, hi_u, hi_v) = (pair.reach, target.width as f64 - 1.0 - pair.reach - 1e-6, target.height as f64 - 1.0 - pair.reach - 1e-6);
         let energy_at = |x: f64, y: f64| -> f64 {
             let mut e = 0.0;
+            if x >= lo && y >= lo && x < hi_u && y < hi_v {
+                // Every pattern pixel is inside: no per-pixel checks, the intensity alone.
+                for i in 0..8 {
+                    let v = target.intensity_unchecked(x + offsets[i][0], y + offsets[i][1]) as f64;
+                    e += cost.evaluate(v - predicted[i], self.patch.weight[i]).0;
+                }
+                return e;
+            }
             for i in 0..8 {
                 match target.sample(x + offsets[i][0], y + offsets[i][1]) {
                     Some(v) => e += cost.evaluate(v[0] - predicted[i], self.patch.weight[i]).0,
