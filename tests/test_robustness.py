@@ -289,6 +289,7 @@ def _entry_points() -> dict[str, object]:
         "Odometry.check_frame": lambda: odo.check_frame(img.shape[1], img.shape[0], 1.0),
         "Odometry.track": lambda: odo.track(img, 1.0),
         "Odometry.reset": lambda: odo.reset(),
+        "Odometry.flush": lambda: odo.flush(),
         "Odometry.trajectory": lambda: odo.trajectory(),
         "Odometry.keyframes": lambda: odo.keyframes(),
         "Odometry.point_cloud": lambda: odo.point_cloud(),

@@ -307,3 +307,37 @@ def test_absurd_camera_sizes_are_calibration_errors() -> None:
         with pytest.raises(ddso.CalibrationError, match="pixels"):
             ddso.Camera(500.0, 500.0, w / 2, h / 2, w, h)
     ddso.Camera(500.0, 500.0, 4096.0, 4096.0, 8192, 8192)
+
+
+# ----------------------------------------------------------------------------------------------
+# Concurrent mapping (issue 12)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind,seed", [("driving", 215), ("room", 218)])
+def test_concurrent_mapping_is_as_accurate_as_sequential(kind, seed) -> None:
+    seq = rendered(kind, 120, seed, **({"ramp_frames": 20} if kind == "driving" else {}))
+    runs = {}
+    for mode in ("sequential", "concurrent"):
+        tracker = ddso.Tracker(seq.camera, mapping=mode)
+        assert tracker.mapping == mode
+        for frame in seq:
+            tracker.track(frame.image, frame.timestamp)
+        tracker.flush()
+        assert tracker.initialized_at_frame is not None and tracker.lost_events == 0, mode
+        res = evaluate(tracker.trajectory(), seq.groundtruth, align="sim3")
+        assert res["ape"]["rmse"] <= 0.02 * seq.groundtruth.path_length(), (mode, res["ape"]["rmse"])
+        runs[mode] = (tracker, res)
+    seq_t, con_t = runs["sequential"][0], runs["concurrent"][0]
+    # The map is the same kind of map: keyframe counts within a fifth, accuracy within a bound.
+    n_seq, n_con = len(seq_t.keyframes()), len(con_t.keyframes())
+    assert abs(n_con - n_seq) <= 0.2 * n_seq + 2, (n_seq, n_con)
+    ape_seq, ape_con = (runs[m][1]["ape"]["rmse"] for m in ("sequential", "concurrent"))
+    assert ape_con <= 2.0 * ape_seq + 0.002 * seq.groundtruth.path_length(), (ape_seq, ape_con)
+    # After a flush the point cloud and the trajectory are complete and stable.
+    before = con_t.trajectory().poses.copy()
+    con_t.flush()
+    np.testing.assert_array_equal(con_t.trajectory().poses, before)
+    assert len(con_t.point_cloud().points) > 100
+    with pytest.raises(ddso.InvalidInput, match="mapping"):
+        ddso.Tracker(seq.camera, mapping="parallel")

@@ -1,0 +1,145 @@
+"""Hard starts: does the odometry create a right map, and soon, from anywhere in a sequence?
+
+From every 10th frame of each sequence a clip of 60 frames is cut, also taking only every 2nd
+and 3rd frame (the camera 2-3x faster); each clip is tracked from scratch, plain (DSO) and with
+the shipped TrajNet (DDSO). Per start: the frame of the clip at which the map was created, the
+tracking losses, and the clip's APE (Sim(3)-aligned RMSE over the frames with a pose) as a
+percentage of the clip's path; a start is *wrong* when that exceeds 5 % (a map that is not the
+scene).
+
+    python benchmarks/bench_starts.py [--sequences kitti00 7scenes synthetic] [--strides 1 2 3]
+                                      [--modes plain trajnet] [--every 10] [--clip 60] [--out DIR]
+
+Sequences: the shared real ones (``../shared/data``) and rendered drives and hand-held rooms
+(seeds 450-455, used nowhere else). Prints a summary per sequence, stride and mode (ICD rate:
+map within 20 frames; wrong-start rate; median and 90th-percentile clip APE) and writes
+``DIR/bench_starts.md`` and ``.json`` with every start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+WRONG_PERCENT = 5.0
+ICD_FRAMES = 20
+
+
+def load_sequences(names: list[str]):
+    from ddso.datasets import open_sequence
+
+    for name in names:
+        if name in ("kitti00", "7scenes"):
+            path = SHARED / ("kitti00-0000-0159" if name == "kitti00" else "7scenes-redkitchen-0000-0499")
+            if not path.is_dir():
+                print(f"(skipping {name}: {path} not found)")
+                continue
+            seq = open_sequence(path)
+            yield seq.name, seq.camera, [f.image for f in seq], seq.groundtruth
+        elif name == "synthetic":
+            from ddso.datasets.synthetic import render_sequence
+
+            specs = [
+                ("driving", 450, dict(winding=True, turn_angle_deg=80.0, speed=12.0, jitter_deg=0.8, exposure_jumps=((70, 1.5),))),
+                ("room", 451, dict(exposure_jumps=((90, 1.6),))),
+                ("driving", 452, dict(winding=True, turn_angle_deg=100.0, speed=10.0, jitter_deg=0.6)),
+                ("room", 453, dict(rotation_speed=60.0)),
+            ]
+            for kind, seed, kw in specs:
+                seq = render_sequence(kind=kind, n_frames=200, seed=seed, progress=False, **kw)
+                yield f"synthetic-{kind}-{seed}", seq.camera, list(seq.images), seq.groundtruth
+        else:
+            raise SystemExit(f"unknown sequence {name!r}")
+
+
+def run_clip(camera, images, stamps, gt, prior) -> dict:
+    import ddso
+    from ddso.evaluation import evaluate
+
+    tracker = ddso.Tracker(camera, prior=prior)
+    for im, ts in zip(images, stamps):
+        tracker.track(im, ts)
+    traj = tracker.trajectory()
+    init = tracker.initialized_at_frame
+    out = {"init": init, "lost": tracker.lost_events, "posed": int(traj.valid.sum()), "ape_percent": None, "path": gt.path_length()}
+    valid = traj.subset(traj.valid)
+    if init is not None and len(valid) >= 5:
+        res = evaluate(valid, gt, align="sim3")
+        out["ape_percent"] = 100.0 * res["ape"]["rmse"] / max(out["path"], 1e-9)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequences", nargs="+", default=["kitti00", "7scenes", "synthetic"], help="kitti00, 7scenes and/or synthetic")
+    parser.add_argument("--strides", nargs="+", type=int, default=[1, 2, 3], help="take every k-th frame (default: 1 2 3)")
+    parser.add_argument("--modes", nargs="+", default=["plain", "trajnet"], choices=["plain", "trajnet"], help="DSO and/or DDSO")
+    parser.add_argument("--every", type=int, default=10, help="a start every this many frames (default 10)")
+    parser.add_argument("--clip", type=int, default=60, help="frames per clip (default 60)")
+    parser.add_argument("--out", default="bench", help="folder for bench_starts.md / .json (default: bench)")
+    args = parser.parse_args()
+
+    from ddso.priors import TrajNetPrior
+    from ddso.trajectory import Trajectory
+
+    starts = []
+    summary = []
+    for name, camera, images, gt in load_sequences(args.sequences):
+        n = len(images)
+        for stride in args.strides:
+            first_frames = list(range(0, n - (args.clip - 1) * stride, args.every))
+            for mode in args.modes:
+                prior = TrajNetPrior() if mode == "trajnet" else None
+                rows = []
+                for s in tqdm(first_frames, desc=f"{name} x{stride} {mode}", leave=False):
+                    idx = np.arange(s, s + args.clip * stride, stride)
+                    clip_gt = Trajectory(gt.timestamps[idx], gt.poses[idx])
+                    r = run_clip(camera, [images[i] for i in idx], gt.timestamps[idx], clip_gt, prior)
+                    judged = r["ape_percent"] is not None
+                    r.update(sequence=name, stride=stride, mode=mode, start=int(s), wrong=bool(judged and r["ape_percent"] > WRONG_PERCENT))
+                    rows.append(r)
+                starts.extend(rows)
+                apes = [r["ape_percent"] for r in rows if r["ape_percent"] is not None]
+                icd = sum(1 for r in rows if r["init"] is not None and r["init"] < ICD_FRAMES)
+                summary.append({
+                    "sequence": name, "stride": stride, "mode": mode, "starts": len(rows),
+                    "icd_rate": icd / max(len(rows), 1),
+                    "wrong_rate": sum(r["wrong"] for r in rows) / max(len(rows), 1),
+                    "never": sum(1 for r in rows if r["init"] is None),
+                    "lost": sum(r["lost"] for r in rows),
+                    "median_init": float(np.median([r["init"] for r in rows if r["init"] is not None])) if any(r["init"] is not None for r in rows) else None,
+                    "ape_median": float(np.median(apes)) if apes else None,
+                    "ape_p90": float(np.percentile(apes, 90)) if apes else None,
+                })
+                row = summary[-1]
+                print(f"{name} x{stride} {mode}: ICD {row['icd_rate']:.0%}, wrong {row['wrong_rate']:.0%}, never {row['never']}, "
+                      f"lost {row['lost']}, median init {row['median_init']}, APE median {row['ape_median']} %, p90 {row['ape_p90']} %", flush=True)
+
+    fmt = lambda v, spec=".2f": "-" if v is None else format(v, spec)  # noqa: E731
+    lines = ["| sequence | stride | mode | starts | ICD rate | wrong starts | never initialized | losses | median init frame | clip APE median [%] | clip APE p90 [%] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in summary:
+        lines.append(f"| {r['sequence']} | {r['stride']} | {r['mode']} | {r['starts']} | {r['icd_rate']:.0%} | {r['wrong_rate']:.0%} | {r['never']} | {r['lost']} | "
+                     f"{fmt(r['median_init'], '.0f')} | {fmt(r['ape_median'])} | {fmt(r['ape_p90'])} |")
+    totals = {}
+    for mode in args.modes:
+        rows = [r for r in starts if r["mode"] == mode]
+        if rows:
+            totals[mode] = (sum(r["wrong"] for r in rows) / len(rows), sum(1 for r in rows if r["init"] is not None and r["init"] < ICD_FRAMES) / len(rows), len(rows))
+    text = "\n".join(["## Hard starts (clips of %d frames, a start every %d frames)" % (args.clip, args.every), "", *lines, ""]
+                     + [f"All {mode} starts: {n}, wrong {w:.1%}, ICD {i:.1%}" for mode, (w, i, n) in totals.items()])
+    print()
+    print(text)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_starts.md").write_text(text + "\n", encoding="utf-8")
+    (out / "bench_starts.json").write_text(json.dumps({"summary": summary, "starts": starts}, indent=2, default=float) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
