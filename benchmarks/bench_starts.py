@@ -1,7 +1,8 @@
 """Hard starts: does the odometry create a right map, and soon, from anywhere in a sequence?
 
 From every 10th frame of each sequence a clip of 60 frames is cut, also taking only every 2nd
-and 3rd frame (the camera 2-3x faster); each clip is tracked from scratch, plain (DSO) and with
+and 3rd frame (the camera 2-3x faster; near the end of a sequence a clip is cut short, down to
+40 frames); each clip is tracked from scratch, plain (DSO) and with
 the shipped TrajNet (DDSO). Per start: the frame of the clip at which the map was created, the
 tracking losses, and the clip's APE (Sim(3)-aligned RMSE over the frames with a pose) as a
 percentage of the clip's path; a start is *wrong* when that exceeds 5 % (a map that is not the
@@ -81,6 +82,7 @@ def main() -> None:
     parser.add_argument("--modes", nargs="+", default=["plain", "trajnet"], choices=["plain", "trajnet"], help="DSO and/or DDSO")
     parser.add_argument("--every", type=int, default=10, help="a start every this many frames (default 10)")
     parser.add_argument("--clip", type=int, default=60, help="frames per clip (default 60)")
+    parser.add_argument("--min-clip", type=int, default=40, help="shortest clip, where the sequence ends first (default 40)")
     parser.add_argument("--out", default="bench", help="folder for bench_starts.md / .json (default: bench)")
     args = parser.parse_args()
 
@@ -92,12 +94,17 @@ def main() -> None:
     for name, camera, images, gt in load_sequences(args.sequences):
         n = len(images)
         for stride in args.strides:
-            first_frames = list(range(0, n - (args.clip - 1) * stride, args.every))
+            # A clip that would run past the sequence's end is cut there, down to min_clip frames,
+            # so that short sequences still have fast (2-3x) starts.
+            first_frames = [s for s in range(0, n, args.every) if len(range(s, n, stride)) >= min(args.min_clip, args.clip)]
+            if not first_frames:
+                print(f"{name} x{stride}: no clip of {args.min_clip} frames fits ({n} frames)")
+                continue
             for mode in args.modes:
                 prior = TrajNetPrior() if mode == "trajnet" else None
                 rows = []
                 for s in tqdm(first_frames, desc=f"{name} x{stride} {mode}", leave=False):
-                    idx = np.arange(s, s + args.clip * stride, stride)
+                    idx = np.arange(s, min(s + args.clip * stride, n), stride)
                     clip_gt = Trajectory(gt.timestamps[idx], gt.poses[idx])
                     r = run_clip(camera, [images[i] for i in idx], gt.timestamps[idx], clip_gt, prior)
                     judged = r["ape_percent"] is not None

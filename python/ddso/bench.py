@@ -95,7 +95,7 @@ def _row(method: str, metrics: dict[str, Any] | None, run: dict[str, Any] | None
 
 
 def bench_sequence(dataset: Dataset, model: str | None = None, max_frames: int | None = None, progress: bool = True,
-                   out: Path | None = None) -> dict[str, Any]:
+                   out: Path | None = None, mapping: str = "sequential") -> dict[str, Any]:
     """DSO, DDSO and TrajNet-only on one sequence with ground truth."""
     from ddso import evaluation
     from ddso.priors import TrajNetPrior
@@ -113,6 +113,7 @@ def bench_sequence(dataset: Dataset, model: str | None = None, max_frames: int |
             dataset, None if out is None else out / name / method.lower(), prior=prior,
             prior_name="trajnet" if use_prior else "none", max_frames=n, progress=progress, plot=out is not None,
             photometric=False,  # as in the paper: no photometric calibration, no exposure times
+            mapping=mapping,
         )
         rows.append(_row(method, summary.metrics, summary.run))
     prior = TrajNetPrior(model_path=model, camera=dataset.camera)
@@ -195,11 +196,12 @@ def summary_lines(results: Sequence[dict[str, Any]]) -> list[str]:
 
 
 def run_bench(datasets: Iterable[Dataset], out: str | Path = "bench", model: str | None = None, max_frames: int | None = None,
-              progress: bool = True) -> list[dict[str, Any]]:
-    """Benchmark every dataset, print the tables, save ``bench.md`` and ``bench.json`` in ``out``."""
+              progress: bool = True, mapping: str = "sequential") -> list[dict[str, Any]]:
+    """Benchmark every dataset, print the tables, save ``bench.md`` and ``bench.json`` in ``out``
+    (``mapping``: sequential by default, so that the tables are reproducible)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results = [bench_sequence(d, model=model, max_frames=max_frames, progress=progress, out=out) for d in datasets]
+    results = [bench_sequence(d, model=model, max_frames=max_frames, progress=progress, out=out, mapping=mapping) for d in datasets]
     text = "\n\n".join(
         [
             "## Table III: APE / RPE (m, Sim(3)-aligned) and ICD",

@@ -136,6 +136,7 @@ def add_demo_parser(subparsers: Any) -> None:
         ),
     )
     p.add_argument("--out", metavar="DIR", default="out", help="output folder (default: out)")
+    add_mapping_argument(p, "concurrent")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(handler=cmd_demo)
 
@@ -143,7 +144,7 @@ def add_demo_parser(subparsers: Any) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from ddso.demo import run_demo
 
-    run_demo(args.out, progress=not args.no_progress)
+    run_demo(args.out, progress=not args.no_progress, mapping=args.mapping)
     return 0
 
 
@@ -176,6 +177,7 @@ def add_bench_parser(subparsers: Any) -> None:
     p.add_argument("--max-frames", type=int, metavar="N", help="benchmark only the first N frames of each sequence")
     p.add_argument("--model", metavar="ONNX", help="TrajNet model (default: the bundled one)")
     p.add_argument("--out", metavar="DIR", default="bench", help="output folder (default: bench)")
+    add_mapping_argument(p, "sequential")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(handler=cmd_bench)
 
@@ -188,7 +190,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         datasets += synthetic_benchmark(args.synthetic, args.frames, progress=not args.no_progress)
     if not datasets:
         raise InvalidInput("give sequences to benchmark, or --synthetic N")
-    run_bench(datasets, args.out, model=args.model, max_frames=args.max_frames, progress=not args.no_progress)
+    run_bench(datasets, args.out, model=args.model, max_frames=args.max_frames, progress=not args.no_progress, mapping=args.mapping)
     return 0
 
 
@@ -358,6 +360,18 @@ def parse_settings(pairs: Sequence[str] | None) -> dict[str, Any]:
     return out
 
 
+def add_mapping_argument(p: argparse.ArgumentParser, default: str) -> None:
+    """The ``--mapping`` option, with the subcommand's default."""
+    p.add_argument(
+        "--mapping",
+        choices=("concurrent", "sequential"),
+        default=default,
+        help=f"concurrent: window optimization and marginalization on a mapping thread while the next frames are "
+        f"tracked (faster on two or more cores); sequential: everything in order, bit-identical between runs "
+        f"(default: {default})",
+    )
+
+
 def add_run_parser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "run",
@@ -409,6 +423,7 @@ def add_run_parser(subparsers: Any) -> None:
         help="change a tracker setting (repeatable), e.g. --set active_points=1500; see "
         "ddso.Settings.fields() for the list",
     )
+    add_mapping_argument(p, "concurrent")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_run)
 
@@ -447,6 +462,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         progress=not args.no_progress,
         photometric=not args.no_photometric,
+        mapping=args.mapping,
     )
     run = summary.run
     print(

@@ -90,8 +90,9 @@ def comparison_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out: str | Path = "out", progress: bool = True) -> list[dict[str, Any]]:
-    """Run DSO and DDSO on the bundled sequence, print the comparison, write plots into ``out``."""
+def run_demo(out: str | Path = "out", progress: bool = True, mapping: str = "concurrent") -> list[dict[str, Any]]:
+    """Run DSO and DDSO on the bundled sequence, print the comparison, write plots into ``out``
+    (``mapping``: see :class:`ddso.Tracker`)."""
     from ddso import plot
     from ddso.priors import BUNDLED_MODEL, TrajNetPrior
     from ddso.runner import run_sequence
@@ -108,7 +109,8 @@ def run_demo(out: str | Path = "out", progress: bool = True) -> list[dict[str, A
     last = None
     for name, prior in methods:
         summary = run_sequence(
-            seq, out / name.lower(), prior=prior, prior_name="trajnet" if prior is not None else "none", progress=progress
+            seq, out / name.lower(), prior=prior, prior_name="trajnet" if prior is not None else "none", progress=progress,
+            mapping=mapping,
         )
         m = summary.metrics or {}
         rows.append(

@@ -125,6 +125,7 @@ def run_sequence(
     plot: bool = True,
     photometric: bool = True,
     on_frame: Callable[[TrackResult], None] | None = None,
+    mapping: str = "sequential",
 ) -> RunSummary:
     """Track ``dataset`` and (with ``out``) write the outputs listed in the module docstring.
 
@@ -141,6 +142,8 @@ def run_sequence(
         photometric: use the dataset's photometric calibration and exposure times when it has
             them (False: track the raw images, as DSO without calibration).
         on_frame: called with each frame's result.
+        mapping: ``"sequential"`` (deterministic) or ``"concurrent"`` (window work on a mapping
+            thread; see :class:`ddso.Tracker`).
     """
     if format not in ("tum", "kitti"):
         raise InvalidInput(f"format must be 'tum' or 'kitti', got {format!r}")
@@ -152,7 +155,7 @@ def run_sequence(
         out_dir.mkdir(parents=True, exist_ok=True)
     calibration = getattr(dataset, "photometric", None) if photometric else None
     exposures = getattr(dataset, "exposures", None) if photometric else None
-    tracker = Tracker(dataset.camera, prior=prior, settings=settings, photometric=calibration)
+    tracker = Tracker(dataset.camera, prior=prior, settings=settings, photometric=calibration, mapping=mapping)
     live = _LiveTrajectory(out_dir / "trajectory.txt") if out_dir is not None else None
     log = open(out_dir / "log.txt", "w", encoding="utf-8") if out_dir is not None else None
     if log is not None:
@@ -186,6 +189,8 @@ def run_sequence(
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"{result.status}, {tracker.stats()['keyframes']} kf, {1.0 / max(elapsed, 1e-6):.0f} fps", refresh=False)
+        # The mapping thread's last keyframes are part of the run.
+        tracker.flush()
     finally:
         if bar is not None:
             bar.close()
@@ -206,6 +211,7 @@ def run_sequence(
         "keyframes": stats["keyframes"],
         "frames_with_pose": int(trajectory.valid.sum()),
         "prior": prior_name or ("none" if prior is None else type(prior).__name__),
+        "mapping": tracker.mapping,
         "fps": n / tracking_wall,
         "ms_per_frame": 1000.0 * tracking_wall / n,
         "ms_per_stage": stages,
