@@ -29,6 +29,8 @@ def test_run_writes_every_output(room_folder, tmp_path) -> None:
     run = json.loads((out / "run.json").read_text())
     assert RUN_KEYS <= set(run)
     assert run["frames"] == 60 and run["prior"] == "none"
+    assert run["mapping"] == "concurrent"  # the default of ddso run; the mapping thread was flushed
+    assert run["keyframes"] == len(Trajectory.load(out / "keyframes.txt"))
     assert run["initialized_at_frame"] is not None and run["initialized_at_frame"] < 20
     metrics = json.loads((out / "metrics.json").read_text())
     assert {"t_err", "r_err", "ape", "rpe", "icd"} <= set(metrics)
@@ -43,11 +45,12 @@ def test_run_kitti_format_has_one_row_per_input_frame(room_folder, tmp_path) -> 
     _, folder = room_folder
     out = tmp_path / "out"
     main(["run", str(folder), "--prior", "constant-motion", "--out", str(out), "--format", "kitti",
-          "--max-frames", "30", "--set", "active_points=1500", "--no-progress"])
+          "--max-frames", "30", "--set", "active_points=1500", "--mapping", "sequential", "--no-progress"])
     rows = np.loadtxt(out / "trajectory.txt")
     assert rows.shape == (30, 12)
     run = json.loads((out / "run.json").read_text())
     assert run["prior"] == "constant-motion" and run["settings"]["active_points"] == 1500
+    assert run["mapping"] == "sequential"
 
 
 def test_run_reports_bad_input_cleanly(tmp_path, capsys) -> None:
