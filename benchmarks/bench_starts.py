@@ -58,11 +58,11 @@ def load_sequences(names: list[str]):
             raise SystemExit(f"unknown sequence {name!r}")
 
 
-def run_clip(camera, images, stamps, gt, prior) -> dict:
+def run_clip(camera, images, stamps, gt, prior, settings=None) -> dict:
     import ddso
     from ddso.evaluation import evaluate
 
-    tracker = ddso.Tracker(camera, prior=prior)
+    tracker = ddso.Tracker(camera, prior=prior, settings=settings)
     for im, ts in zip(images, stamps):
         tracker.track(im, ts)
     traj = tracker.trajectory()
@@ -83,11 +83,15 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=10, help="a start every this many frames (default 10)")
     parser.add_argument("--clip", type=int, default=60, help="frames per clip (default 60)")
     parser.add_argument("--min-clip", type=int, default=40, help="shortest clip, where the sequence ends first (default 40)")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", help="a tracker setting for every clip (repeatable), e.g. --set init_max_flow_jump=1e9")
     parser.add_argument("--out", default="bench", help="folder for bench_starts.md / .json (default: bench)")
     args = parser.parse_args()
 
+    from ddso.cli import parse_settings
     from ddso.priors import TrajNetPrior
     from ddso.trajectory import Trajectory
+
+    settings = parse_settings(args.set) or None
 
     starts = []
     summary = []
@@ -106,7 +110,7 @@ def main() -> None:
                 for s in tqdm(first_frames, desc=f"{name} x{stride} {mode}", leave=False):
                     idx = np.arange(s, min(s + args.clip * stride, n), stride)
                     clip_gt = Trajectory(gt.timestamps[idx], gt.poses[idx])
-                    r = run_clip(camera, [images[i] for i in idx], gt.timestamps[idx], clip_gt, prior)
+                    r = run_clip(camera, [images[i] for i in idx], gt.timestamps[idx], clip_gt, prior, settings)
                     judged = r["ape_percent"] is not None
                     r.update(sequence=name, stride=stride, mode=mode, start=int(s), wrong=bool(judged and r["ape_percent"] > WRONG_PERCENT))
                     rows.append(r)

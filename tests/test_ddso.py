@@ -13,7 +13,7 @@ import pytest
 
 import ddso
 from ddso.evaluation import evaluate
-from tests.conftest import rendered
+from tests.conftest import rendered, shared_sequence
 
 
 def hard_start(seed: int, frames: int = 80):
@@ -163,3 +163,29 @@ def test_constant_motion_prior_follows_the_tracker() -> None:
     assert angle < 0.1, f"rotation differs from the true motion by {angle:.3f}°"
     cos = last[:3, 3] @ true[:3, 3] / (np.linalg.norm(last[:3, 3]) * np.linalg.norm(true[:3, 3]))
     assert cos > 0.95, f"translation direction cosine {cos:.3f}"
+
+
+@pytest.mark.slow
+def test_a_wrong_start_on_real_frames_is_refused() -> None:
+    """KITTI 00 frames 110-159 from scratch, plain mode: the initializer's depths and
+    translation run away together two frames after the snap (translational flow 17 -> 136 ->
+    520 px) and the map it made was wrong (13 % of the path). The flow-growth test puts that
+    start in doubt and initializes again, which gives a right map."""
+    from ddso.datasets import open_sequence
+
+    seq = open_sequence(shared_sequence("kitti00-0000-0159"))
+    frames = [seq[i] for i in range(110, 160)]
+    gt = seq.groundtruth.subset(np.arange(110, 160))
+
+    def clip_ape(settings: dict | None) -> tuple[float, int | None]:
+        tracker = ddso.Tracker(seq.camera, settings=settings)
+        for f in frames:
+            tracker.track(f.image, f.timestamp)
+        traj = tracker.trajectory()
+        res = evaluate(traj.subset(traj.valid), gt, align="sim3")
+        return 100.0 * res["ape"]["rmse"] / gt.path_length(), tracker.initialized_at_frame
+
+    ape, init = clip_ape(None)
+    assert ape < 1.0 and init is not None and init < 20, (ape, init)
+    fooled, _ = clip_ape({"init_max_flow_jump": 1e9})
+    assert fooled > 5.0, f"without the test the start is no longer wrong ({fooled:.2f} %): the case needs rebuilding"

@@ -131,6 +131,11 @@ pub struct Initializer {
     triangulation_failures: usize,
     /// Median translational flow (px, level 0) of the last frame.
     pub last_flow: f64,
+    /// Growth of the translational flow per frame since the snap (the first entry: the snap
+    /// frame's flow over the frames it took), for the consistency test in `finish_frame`.
+    flow_steps: Vec<f64>,
+    /// The last frame put the initialization in doubt (see `Settings::init_max_flow_jump`).
+    pub in_doubt: bool,
     /// RMSE of the last frame's finest level.
     pub last_rmse: f64,
     settings: Settings,
@@ -188,6 +193,8 @@ impl Initializer {
             ratios: Vec::new(),
             triangulation_failures: 0,
             last_flow: 0.0,
+            flow_steps: Vec::new(),
+            in_doubt: false,
             last_rmse: f64::NAN,
             settings: settings.clone(),
             cost,
@@ -331,20 +338,28 @@ impl Initializer {
         if !(self.last_rmse.is_finite()) || self.last_rmse > self.settings.init_max_rmse {
             return InitStatus::Failed;
         }
+        let previous_flow = self.last_flow;
         self.last_flow = self.translational_flow();
         let cam0 = &self.levels[0].camera;
         let scale = (cam0.width + cam0.height) as f64 / 1120.0;
+        let frames = self.history.len() as f64;
         if self.triangulated && self.frames_since_snap == 0 {
             // Triangulated this frame: count it as the first frame after snapping.
             self.frames_since_snap = 1;
+            self.flow_steps = vec![self.last_flow / frames];
         } else if self.snapped && was_snapped {
             self.frames_since_snap += 1;
+            if self.flow_jumped(self.last_flow - previous_flow, scale) {
+                self.in_doubt = true;
+                return InitStatus::Failed;
+            }
         } else if self.capped && self.last_flow >= self.settings.init_snap_flow * scale {
             // Enough parallax: keep this frame's depths and refine them from now on (before,
             // every frame started again from flat depth, so that poor early estimates from a
             // tiny baseline could not trap the optimization).
             self.snapped = true;
             self.frames_since_snap = 0;
+            self.flow_steps = vec![self.last_flow / frames];
         }
         self.capped = false;
         let min_flow = self.settings.init_min_flow * scale;
@@ -354,6 +369,34 @@ impl Initializer {
         } else {
             InitStatus::Initializing
         }
+    }
+
+    /// Whether this frame's growth of the translational flow (`step`, level-0 pixels) is out of
+    /// line with the growth since the snap, and records it otherwise.
+    ///
+    /// Why: with the camera's motion smooth over a few frames, the parallax of the first
+    /// frame's points grows steadily. A wrong start shows up as depths and translation
+    /// running away together (points pulled ever nearer while the translation grows, the
+    /// rotation compensating), which explains the images nearly as well as the right map —
+    /// the photometric RMSE does not see it — but makes the translational flow jump: on real
+    /// KITTI frames from 17 px at the snap to 136 px one frame later and 520 px when the map
+    /// would have been made. Right starts grow by at most about twice their median step. In
+    /// doubt, initializing again from the current frame costs a few frames; a wrong map costs
+    /// every later pose.
+    fn flow_jumped(&mut self, step: f64, scale: f64) -> bool {
+        if !self.flow_steps.is_empty() {
+            let mut v = self.flow_steps.clone();
+            let mid = v.len() / 2;
+            let median = *v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
+            if step > self.settings.init_max_flow_jump * median.max(0.0) && step > self.settings.init_snap_flow * scale {
+                if crate::diagnostics::enabled() {
+                    eprintln!("  initialization in doubt: translational flow grew by {step:.1} px, {:.1}x the median step {median:.1}", step / median.max(1e-9));
+                }
+                return true;
+            }
+        }
+        self.flow_steps.push(step);
+        false
     }
 
     /// DDSO's alternative to waiting for a "snap": trace the level-0 points along the epipolar
@@ -854,5 +897,51 @@ mod tests {
         errs.sort_by(|a, b| a.total_cmp(b));
         let median = errs[errs.len() / 2];
         assert!(median < 0.1, "median relative inverse-depth error {median}");
+    }
+}
+
+#[cfg(test)]
+mod doubt_tests {
+    use super::*;
+    use crate::testing::render_corridor;
+
+    fn initializer() -> Initializer {
+        let cam = PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap();
+        let (img0, _) = render_corridor(&cam, &Se3::identity(), 1.0);
+        let first = InitFrame { index: 0, timestamp: 0.0, pyramid: Arc::new(Pyramid::new(&img0, 5)), exposure: 1.0 };
+        Initializer::new(first, &cam, &Settings::default()).expect("textured")
+    }
+
+    #[test]
+    fn steady_parallax_growth_is_trusted() {
+        // Flow steps of right starts on real frames (KITTI at 2x: 16.7 px at the snap, then
+        // +15, +12.7, +14.2, +16.2, +11.9 px; 7-Scenes at 3x: 6.2 then +15.4, +9.5, ...).
+        for steps in [[16.7, 15.0, 12.7, 14.2, 16.2, 11.9], [6.2, 15.4, 9.5, 5.8, 7.9, 8.4]] {
+            let mut init = initializer();
+            init.flow_steps = vec![steps[0]];
+            for &s in &steps[1..] {
+                assert!(!init.flow_jumped(s, 1.0), "step {s} after {:?}", init.flow_steps);
+            }
+            assert_eq!(init.flow_steps.len(), steps.len());
+        }
+    }
+
+    #[test]
+    fn runaway_parallax_puts_the_start_in_doubt() {
+        // The wrong start on real KITTI frames (110-160): 16.9 px at the snap, 136.4 px one
+        // frame later as depths and translation ran away together.
+        let mut init = initializer();
+        let scale = (1241.0 + 376.0) / 1120.0;
+        init.flow_steps = vec![16.9];
+        assert!(init.flow_jumped(136.4 - 16.9, scale));
+        // A large relative jump of a few pixels is noise, not a runaway.
+        let mut init = initializer();
+        init.flow_steps = vec![1.0, 1.2];
+        assert!(!init.flow_jumped(5.0, 1.0));
+        // Disabled by a large factor.
+        let mut init = initializer();
+        init.settings.init_max_flow_jump = 1e9;
+        init.flow_steps = vec![16.9];
+        assert!(!init.flow_jumped(119.5, scale));
     }
 }

@@ -223,6 +223,10 @@ define_settings! {
     init_triangulate_with_prior: bool = true,
     /// Frames tracked after triangulating before the window is started.
     init_frames_after_triangulation: usize = 2,
+    /// After snapping, a frame whose translational flow grows by more than this many times
+    /// the median growth per frame so far (and by more than `init_snap_flow`) puts the
+    /// initialization in doubt: it starts again from that frame instead of making a map.
+    init_max_flow_jump: f64 = 3.0,
     /// Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w).
     init_regularization_unsnapped: f64 = 22500.0,
     /// Weight pulling inverse depths toward their neighbours' after snapping.
@@ -359,6 +363,7 @@ impl Settings {
             ("init_snap_energy", self.init_snap_energy),
             ("init_snap_flow", self.init_snap_flow),
             ("init_min_flow", self.init_min_flow),
+            ("init_max_flow_jump", self.init_max_flow_jump),
             ("init_outlier_energy", self.init_outlier_energy),
             ("init_max_rmse", self.init_max_rmse),
             ("init_rmse_keyframe2", self.init_rmse_keyframe2),
