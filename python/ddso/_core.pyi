@@ -186,7 +186,7 @@ class Settings:
     init_frames_after_triangulation: int
     """Frames tracked after triangulating before the window is started."""
     init_max_flow_jump: float
-    """After snapping, a frame whose translational flow grows by more than this many times the median growth per frame so far (and by more than ``init_snap_flow``) puts the initialization in doubt: it starts again from that frame instead of making a map."""
+    """After snapping, a frame whose translational flow grows more than this many times faster than its median rate since the snap (per second, and by more than twice ``init_snap_flow``) puts the initialization in doubt: it starts again from that frame instead of making a map."""
     init_regularization_unsnapped: float
     """Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w)."""
     init_regularization_snapped: float

@@ -131,9 +131,13 @@ pub struct Initializer {
     triangulation_failures: usize,
     /// Median translational flow (px, level 0) of the last frame.
     pub last_flow: f64,
-    /// Growth of the translational flow per frame since the snap (the first entry: the snap
-    /// frame's flow over the frames it took), for the consistency test in `finish_frame`.
+    /// Growth rates of the translational flow (px per second) since the snap (the first entry:
+    /// the snap frame's flow over the time it took), for the consistency test in
+    /// `finish_frame`.
     flow_steps: Vec<f64>,
+    /// Timestamp of the last frame and the time since the one before.
+    last_timestamp: f64,
+    frame_interval: f64,
     /// The last frame put the initialization in doubt (see `Settings::init_max_flow_jump`).
     pub in_doubt: bool,
     /// RMSE of the last frame's finest level.
@@ -177,6 +181,7 @@ impl Initializer {
             return None;
         }
         link_levels(&mut levels);
+        let first_timestamp = first.timestamp;
         Some(Initializer {
             first,
             levels,
@@ -194,6 +199,8 @@ impl Initializer {
             triangulation_failures: 0,
             last_flow: 0.0,
             flow_steps: Vec::new(),
+            last_timestamp: first_timestamp,
+            frame_interval: 1.0,
             in_doubt: false,
             last_rmse: f64::NAN,
             settings: settings.clone(),
@@ -208,7 +215,11 @@ impl Initializer {
 
     /// Align a new frame. `prior` is the pose prior's `T_{t,t−1}` in its own translation unit
     /// (DDSO); without it the previous frame's estimate is the start.
-    pub fn track(&mut self, frame_index: usize, frame: &Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> InitStatus {
+    pub fn track(&mut self, frame_index: usize, timestamp: f64, frame: &Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> InitStatus {
+        // Timestamps increase (the odometry checks it); the flow-growth test works in time so
+        // that dropped frames or a varying frame rate are not mistaken for a runaway.
+        self.frame_interval = (timestamp - self.last_timestamp).max(1e-9);
+        self.last_timestamp = timestamp;
         self.kept.push_back((frame_index, frame.clone(), exposure));
         while self.kept.len() > KEPT_FRAMES {
             self.kept.pop_front();
@@ -342,14 +353,14 @@ impl Initializer {
         self.last_flow = self.translational_flow();
         let cam0 = &self.levels[0].camera;
         let scale = (cam0.width + cam0.height) as f64 / 1120.0;
-        let frames = self.history.len() as f64;
+        let elapsed = (self.last_timestamp - self.first.timestamp).max(1e-9);
         if self.triangulated && self.frames_since_snap == 0 {
             // Triangulated this frame: count it as the first frame after snapping.
             self.frames_since_snap = 1;
-            self.flow_steps = vec![self.last_flow / frames];
+            self.flow_steps = vec![self.last_flow / elapsed];
         } else if self.snapped && was_snapped {
             self.frames_since_snap += 1;
-            if self.flow_jumped(self.last_flow - previous_flow, scale) {
+            if self.flow_jumped(self.last_flow - previous_flow, self.frame_interval, scale) {
                 self.in_doubt = true;
                 return InitStatus::Failed;
             }
@@ -359,7 +370,7 @@ impl Initializer {
             // tiny baseline could not trap the optimization).
             self.snapped = true;
             self.frames_since_snap = 0;
-            self.flow_steps = vec![self.last_flow / frames];
+            self.flow_steps = vec![self.last_flow / elapsed];
         }
         self.capped = false;
         let min_flow = self.settings.init_min_flow * scale;
@@ -371,8 +382,8 @@ impl Initializer {
         }
     }
 
-    /// Whether this frame's growth of the translational flow (`step`, level-0 pixels) is out of
-    /// line with the growth since the snap, and records it otherwise.
+    /// Whether this frame's growth of the translational flow (`step` level-0 pixels over
+    /// `interval` seconds) is out of line with its growth since the snap; records it otherwise.
     ///
     /// Why: with the camera's motion smooth over a few frames, the parallax of the first
     /// frame's points grows steadily. A wrong start shows up as depths and translation
@@ -380,22 +391,25 @@ impl Initializer {
     /// rotation compensating), which explains the images nearly as well as the right map —
     /// the photometric RMSE does not see it — but makes the translational flow jump: on real
     /// KITTI frames from 17 px at the snap to 136 px one frame later and 520 px when the map
-    /// would have been made. Right starts grow by at most about twice their median step. In
-    /// doubt, initializing again from the current frame costs a few frames; a wrong map costs
-    /// every later pose.
-    fn flow_jumped(&mut self, step: f64, scale: f64) -> bool {
+    /// would have been made. Right starts grow at most about twice as fast as their median
+    /// rate. Rates are per second, so that dropped frames are not a jump, and a jump must
+    /// also be large in pixels (twice `init_snap_flow`), so that noise on small steps is not.
+    /// In doubt, initializing again from the current frame costs a few frames; a wrong map
+    /// costs every later pose.
+    fn flow_jumped(&mut self, step: f64, interval: f64, scale: f64) -> bool {
+        let rate = step / interval.max(1e-9);
         if !self.flow_steps.is_empty() {
             let mut v = self.flow_steps.clone();
             let mid = v.len() / 2;
             let median = *v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
-            if step > self.settings.init_max_flow_jump * median.max(0.0) && step > self.settings.init_snap_flow * scale {
+            if rate > self.settings.init_max_flow_jump * median.max(0.0) && step > 2.0 * self.settings.init_snap_flow * scale {
                 if crate::diagnostics::enabled() {
-                    eprintln!("  initialization in doubt: translational flow grew by {step:.1} px, {:.1}x the median step {median:.1}", step / median.max(1e-9));
+                    eprintln!("  initialization in doubt: translational flow grew by {step:.1} px, {:.1}x the median rate", rate / median.max(1e-9));
                 }
                 return true;
             }
         }
-        self.flow_steps.push(step);
+        self.flow_steps.push(rate);
         false
     }
 
@@ -875,7 +889,7 @@ mod tests {
             let t_wc = Se3::new(So3::exp(&Vector3::new(0.0, 0.004 * f, 0.0)), Vector3::new(0.03 * f, 0.0, 0.12 * f));
             gt = t_wc.inverse();
             let (img, _) = render_corridor(&cam, &gt, 1.0);
-            status = init.track(frames, &Arc::new(Pyramid::new(&img, 5)), 1.0, None);
+            status = init.track(frames, frames as f64, &Arc::new(Pyramid::new(&img, 5)), 1.0, None);
             assert_ne!(status, InitStatus::Failed, "failed at frame {frames} (rmse {})", init.last_rmse);
         }
         assert_eq!(status, InitStatus::Done, "not initialized after {frames} frames");
@@ -918,9 +932,9 @@ mod doubt_tests {
         // +15, +12.7, +14.2, +16.2, +11.9 px; 7-Scenes at 3x: 6.2 then +15.4, +9.5, ...).
         for steps in [[16.7, 15.0, 12.7, 14.2, 16.2, 11.9], [6.2, 15.4, 9.5, 5.8, 7.9, 8.4]] {
             let mut init = initializer();
-            init.flow_steps = vec![steps[0]];
+            init.flow_steps = vec![steps[0] / 0.1];
             for &s in &steps[1..] {
-                assert!(!init.flow_jumped(s, 1.0), "step {s} after {:?}", init.flow_steps);
+                assert!(!init.flow_jumped(s, 0.1, 1.0), "step {s} after {:?}", init.flow_steps);
             }
             assert_eq!(init.flow_steps.len(), steps.len());
         }
@@ -928,20 +942,24 @@ mod doubt_tests {
 
     #[test]
     fn runaway_parallax_puts_the_start_in_doubt() {
-        // The wrong start on real KITTI frames (110-160): 16.9 px at the snap, 136.4 px one
-        // frame later as depths and translation ran away together.
+        // The wrong start on real KITTI frames (110-160, 10 Hz): 16.9 px at the snap, 136.4 px
+        // one frame later as depths and translation ran away together.
         let mut init = initializer();
         let scale = (1241.0 + 376.0) / 1120.0;
-        init.flow_steps = vec![16.9];
-        assert!(init.flow_jumped(136.4 - 16.9, scale));
+        init.flow_steps = vec![169.0];
+        assert!(init.flow_jumped(136.4 - 16.9, 0.1, scale));
+        // The same growth over four frames' time (three frames dropped) is steady.
+        let mut init = initializer();
+        init.flow_steps = vec![169.0];
+        assert!(!init.flow_jumped(60.0, 0.4, scale));
         // A large relative jump of a few pixels is noise, not a runaway.
         let mut init = initializer();
-        init.flow_steps = vec![1.0, 1.2];
-        assert!(!init.flow_jumped(5.0, 1.0));
+        init.flow_steps = vec![10.0, 12.0];
+        assert!(!init.flow_jumped(12.0, 0.1, 1.0));
         // Disabled by a large factor.
         let mut init = initializer();
         init.settings.init_max_flow_jump = 1e9;
-        init.flow_steps = vec![16.9];
-        assert!(!init.flow_jumped(119.5, scale));
+        init.flow_steps = vec![169.0];
+        assert!(!init.flow_jumped(119.5, 0.1, scale));
     }
 }

@@ -223,9 +223,10 @@ define_settings! {
     init_triangulate_with_prior: bool = true,
     /// Frames tracked after triangulating before the window is started.
     init_frames_after_triangulation: usize = 2,
-    /// After snapping, a frame whose translational flow grows by more than this many times
-    /// the median growth per frame so far (and by more than `init_snap_flow`) puts the
-    /// initialization in doubt: it starts again from that frame instead of making a map.
+    /// After snapping, a frame whose translational flow grows more than this many times faster
+    /// than its median rate since the snap (per second, and by more than twice
+    /// `init_snap_flow`) puts the initialization in doubt: it starts again from that frame
+    /// instead of making a map.
     init_max_flow_jump: f64 = 3.0,
     /// Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w).
     init_regularization_unsnapped: f64 = 22500.0,

@@ -323,6 +323,19 @@ impl Mapper {
         if report.rmse > limit || !report.rmse.is_finite() {
             return Outcome::FailedInitialization(job.clone());
         }
+        if !report.final_energy.is_finite() || self.window.keyframes.iter().any(|k| !plausible_pose(&k.pose)) {
+            // The optimization ran away (a keyframe thrown beyond any scene): end the map, with
+            // the keyframes where they were before this optimization, rather than track on
+            // against it. Later segments start from the last plausible pose.
+            let saved: Vec<Se3> = {
+                let store = self.store();
+                self.window.keyframes.iter().map(|k| store.keyframe_poses[k.id]).collect()
+            };
+            for (kf, pose) in self.window.keyframes.iter_mut().zip(saved) {
+                kf.pose = pose;
+            }
+            return Outcome::Lost { index };
+        }
         let t4 = Instant::now();
         {
             let mut store = self.store_mut();
@@ -708,4 +721,14 @@ impl Mapper {
         }
         out
     }
+}
+
+/// Largest translation a pose of a working map can have, in map units (the first map's mean
+/// inverse depth is 1): beyond it, composing poses loses every digit a frame's motion needs.
+pub(crate) const MAX_TRANSLATION: f64 = 1e9;
+
+/// A world-to-camera pose that a working map can have: finite, within [`MAX_TRANSLATION`].
+pub(crate) fn plausible_pose(pose: &Se3) -> bool {
+    let t = pose.translation;
+    t.iter().all(|v| v.is_finite()) && t.norm() < MAX_TRANSLATION && pose.rotation.matrix().iter().all(|v| v.is_finite())
 }

@@ -449,7 +449,7 @@ impl Odometry {
     fn initialize_frame(&mut self, mut init: Box<Initializer>, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> FrameResult {
         let t0 = Instant::now();
         let previous = init.pose;
-        let status = init.track(index, &pyramid, exposure, prior);
+        let status = init.track(index, timestamp, &pyramid, exposure, prior);
         if crate::diagnostics::enabled() {
             eprintln!("init frame {index}: {status:?} snapped {} flow {:.1} rmse {:.2}", init.snapped, init.last_flow, init.last_rmse);
         }
@@ -753,7 +753,10 @@ impl Odometry {
         // Frames still queued belong to this map; then the mapper closes it.
         let _ = self.mapping.drain();
         self.mapping.with(|m| m.end_segment());
-        self.segment_origin = self.last_pose_cw.unwrap_or(self.segment_origin);
+        // The next map continues from the last pose, unless that ran away with the map.
+        if let Some(last) = self.last_pose_cw.filter(mapper::plausible_pose) {
+            self.segment_origin = last;
+        }
         self.tracker = None;
         self.phase = Phase::Empty;
         self.segment += 1;
