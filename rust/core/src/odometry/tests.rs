@@ -366,3 +366,13 @@ fn the_map_cap_drops_the_oldest_points() {
     let uv = cam.project(&back).unwrap();
     assert!((uv.x - 200.0).abs() < 1e-9 && (uv.y - 150.0).abs() < 1e-9 && (back.z - 2.0).abs() < 1e-9, "{uv:?} z {}", back.z);
 }
+
+#[test]
+fn a_runaway_pose_is_not_plausible() {
+    // The pose a diverged window produced on room seed 221 after four dropped frames: a
+    // translation of 1.2e14 map units, with which no later map could compose its poses.
+    let rotation = So3::exp(&Vector3::new(0.0, 2.3, 0.0));
+    assert!(!mapper::plausible_pose(&Se3::new(rotation, Vector3::new(1.2e14, 0.0, 0.0))));
+    assert!(!mapper::plausible_pose(&Se3::new(rotation, Vector3::new(f64::NAN, 0.0, 0.0))));
+    assert!(mapper::plausible_pose(&Se3::new(rotation, Vector3::new(350.0, -2.0, 1e4))));
+}
