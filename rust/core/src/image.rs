@@ -169,22 +169,29 @@ impl ImageLevel {
         }
     }
 
+    /// The top-left pixel index of the bilinear cell of (u, v), clamped into the image, and
+    /// the fractions within it. Truncation is the floor for u, v ≥ 0 (no libm call in the
+    /// hottest functions of the tracker); through i64 it is one conversion instruction. The
+    /// clamp costs two conditional moves and keeps the cell inside for any input:
+    /// x0 ≤ w − 2 and y0 ≤ h − 2, so i + w + 1 ≤ (h − 1)·w − 1 < w·h = data.len().
+    #[inline]
+    fn clamped_cell(&self, u: f64, v: f64) -> (usize, f32, f32) {
+        let (w, h) = (self.width, self.height);
+        let x0 = (u as i64).clamp(0, w as i64 - 2) as usize;
+        let y0 = (v as i64).clamp(0, h as i64 - 2) as usize;
+        let i = y0 * w + x0;
+        debug_assert!(w >= 2 && h >= 2 && i + w + 1 < self.data.len());
+        (i, (u - x0 as f64) as f32, (v - y0 as f64) as f32)
+    }
+
     /// Bilinear interpolation without the bounds check; the caller guarantees
     /// `0 ≤ u < width − 1` and `0 ≤ v < height − 1` (other positions are clamped into the
     /// image, never read out of bounds).
     #[inline]
     pub fn sample_unchecked(&self, u: f64, v: f64) -> [f64; 3] {
-        // Truncation is the floor for u, v ≥ 0 (no libm call in the hottest function of the
-        // tracker); through i64 it is one conversion instruction. The clamp costs two
-        // conditional moves and makes the unchecked reads below safe for any input.
-        let (w, h) = (self.width, self.height);
-        let x0 = (u as i64).clamp(0, w as i64 - 2) as usize;
-        let y0 = (v as i64).clamp(0, h as i64 - 2) as usize;
-        let fx = (u - x0 as f64) as f32;
-        let fy = (v - y0 as f64) as f32;
-        let i = y0 * w + x0;
-        debug_assert!(w >= 2 && h >= 2 && i + w + 1 < self.data.len());
-        // SAFETY: x0 ≤ w − 2 and y0 ≤ h − 2, so i + w + 1 ≤ (h − 1)·w − 1 < w·h = data.len().
+        let (i, fx, fy) = self.clamped_cell(u, v);
+        let w = self.width;
+        // SAFETY: `clamped_cell` keeps i + w + 1 < data.len().
         let (a, b, c, d) = unsafe {
             (*self.data.get_unchecked(i), *self.data.get_unchecked(i + 1), *self.data.get_unchecked(i + w), *self.data.get_unchecked(i + w + 1))
         };
@@ -203,14 +210,9 @@ impl ImageLevel {
     /// [`Self::sample_unchecked`]: positions outside are clamped, never read out of bounds).
     #[inline]
     pub fn intensity_unchecked(&self, u: f64, v: f64) -> f32 {
-        let (w, h) = (self.width, self.height);
-        let x0 = (u as i64).clamp(0, w as i64 - 2) as usize;
-        let y0 = (v as i64).clamp(0, h as i64 - 2) as usize;
-        let fx = (u - x0 as f64) as f32;
-        let fy = (v - y0 as f64) as f32;
-        let i = y0 * w + x0;
-        debug_assert!(w >= 2 && h >= 2 && i + w + 1 < self.data.len());
-        // SAFETY: as in `sample_unchecked`, i + w + 1 < data.len().
+        let (i, fx, fy) = self.clamped_cell(u, v);
+        let w = self.width;
+        // SAFETY: `clamped_cell` keeps i + w + 1 < data.len().
         let (a, b, c, d) = unsafe {
             (self.data.get_unchecked(i)[0], self.data.get_unchecked(i + 1)[0], self.data.get_unchecked(i + w)[0], self.data.get_unchecked(i + w + 1)[0])
         };

@@ -309,55 +309,20 @@ pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool>(
         }
         if JAC {
             let (gx, gy) = (s[1], s[2]);
-            let jg = jacobian_geometry;
-            let (r, t) = (&jg.rotation, &jg.translation);
-            let (fx, fy) = (jg.camera.fx, jg.camera.fy);
-            let ray = jg.camera.ray(hu, hv);
-            let q = r * ray + t * idepth;
-            let iz = 1.0 / q.z.max(1e-9);
-            let (un, vn) = (q.x * iz, q.y * iz);
-            let rho = idepth * iz; // inverse depth in the target
-            // d(u, v)/dδ for a left increment of T_th (DSO paper, eq. 8 ff., written out).
-            let du = [fx * rho, 0.0, -fx * rho * un, -fx * un * vn, fx * (1.0 + un * un), -fx * vn];
-            let dv = [0.0, fy * rho, -fy * rho * vn, -fy * (1.0 + vn * vn), fy * un * vn, fy * un];
+            // d(u, v)/d(pose, ρ, intrinsics) at the First-Estimate point (DSO paper, eq. 8 ff.),
+            // chained with the image gradient.
+            let cj = center_jacobian(jacobian_geometry, hu, hv, idepth, true);
             let mut jac = PixelJacobian::default();
             for i in 0..6 {
-                jac.pose[i] = gx * du[i] + gy * dv[i];
+                jac.pose[i] = gx * cj.pose[0][i] + gy * cj.pose[1][i];
             }
-            // d(u, v)/dρ through q = R·ray + t·ρ.
-            let du_drho = fx * (t.x - un * t.z) * iz;
-            let dv_drho = fy * (t.y - vn * t.z) * iz;
-            jac.idepth = gx * du_drho + gy * dv_drho;
+            jac.idepth = gx * cj.idepth[0] + gy * cj.idepth[1];
             // Brightness: r = I_t − scale·(I_h − b_h) − b_t with scale ∝ e^{a_t − a_h}.
             let sh = transfer.scale * host_centered;
             jac.affine = [sh, transfer.scale, -sh, -1.0];
-            // Intrinsics act on both the host ray and the target projection.
-            let (a, b) = (ray.x, ray.y);
-            let c0: Vector3<f64> = r.column(0).into_owned();
-            let c1: Vector3<f64> = r.column(1).into_owned();
-            // d(u, v)/dq
-            let duq = Vector3::new(fx * iz, 0.0, -fx * un * iz);
-            let dvq = Vector3::new(0.0, fy * iz, -fy * vn * iz);
-            let (du_c0, du_c1) = (duq.dot(&c0), duq.dot(&c1));
-            let (dv_c0, dv_c1) = (dvq.dot(&c0), dvq.dot(&c1));
-            let da_dfx = -a / fx;
-            let da_dcx = -1.0 / fx;
-            let db_dfy = -b / fy;
-            let db_dcy = -1.0 / fy;
-            let du_dfx = un + du_c0 * da_dfx;
-            let dv_dfx = dv_c0 * da_dfx;
-            let du_dfy = du_c1 * db_dfy;
-            let dv_dfy = vn + dv_c1 * db_dfy;
-            let du_dcx = 1.0 + du_c0 * da_dcx;
-            let dv_dcx = dv_c0 * da_dcx;
-            let du_dcy = du_c1 * db_dcy;
-            let dv_dcy = 1.0 + dv_c1 * db_dcy;
-            jac.intrinsics = [
-                gx * du_dfx + gy * dv_dfx,
-                gx * du_dfy + gy * dv_dfy,
-                gx * du_dcx + gy * dv_dcx,
-                gx * du_dcy + gy * dv_dcy,
-            ];
+            for i in 0..4 {
+                jac.intrinsics[i] = gx * cj.intrinsics[0][i] + gy * cj.intrinsics[1][i];
+            }
             out.jacobians[k] = jac;
         }
     }
@@ -408,8 +373,9 @@ pub struct CenterJacobian {
     pub intrinsics: [[f64; 4]; 2],
 }
 
-/// [`CenterJacobian`] of host pixel (u, v) with inverse depth ρ (the formulas of
-/// [`evaluate_patch_fej`], without the image gradient).
+/// [`CenterJacobian`] of host pixel (u, v) with inverse depth ρ: d(u, v)/dδ for a left
+/// increment of `T_th` (DSO paper, eq. 8 ff., written out), d(u, v)/dρ through
+/// `q = R·ray + t·ρ`, and the intrinsics acting on both the host ray and the target projection.
 pub fn center_jacobian(fej: &PairGeometry, u: f64, v: f64, idepth: f64, intrinsics: bool) -> CenterJacobian {
     let (r, t) = (&fej.rotation, &fej.translation);
     let (fx, fy) = (fej.camera.fx, fej.camera.fy);
