@@ -138,8 +138,6 @@ pub struct Initializer {
     /// Timestamp of the last frame and the time since the one before.
     last_timestamp: f64,
     frame_interval: f64,
-    /// The last frame put the initialization in doubt (see `Settings::init_max_flow_jump`).
-    pub in_doubt: bool,
     /// RMSE of the last frame's finest level.
     pub last_rmse: f64,
     settings: Settings,
@@ -201,7 +199,6 @@ impl Initializer {
             flow_steps: Vec::new(),
             last_timestamp: first_timestamp,
             frame_interval: 1.0,
-            in_doubt: false,
             last_rmse: f64::NAN,
             settings: settings.clone(),
             cost,
@@ -361,7 +358,6 @@ impl Initializer {
         } else if self.snapped && was_snapped {
             self.frames_since_snap += 1;
             if self.flow_jumped(self.last_flow - previous_flow, self.frame_interval, scale) {
-                self.in_doubt = true;
                 return InitStatus::Failed;
             }
         } else if self.capped && self.last_flow >= self.settings.init_snap_flow * scale {
@@ -912,12 +908,6 @@ mod tests {
         let median = errs[errs.len() / 2];
         assert!(median < 0.1, "median relative inverse-depth error {median}");
     }
-}
-
-#[cfg(test)]
-mod doubt_tests {
-    use super::*;
-    use crate::testing::render_corridor;
 
     fn initializer() -> Initializer {
         let cam = PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap();

@@ -729,6 +729,6 @@ pub(crate) const MAX_TRANSLATION: f64 = 1e9;
 
 /// A world-to-camera pose that a working map can have: finite, within [`MAX_TRANSLATION`].
 pub(crate) fn plausible_pose(pose: &Se3) -> bool {
-    let t = pose.translation;
-    t.iter().all(|v| v.is_finite()) && t.norm() < MAX_TRANSLATION && pose.rotation.matrix().iter().all(|v| v.is_finite())
+    // `<` is false for NaN and infinity too.
+    pose.translation.norm() < MAX_TRANSLATION && pose.rotation.matrix().iter().all(|v| v.is_finite())
 }
