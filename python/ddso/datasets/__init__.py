@@ -10,6 +10,7 @@ keeps whole images), float64 ``timestamps`` in seconds, and ``groundtruth`` (a
 
 - :class:`KittiOdometry`: KITTI odometry layout (``calib.txt``, ``times.txt``, ``image_0/``, ...)
 - :class:`TumRgbd`: TUM RGB-D layout (``rgb.txt``, ``groundtruth.txt``)
+- :class:`EurocMav`: EuRoC MAV / ASL layout (``mav0/cam0/data.csv``, ``sensor.yaml``)
 - :class:`TumMonoVO`: TUM monoVO layout (``images.zip``, ``times.txt`` with exposures, FOV
   ``camera.txt``, ``pcalib.txt``, ``vignette.png``)
 - :class:`ImageFolder`: any folder of images with a small calibration file
@@ -24,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from ddso.datasets.base import CROP_MULTIPLE, Dataset, Frame, pyramid_crop
+from ddso.datasets.euroc import EurocMav, euroc_root
 from ddso.datasets.folder import ImageFolder
 from ddso.datasets.kitti import KittiOdometry
 from ddso.datasets.synthetic import SyntheticSequence, load_synthetic, render_sequence
@@ -35,6 +37,7 @@ from ddso.errors import DatasetError
 __all__ = [
     "CROP_MULTIPLE",
     "Dataset",
+    "EurocMav",
     "Frame",
     "ImageFolder",
     "KittiOdometry",
@@ -54,11 +57,12 @@ _KITTI_CAMERAS = ("image_0", "image_1", "image_2", "image_3")
 
 def sequence_kind(path: str | Path) -> str:
     """Which reader :func:`open_sequence` would use for ``path``: ``"video"``, ``"kitti"``,
-    ``"tum"``, ``"tum-mono"`` or ``"folder"``.
+    ``"tum"``, ``"euroc"``, ``"tum-mono"`` or ``"folder"``.
 
     The rules, in order: a file with a video extension → video; a folder with ``calib.txt``,
     ``times.txt`` and one of ``image_0/`` … ``image_3/`` → KITTI layout; a folder with ``rgb.txt``
-    → TUM RGB-D; a folder with ``camera.txt``, ``times.txt`` and ``images.zip`` or ``images/`` plus
+    → TUM RGB-D; a folder with ``mav0/cam0/data.csv`` and ``sensor.yaml`` (or that ``mav0`` folder)
+    → EuRoC MAV; a folder with ``camera.txt``, ``times.txt`` and ``images.zip`` or ``images/`` plus
     a photometric calibration or exposure times → TUM monoVO; any other folder → image folder.
     """
     p = Path(path)
@@ -72,6 +76,8 @@ def sequence_kind(path: str | Path) -> str:
         return "kitti"
     if (p / "rgb.txt").is_file():
         return "tum"
+    if euroc_root(p) is not None:
+        return "euroc"
     if is_tum_mono(p):
         return "tum-mono"
     return "folder"
@@ -90,6 +96,8 @@ def open_sequence(path: str | Path, **kwargs: Any) -> Dataset:
         return KittiOdometry(path, **kwargs)
     if kind == "tum":
         return TumRgbd(path, **kwargs)
+    if kind == "euroc":
+        return EurocMav(path, **kwargs)
     if kind == "tum-mono":
         return TumMonoVO(path, **kwargs)
     return ImageFolder(path, **kwargs)

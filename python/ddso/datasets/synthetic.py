@@ -50,6 +50,7 @@ import numpy as np
 from ddso._core import Camera
 from ddso.datasets.base import Dataset
 from ddso.errors import DatasetError, InvalidInput
+from ddso.io import quaternion_from_rotation
 from ddso.trajectory import Trajectory
 
 SceneKind = Literal["driving", "room"]
@@ -1357,6 +1358,66 @@ class SyntheticSequence(Dataset):
         (root / "synthetic.json").write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
         return root
 
+    def write_euroc(self, path: str | Path, body_to_camera: np.ndarray | None = None,
+                    distortion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
+                    start_ns: int = 1_403_636_579_763_555_584) -> Path:
+        """Write the sequence in EuRoC MAV layout under ``path`` (``path/mav0/...``) and return
+        ``path``: ``cam0/data.csv`` and ``cam0/data/<ns>.png``, ``cam0/sensor.yaml`` with
+        ``T_BS = body_to_camera`` (default: EuRoC's MH_01 cam0 extrinsics) and radial-tangential
+        ``distortion`` (k1, k2, p1, p2) applied to the stored images, and
+        ``state_groundtruth_estimate0/data.csv`` with the body poses ``T_wb = T_wc · T_BS⁻¹`` at
+        the frame times. Timestamps are ``start_ns`` plus the frame times in nanoseconds."""
+        from PIL import Image
+
+        from ddso._core import Undistorter
+
+        t_bs = _EUROC_T_BS if body_to_camera is None else np.asarray(body_to_camera, dtype=np.float64)
+        cam = self.camera
+        root = Path(path)
+        data = root / "mav0" / "cam0" / "data"
+        data.mkdir(parents=True, exist_ok=True)
+        stamps = [start_ns + int(round(t * 1e9)) for t in self.timestamps]
+        coords = None
+        if any(distortion):
+            # Each stored (distorted) pixel shows what the ideal pinhole camera sees along its ray.
+            lens = Undistorter(cam, "radtan", [float(d) for d in distortion], output=cam)
+            v, u = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+            xd = np.stack([(u.ravel() - cam.cx) / cam.fx, (v.ravel() - cam.cy) / cam.fy], axis=1)
+            x = lens.undistort(xd)
+            coords = np.stack([x[:, 1] * cam.fy + cam.cy, x[:, 0] * cam.fx + cam.cx])
+        for stamp, image in zip(stamps, self.images):
+            if coords is not None:
+                from scipy.ndimage import map_coordinates
+
+                image = map_coordinates(image.astype(np.float32), coords, order=1, mode="nearest").reshape(image.shape)
+            if image.dtype != np.uint8:
+                image = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+            Image.fromarray(image).save(data / f"{stamp}.png")
+        (root / "mav0" / "cam0" / "data.csv").write_text(
+            "#timestamp [ns],filename\n" + "".join(f"{s},{s}.png\n" for s in stamps))
+        matrix = ", ".join(repr(float(x)) for x in t_bs.ravel())
+        (root / "mav0" / "cam0" / "sensor.yaml").write_text(
+            "# Rendered by ddso.datasets.synthetic in EuRoC's layout.\n"
+            "sensor_type: camera\n"
+            "T_BS:\n  cols: 4\n  rows: 4\n"
+            f"  data: [{matrix}]\n"
+            f"rate_hz: {1.0 / float(np.median(np.diff(self.timestamps))) if len(self) > 1 else 20.0:.6g}\n"
+            f"resolution: [{cam.width}, {cam.height}]\n"
+            "camera_model: pinhole\n"
+            f"intrinsics: [{cam.fx!r}, {cam.fy!r}, {cam.cx!r}, {cam.cy!r}]\n"
+            "distortion_model: radial-tangential\n"
+            f"distortion_coefficients: [{', '.join(repr(float(d)) for d in distortion)}]\n")
+        gt = root / "mav0" / "state_groundtruth_estimate0"
+        gt.mkdir(parents=True, exist_ok=True)
+        lines = ["#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z []\n"]
+        world_body = self.poses @ np.linalg.inv(t_bs)
+        q = quaternion_from_rotation(world_body[:, :3, :3])  # x y z w
+        for stamp, pose, qi in zip(stamps, world_body, q):
+            values = [*pose[:3, 3], qi[3], qi[0], qi[1], qi[2]]
+            lines.append(f"{stamp}," + ",".join("%.17g" % v for v in values) + "\n")
+        (gt / "data.csv").write_text("".join(lines))
+        return root
+
     @classmethod
     def read(cls, path: str | Path) -> "SyntheticSequence":
         """Read a folder written by :meth:`write_kitti` (depths, exposures and photometric
@@ -1403,6 +1464,15 @@ class SyntheticSequence(Dataset):
         camera = Camera(float(p0[0]), float(p0[5]), float(p0[2]), float(p0[6]), w, h)
         return cls(camera, timestamps, poses, images, depths=depths, exposures=exposures, vignette=vignette,
                    gamma=float(meta.get("gamma", 1.0)), name=str(meta.get("name", root.name)), metadata=meta)
+
+
+#: EuRoC MH_01's cam0 pose in the body (IMU) frame, the default ``T_BS`` of :meth:`SyntheticSequence.write_euroc`.
+_EUROC_T_BS = np.array([
+    [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
+    [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
+    [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
+    [0.0, 0.0, 0.0, 1.0],
+])
 
 
 def _read_gray(path: Path) -> np.ndarray:
