@@ -137,14 +137,32 @@ def add_demo_parser(subparsers: Any) -> None:
     )
     p.add_argument("--out", metavar="DIR", default="out", help="output folder (default: out)")
     add_mapping_argument(p, "concurrent")
+    add_view_arguments(p, "the DDSO run (plain DSO's when no TrajNet model is installed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(handler=cmd_demo)
+
+
+def add_view_arguments(p: argparse.ArgumentParser, what: str) -> None:
+    """``--view`` and ``--save-rrd``: the Rerun view (the optional ``viewer`` extra)."""
+    p.add_argument("--view", action="store_true",
+                   help=f"watch {what} in a Rerun viewer started for it (needs pip install 'ddso[viewer]')")
+    p.add_argument("--save-rrd", metavar="FILE",
+                   help=f"record {what} to a Rerun file instead, for machines without a display; open it with 'rerun FILE'")
+
+
+def view_factory(args: argparse.Namespace) -> Any:
+    """What ``run_sequence(view=...)`` takes for ``--view`` / ``--save-rrd``, or None."""
+    if not (args.view or args.save_rrd):
+        return None
+    from ddso.viz import RerunView
+
+    return lambda tracker: RerunView(tracker, spawn=args.view, save=args.save_rrd)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from ddso.demo import run_demo
 
-    run_demo(args.out, progress=not args.no_progress, mapping=args.mapping)
+    run_demo(args.out, progress=not args.no_progress, mapping=args.mapping, view=view_factory(args))
     return 0
 
 
@@ -384,7 +402,15 @@ def add_run_parser(subparsers: Any) -> None:
             "interrupted run keeps its poses."
         ),
     )
-    p.add_argument("sequence", help="the sequence: a dataset folder or a video file")
+    p.add_argument("sequence", nargs="?", help="the sequence: a dataset folder or a video file (or --camera-device)")
+    p.add_argument(
+        "--camera-device",
+        metavar="SOURCE",
+        help="track live input instead of a sequence: an OpenCV camera index (0), a stream URL, or a video file "
+        "replayed at its frame rate. Needs --calibration. Frames arrive with clock timestamps; when tracking falls "
+        "behind, the newest frame is taken and those in between are skipped (counted in run.json). Ctrl-C ends the "
+        "run and writes every output",
+    )
     p.add_argument(
         "--prior",
         choices=("trajnet", "constant-motion", "none"),
@@ -411,6 +437,12 @@ def add_run_parser(subparsers: Any) -> None:
         "ddso.datasets.calibration); default: calib.txt/camera.txt/calibration.txt beside the images",
     )
     p.add_argument("--no-crop", action="store_true", help="do not crop images to a pyramid-friendly size")
+    p.add_argument("--colmap", metavar="DIR",
+                   help="also write a COLMAP text model (cameras.txt, images.txt with every keyframe's pose and 2-D "
+                   "observations, points3D.txt with the map and its tracks) and the keyframe images into DIR")
+    p.add_argument("--nerfstudio", metavar="DIR",
+                   help="also write nerfstudio's transforms.json, sparse_pc.ply and the keyframe images into DIR")
+    add_view_arguments(p, "the run")
     p.add_argument(
         "--no-photometric",
         action="store_true",
@@ -450,7 +482,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``ddso run``: track a sequence, write the outputs, print a short summary."""
     from ddso.runner import make_prior, run_sequence
 
-    dataset = open_input_sequence(args.sequence, args.camera, crop=not args.no_crop, calibration=args.calibration)
+    if args.camera_device is not None:
+        if args.sequence is not None:
+            raise InvalidInput("give a sequence or --camera-device, not both")
+        if args.calibration is None:
+            raise InvalidInput("--camera-device needs --calibration FILE: a live camera has no calibration of its own")
+        from ddso.datasets.live import LiveCamera
+
+        dataset = LiveCamera(args.camera_device, calibration=Path(args.calibration).resolve(), crop=not args.no_crop)
+    elif args.sequence is None:
+        raise InvalidInput("give a sequence (a folder or a video) or --camera-device SOURCE")
+    else:
+        dataset = open_input_sequence(args.sequence, args.camera, crop=not args.no_crop, calibration=args.calibration)
     prior = make_prior(args.prior, dataset.camera, args.model)
     summary = run_sequence(
         dataset,
@@ -463,12 +506,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         photometric=not args.no_photometric,
         mapping=args.mapping,
+        colmap=args.colmap,
+        nerfstudio=args.nerfstudio,
+        view=view_factory(args),
     )
     run = summary.run
     print(
         f"{run['frames']} frames, {run['frames_with_pose']} with a pose, initialized at frame "
         f"{run['initialized_at_frame']}, {run['lost_events']} tracking losses, {run['keyframes']} keyframes, "
         f"{run['fps']:.1f} frames/s"
+        + (f", {run['live']['skipped']} live frames skipped" if "live" in run else "")
+        + (" (interrupted)" if run["interrupted"] else "")
     )
     if summary.metrics is not None and "t_err" in summary.metrics:
         m = summary.metrics

@@ -90,9 +90,10 @@ def comparison_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out: str | Path = "out", progress: bool = True, mapping: str = "concurrent") -> list[dict[str, Any]]:
+def run_demo(out: str | Path = "out", progress: bool = True, mapping: str = "concurrent", view: Any = None) -> list[dict[str, Any]]:
     """Run DSO and DDSO on the bundled sequence, print the comparison, write plots into ``out``
-    (``mapping``: see :class:`ddso.Tracker`)."""
+    (``mapping``: see :class:`ddso.Tracker`; ``view``: a viewer factory as for
+    :func:`ddso.runner.run_sequence`, given the last method's run)."""
     from ddso import plot
     from ddso.priors import BUNDLED_MODEL, TrajNetPrior
     from ddso.runner import run_sequence
@@ -107,10 +108,10 @@ def run_demo(out: str | Path = "out", progress: bool = True, mapping: str = "con
         print(f"note: no TrajNet model at {BUNDLED_MODEL}: running plain DSO only")
     rows, trajectories, errors = [], {}, {}
     last = None
-    for name, prior in methods:
+    for k, (name, prior) in enumerate(methods):
         summary = run_sequence(
             seq, out / name.lower(), prior=prior, prior_name="trajnet" if prior is not None else "none", progress=progress,
-            mapping=mapping,
+            mapping=mapping, view=view if k == len(methods) - 1 else None,
         )
         m = summary.metrics or {}
         rows.append(

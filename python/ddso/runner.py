@@ -17,6 +17,12 @@ atomically:
 ``trajectory.png``        top view of the estimate (Sim(3)-aligned to the ground truth if known)
 ``log.txt``               one line per frame: index, timestamp, status, keyframe flag, RMSE
 ========================  ========================================================================
+
+and on request a COLMAP model (``colmap=DIR``) and nerfstudio's ``transforms.json``
+(``nerfstudio=DIR``) with the keyframe images. Ctrl-C (``KeyboardInterrupt``) ends the run
+early: everything above is still written, and ``run.json`` says ``"interrupted": true``. A live
+source (:class:`~ddso.datasets.live.LiveCamera`) is tracked until it ends or is interrupted, and
+``run.json`` counts the frames it skipped.
 """
 
 from __future__ import annotations
@@ -126,6 +132,9 @@ def run_sequence(
     photometric: bool = True,
     on_frame: Callable[[TrackResult], None] | None = None,
     mapping: str = "sequential",
+    colmap: str | os.PathLike | None = None,
+    nerfstudio: str | os.PathLike | None = None,
+    view: Any = None,
 ) -> RunSummary:
     """Track ``dataset`` and (with ``out``) write the outputs listed in the module docstring.
 
@@ -144,11 +153,19 @@ def run_sequence(
         on_frame: called with each frame's result.
         mapping: ``"sequential"`` (deterministic) or ``"concurrent"`` (window work on a mapping
             thread; see :class:`ddso.Tracker`).
+        colmap: write a COLMAP text model with the keyframe images into this folder.
+        nerfstudio: write nerfstudio's ``transforms.json`` with the keyframe images here.
+        view: a factory ``view(tracker)`` of a viewer with ``log(result, image)`` and
+            ``close()`` (e.g. :class:`ddso.viz.RerunView`), fed every frame.
     """
     if format not in ("tum", "kitti"):
         raise InvalidInput(f"format must be 'tum' or 'kitti', got {format!r}")
-    n = len(dataset) if max_frames is None else min(len(dataset), int(max_frames))
-    if n <= 0:
+    live_source = bool(getattr(dataset, "live", False))
+    if live_source:
+        n = None if max_frames is None else int(max_frames)
+    else:
+        n = len(dataset) if max_frames is None else min(len(dataset), int(max_frames))
+    if n is not None and n <= 0:
         raise InvalidInput("the sequence has no frames to track")
     out_dir = Path(out) if out is not None else None
     if out_dir is not None:
@@ -160,22 +177,37 @@ def run_sequence(
     log = open(out_dir / "log.txt", "w", encoding="utf-8") if out_dir is not None else None
     if log is not None:
         log.write("# index timestamp status keyframe rmse hypothesis active_points\n")
-    frames = range(n)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n, desc=f"tracking {getattr(dataset, 'name', '') or 'sequence'}", unit="frame", dynamic_ncols=True)
+    # Live frames cannot be read again for an export: keep the images that may be keyframes.
+    keep_images = _KeyframeImages() if live_source and (colmap is not None or nerfstudio is not None) else None
+    viewer = view(tracker) if view is not None else None
     read_seconds = 0.0
+    interrupted = False
+    tracked = 0
     start = time.perf_counter()
+    stream = iter(dataset) if live_source else None
     try:
-        for i in frames:
+        while n is None or tracked < n:
             t0 = time.perf_counter()
-            frame = dataset[i]
+            if stream is not None:
+                frame = next(stream, None)
+                if frame is None:
+                    break
+            else:
+                frame = dataset[tracked]
             read_seconds += time.perf_counter() - t0
             t1 = time.perf_counter()
             result = tracker.track(frame.image, frame.timestamp, frame.exposure if exposures is not None else None)
             elapsed = time.perf_counter() - t1
+            tracked += 1
+            if keep_images is not None:
+                keep_images.add(result, frame.image)
+            if viewer is not None:
+                viewer.log(result, frame.image)
             if live is not None:
                 live.add(result)
             if log is not None:
@@ -189,16 +221,26 @@ def run_sequence(
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"{result.status}, {tracker.stats()['keyframes']} kf, {1.0 / max(elapsed, 1e-6):.0f} fps", refresh=False)
-        # The mapping thread's last keyframes are part of the run.
-        tracker.flush()
+    except KeyboardInterrupt:
+        # Ctrl-C ends the run; what was tracked is still written below.
+        interrupted = True
     finally:
+        if stream is not None:
+            dataset.close()  # type: ignore[attr-defined]
         if bar is not None:
             bar.close()
         if live is not None:
             live.close()
         if log is not None:
             log.close()
+    # The mapping thread's last keyframes are part of the run.
+    tracker.flush()
+    if viewer is not None:
+        viewer.close()
     wall = time.perf_counter() - start
+    n = tracker.frame_count  # a Ctrl-C during track() interrupts after the core took the frame
+    if n == 0:
+        raise InvalidInput("no frame was tracked" + (" (interrupted)" if interrupted else ""))
     trajectory = tracker.trajectory()
     stats = tracker.stats()
     tracking_wall = max(wall - read_seconds, 1e-9)
@@ -222,7 +264,15 @@ def run_sequence(
         "exposures": exposures is not None,
         "settings": tracker.settings.to_dict(),
         "format": format,
+        "interrupted": interrupted,
     }
+    if live_source:
+        run["live"] = {
+            "source": str(getattr(dataset, "source", "")),
+            "delivered": int(getattr(dataset, "delivered", n)),
+            "skipped": int(getattr(dataset, "skipped", 0)),
+            "rule": "the newest frame: frames the source replaced before the tracker asked for one are skipped",
+        }
     metrics = None
     gt = getattr(dataset, "groundtruth", None)
     if evaluate and gt is not None:
@@ -236,7 +286,37 @@ def run_sequence(
             write_json(out_dir / "metrics.json", metrics)
         if plot:
             _plot(trajectory, gt.subset(np.arange(n)) if gt is not None else None, out_dir / "trajectory.png", run)
+    images: Any = keep_images.images if keep_images is not None else dataset
+    if colmap is not None:
+        tracker.save_colmap(colmap, images=images)
+    if nerfstudio is not None:
+        tracker.save_nerfstudio(nerfstudio, images=images)
     return RunSummary(tracker=tracker, trajectory=trajectory, run=run, metrics=metrics)
+
+
+class _KeyframeImages:
+    """The images of a live run's frames that are or may become keyframes: every frame flagged
+    as one, and the latest frames before a map exists (the initializer's first frame becomes the
+    first keyframe only when the map is made)."""
+
+    #: Frames kept while initializing (the initializer restarts long before this).
+    UNSETTLED = 300
+
+    def __init__(self) -> None:
+        from collections import OrderedDict
+
+        self.images: dict[int, np.ndarray] = {}
+        self._unsettled: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def add(self, result: TrackResult, image: np.ndarray) -> None:
+        if result.is_keyframe:
+            self.images[result.index] = image
+        elif not result.tracked:
+            self._unsettled[result.index] = image
+            self.images[result.index] = image
+            while len(self._unsettled) > self.UNSETTLED:
+                old, _ = self._unsettled.popitem(last=False)
+                self.images.pop(old, None)
 
 
 def _evaluate(trajectory: Trajectory, groundtruth: Trajectory, run: Mapping[str, Any]) -> dict[str, Any]:

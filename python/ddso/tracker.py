@@ -13,12 +13,14 @@ import threading
 import time
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from ddso._core import ROTATION_TOLERANCE, Camera, Odometry, Settings
 from ddso.errors import CalibrationError, IntensityWarning, InvalidInput
+from ddso.export.images import ImageSource
 from ddso.io import PointCloud, save_ply
 from ddso.trajectory import Trajectory
 
@@ -57,6 +59,30 @@ class TrackResult:
     def tracked(self) -> bool:
         """True when the frame has a pose from the map."""
         return self.status in ("tracking", "reinitialized")
+
+
+@dataclass(frozen=True)
+class MapPoints:
+    """The map with each point's provenance (what :meth:`Tracker.map_points` returns).
+
+    ``position`` (N, 3) world coordinates; ``intensity`` (N,) uint8 host intensity;
+    ``host_frame`` (N,) the frame index of the keyframe the point was selected in; ``pixel`` (N,
+    2) where (pixel centres at integer coordinates); ``idepth`` (N,) its inverse depth in that
+    keyframe; ``segment`` (N,); ``observer_frames`` (N, 8) the frame indices of the other
+    keyframes in which its photometric residual was an inlier when it left the window (−1
+    padded): the point's track.
+    """
+
+    position: np.ndarray
+    intensity: np.ndarray
+    host_frame: np.ndarray
+    pixel: np.ndarray
+    idepth: np.ndarray
+    segment: np.ndarray
+    observer_frames: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.position)
 
 
 def _check_image(image: Any, camera: Camera, index: int) -> np.ndarray:
@@ -384,6 +410,46 @@ class Tracker:
         """Write :meth:`point_cloud` as a binary PLY file."""
         cloud = self.point_cloud(include_active)
         save_ply(path, cloud.points, intensities=cloud.intensities)
+
+    def map_points(self, include_active: bool = True, include_map: bool = True) -> MapPoints:
+        """The points of :meth:`point_cloud` with their host keyframe, host pixel, inverse depth
+        and observing keyframes (by frame index), each placed by its host's latest pose. Points
+        of abandoned initializations are left out. ``include_map=False``: only the window's
+        active points (those the tracker aligns the next frames with)."""
+        with self._lock:
+            m = self._odometry.map_points(include_active, include_map)
+            k = self._odometry.keyframes()
+        hosts, observers = np.asarray(m["keyframe"]), np.asarray(m["observers"])
+        size = int(max(hosts.max(initial=-1), observers.max(initial=-1), np.max(k["id"], initial=-1))) + 1
+        frame_of = np.full(size, -1, dtype=np.int64)  # keyframe id -> frame index, -1: none
+        frame_of[np.asarray(k["id"], dtype=np.int64)] = k["frame_index"]
+        host_frame = frame_of[hosts]
+        keep = host_frame >= 0
+        observers = observers[keep]
+        return MapPoints(
+            position=m["position"][keep],
+            intensity=np.clip(np.rint(m["intensity"][keep]), 0, 255).astype(np.uint8),
+            host_frame=host_frame[keep],
+            pixel=m["pixel"][keep],
+            idepth=m["idepth"][keep],
+            segment=m["segment"][keep],
+            observer_frames=np.where(observers >= 0, frame_of[np.maximum(observers, 0)], -1),
+        )
+
+    def save_colmap(self, directory: str | Path, images: ImageSource | None = None, include_active: bool = True) -> Path:
+        """Write the keyframes and the map as a COLMAP text model under ``directory``
+        (:func:`ddso.export.write_colmap`); ``images`` (the dataset, a list or mapping of the
+        frames by index, or a callable) adds the keyframe images as ``images/<frame>.png``."""
+        from ddso.export import write_colmap
+
+        return write_colmap(directory, self._camera, self.keyframes(), self.map_points(include_active), images)
+
+    def save_nerfstudio(self, directory: str | Path, images: ImageSource | None = None, include_active: bool = True) -> Path:
+        """Write nerfstudio's ``transforms.json`` (keyframes), ``sparse_pc.ply`` (the map) and,
+        with ``images``, the keyframe images under ``directory`` (:func:`ddso.export.write_nerfstudio`)."""
+        from ddso.export import write_nerfstudio
+
+        return write_nerfstudio(directory, self._camera, self.keyframes(), self.map_points(include_active), images)
 
     def results(self) -> list[TrackResult]:
         """The :class:`TrackResult` of every frame so far."""

@@ -4,11 +4,16 @@ use std::collections::VecDeque;
 
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
-use crate::window::WindowPoint;
+use crate::window::{ResidualState, WindowPoint};
+
+/// Most keyframes besides the host a map point records as observers (the window holds at most
+/// a handful of keyframes, so this is never the limit with DSO's settings).
+pub const MAX_OBSERVERS: usize = 8;
 
 /// One map point.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MapPoint {
+    /// World position, from the host keyframe's latest pose when the map is read.
     pub position: [f64; 3],
     /// Host intensity at the pattern centre (0..255).
     pub intensity: f32,
@@ -16,6 +21,54 @@ pub struct MapPoint {
     pub keyframe: usize,
     /// Map segment (a new one starts at each reinitialization).
     pub segment: usize,
+    /// Host pixel (level 0; pixel centres at integer coordinates) …
+    pub pixel: [f64; 2],
+    /// … and its inverse depth in the host camera.
+    pub idepth: f64,
+    observers: [u32; MAX_OBSERVERS],
+    observer_count: u8,
+}
+
+impl MapPoint {
+    /// The map point of a window point whose host has world-to-camera pose `t_hw`, or `None`
+    /// when its inverse depth is not positive and finite.
+    pub fn of_window_point(point: &WindowPoint, t_hw: &Se3, camera: &PinholeCamera, segment: usize) -> Option<Self> {
+        if !(point.idepth > 0.0 && point.idepth.is_finite()) {
+            return None;
+        }
+        let centre = point.patch.offsets[..point.patch.len].iter().position(|o| *o == [0.0, 0.0]).unwrap_or(0);
+        let mut m = MapPoint {
+            position: [0.0; 3],
+            intensity: point.patch.intensity[centre] as f32,
+            keyframe: point.host,
+            segment,
+            pixel: [point.patch.u, point.patch.v],
+            idepth: point.idepth,
+            observers: [0; MAX_OBSERVERS],
+            observer_count: 0,
+        };
+        // The keyframes whose residual on the point the last optimization used.
+        for r in point.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
+            if (m.observer_count as usize) < MAX_OBSERVERS && r.target != point.host {
+                m.observers[m.observer_count as usize] = r.target as u32;
+                m.observer_count += 1;
+            }
+        }
+        m.place(&t_hw.inverse(), camera);
+        Some(m)
+    }
+
+    /// Keyframe ids (other than the host) in which the point was an inlier when it left the
+    /// window: its photometric track.
+    pub fn observers(&self) -> impl Iterator<Item = usize> + '_ {
+        self.observers[..self.observer_count as usize].iter().map(|&k| k as usize)
+    }
+
+    /// Recompute the world position for the host's camera-to-world pose `t_wh`.
+    pub fn place(&mut self, t_wh: &Se3, camera: &PinholeCamera) {
+        let p = t_wh.transform(&(camera.ray(self.pixel[0], self.pixel[1]) / self.idepth));
+        self.position = [p.x, p.y, p.z];
+    }
 }
 
 /// The map, optionally capped (oldest points dropped first).
@@ -31,25 +84,12 @@ impl PointMap {
         PointMap { points: VecDeque::new(), max_points }
     }
 
-    /// World position of a window point whose host has world-to-camera pose `t_hw`.
-    pub fn world_position(point: &WindowPoint, t_hw: &Se3, camera: &PinholeCamera) -> [f64; 3] {
-        let p_h = camera.ray(point.patch.u, point.patch.v) / point.idepth;
-        let p = t_hw.inverse().transform(&p_h);
-        [p.x, p.y, p.z]
-    }
-
-    /// Add a marginalized point.
+    /// Add a marginalized point (skipped when its inverse depth is not positive and finite).
     pub fn add(&mut self, point: &WindowPoint, t_hw: &Se3, camera: &PinholeCamera, segment: usize) {
-        if !(point.idepth > 0.0 && point.idepth.is_finite()) {
+        let Some(m) = MapPoint::of_window_point(point, t_hw, camera, segment) else {
             return;
-        }
-        let centre = point.patch.offsets[..point.patch.len].iter().position(|o| *o == [0.0, 0.0]).unwrap_or(0);
-        self.points.push_back(MapPoint {
-            position: Self::world_position(point, t_hw, camera),
-            intensity: point.patch.intensity[centre] as f32,
-            keyframe: point.host,
-            segment,
-        });
+        };
+        self.points.push_back(m);
         if self.max_points > 0 {
             while self.points.len() > self.max_points {
                 self.points.pop_front();

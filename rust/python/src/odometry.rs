@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
 use ddso_core::geometry::Se3;
+use ddso_core::map::MAX_OBSERVERS;
 use ddso_core::odometry::{FrameResult, Odometry};
 use ddso_core::photometric::PhotometricCalibration;
 use nalgebra::Matrix4;
@@ -252,6 +253,43 @@ impl PyOdometry {
             }
             let inten = Array1::from_iter(pts.iter().map(|p| p.intensity));
             Ok((xyz.into_pyarray(py), inten.into_pyarray(py)))
+        })
+    }
+
+    /// The map points with their provenance: a dict of arrays ``position`` (N, 3 world),
+    /// ``intensity`` (N,), ``keyframe`` (N,; host keyframe id), ``segment`` (N,), ``pixel``
+    /// (N, 2; host pixel, centres at integer coordinates), ``idepth`` (N,; inverse depth in the
+    /// host camera) and ``observers`` (N, MAX_OBSERVERS; ids of the other keyframes in which
+    /// the point was an inlier when it left the window, padded with -1). ``include_map=False``
+    /// leaves the marginalized points out (only the window's active points, with
+    /// ``include_active``).
+    #[pyo3(signature = (include_active = true, include_map = true))]
+    fn map_points<'py>(&self, py: Python<'py>, include_active: bool, include_map: bool) -> PyResult<Bound<'py, PyDict>> {
+        boundary(|| {
+            let pts = self.with(py, |o| Ok(o.points(include_map, include_active)))?;
+            let n = pts.len();
+            let mut xyz = Array2::<f64>::zeros((n, 3));
+            let mut pixel = Array2::<f64>::zeros((n, 2));
+            let mut observers = Array2::<i64>::from_elem((n, MAX_OBSERVERS), -1);
+            for (i, p) in pts.iter().enumerate() {
+                for k in 0..3 {
+                    xyz[[i, k]] = p.position[k];
+                }
+                pixel[[i, 0]] = p.pixel[0];
+                pixel[[i, 1]] = p.pixel[1];
+                for (k, o) in p.observers().enumerate() {
+                    observers[[i, k]] = o as i64;
+                }
+            }
+            let d = PyDict::new(py);
+            d.set_item("position", xyz.into_pyarray(py))?;
+            d.set_item("intensity", Array1::from_iter(pts.iter().map(|p| p.intensity)).into_pyarray(py))?;
+            d.set_item("keyframe", Array1::from_iter(pts.iter().map(|p| p.keyframe as i64)).into_pyarray(py))?;
+            d.set_item("segment", Array1::from_iter(pts.iter().map(|p| p.segment as i64)).into_pyarray(py))?;
+            d.set_item("pixel", pixel.into_pyarray(py))?;
+            d.set_item("idepth", Array1::from_iter(pts.iter().map(|p| p.idepth)).into_pyarray(py))?;
+            d.set_item("observers", observers.into_pyarray(py))?;
+            Ok(d)
         })
     }
 

@@ -702,20 +702,46 @@ impl Mapper {
         });
     }
 
-    /// The point cloud: marginalized points, and with `include_active` the window's points too.
+    /// The point cloud: marginalized points, and with `include_active` the window's points
+    /// too, each placed by its host keyframe's latest pose (a host still in the window moves on
+    /// after its points are marginalized).
     pub fn point_cloud(&self, include_active: bool) -> Vec<MapPoint> {
-        let mut out: Vec<MapPoint> = self.map.iter().copied().collect();
-        if include_active {
+        self.points(true, include_active)
+    }
+
+    /// The marginalized points (`map`) and/or the window's active points (`active`), placed as
+    /// in [`Self::point_cloud`].
+    pub fn points(&self, map: bool, active: bool) -> Vec<MapPoint> {
+        let marginalized = if map { self.map.len() } else { 0 };
+        // Camera-to-world poses by keyframe id: the window's current ones, else the store's.
+        let host_to_world: Vec<Se3> = if marginalized > 0 {
+            let store = self.store();
+            let mut poses: Vec<Se3> = store.keyframe_poses.iter().map(|t| t.inverse()).collect();
+            for kf in &self.window.keyframes {
+                if let Some(p) = poses.get_mut(kf.id) {
+                    *p = kf.pose.inverse();
+                }
+            }
+            poses
+        } else {
+            Vec::new()
+        };
+        let mut out: Vec<MapPoint> = self
+            .map
+            .iter()
+            .take(marginalized)
+            .map(|m| {
+                let mut m = *m;
+                if let Some(pose) = host_to_world.get(m.keyframe) {
+                    m.place(pose, &self.camera);
+                }
+                m
+            })
+            .collect();
+        if active {
             for p in &self.window.points {
                 if let Some(kf) = self.window.keyframe(p.host) {
-                    if p.idepth > 0.0 {
-                        out.push(MapPoint {
-                            position: PointMap::world_position(p, &kf.pose, &self.camera),
-                            intensity: p.patch.intensity[4] as f32,
-                            keyframe: p.host,
-                            segment: self.segment,
-                        });
-                    }
+                    out.extend(MapPoint::of_window_point(p, &kf.pose, &self.camera, self.segment));
                 }
             }
         }

@@ -815,6 +815,11 @@ impl Odometry {
         self.mapping.read(|m| m.point_cloud(include_active))
     }
 
+    /// The marginalized points (`map`) and/or the window's active points (`active`).
+    pub fn points(&self, map: bool, active: bool) -> Vec<MapPoint> {
+        self.mapping.read(|m| m.points(map, active))
+    }
+
     /// Candidates (immature points) currently traced.
     pub fn candidate_count(&self) -> usize {
         self.mapping.read(|m| m.candidates.len())

@@ -1,0 +1,51 @@
+"""The Rerun view: ``ddso demo --save-rrd`` writes a recording with one entry per frame of the
+camera, image, points and trajectory entities."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from ddso.cli import main
+from ddso.demo import demo_sequence
+
+rr = pytest.importorskip("rerun")
+
+
+def _entries(path) -> tuple[Counter, Counter]:
+    """Rows per entity path on the frame timeline, and the component names per entity."""
+    from rerun.chunk import RrdReader
+
+    rows: Counter = Counter()
+    components: dict[str, set] = {}
+    for chunk in RrdReader(path).stream():
+        names = chunk.to_record_batch().schema.names
+        components.setdefault(chunk.entity_path, set()).update(names)
+        if not chunk.is_static and "frame" in names:
+            rows[chunk.entity_path] += chunk.num_rows
+    return rows, components
+
+
+def test_demo_recording_has_every_frame(tmp_path) -> None:
+    rrd = tmp_path / "out" / "demo.rrd"
+    assert main(["demo", "--out", str(tmp_path / "out"), "--save-rrd", str(rrd), "--no-progress", "--mapping", "sequential"]) == 0
+    frames = len(demo_sequence())
+    rows, components = _entries(rrd)
+    for entity in ("/world/camera", "/world/camera/image", "/world/camera/image/points", "/world/points/active",
+                   "/world/trajectory", "/world/keyframes", "/status/active_points"):
+        assert rows[entity] >= frames, (entity, rows[entity])
+    assert any(c.startswith("Pinhole:") for c in components["/world/camera/image"])
+    assert any(c.startswith("EncodedImage:") or c.startswith("Image:") for c in components["/world/camera/image"])
+    assert any(c.startswith("Transform3D:") for c in components["/world/camera"])
+    assert rows["/world/points/map"] >= 2  # re-logged as the map grows, and at the end
+    assert any(c.startswith("LineStrips3D:") for c in components["/world/trajectory"])
+
+
+def test_inverse_depth_colours_run_from_far_to_near() -> None:
+    from ddso.viz import inverse_depth_colors
+
+    c = inverse_depth_colors(np.array([0.1, 0.5, 1.0, 2.0]))
+    assert c.shape == (4, 3) and c.dtype == np.uint8
+    assert c[0, 2] > c[0, 0] and c[-1, 0] > c[-1, 2]  # far blue, near red
