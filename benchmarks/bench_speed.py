@@ -4,14 +4,17 @@ sequences and one synthetic drive, plain (DSO) and with the shipped TrajNet (DDS
 mapping mode.
 
     python benchmarks/bench_speed.py [--sequences kitti00 7scenes synthetic] [--modes plain trajnet]
-                                     [--mapping sequential concurrent] [--repeat N] [--out DIR]
+                                     [--mapping sequential concurrent] [--viewer none rrd]
+                                     [--repeat N] [--out DIR]
 
 Images are decoded before the clock starts (as in DSO C++'s numbers, DESIGN.md section 8); the
 clock covers every ``Tracker.track`` call, the prior included, and in concurrent mapping the
 final ``Tracker.flush()``. Per-frame times are the wall time of each ``track`` call, split by
 whether the frame became a keyframe; in concurrent mapping a keyframe's window work runs on the
 mapping thread, so the per-stage table (cumulative core timings / frames) is what shows its cost.
-With ``--repeat N`` each run is repeated and the fastest kept (shared machines are noisy; the APE
+``--viewer rrd`` adds runs that log every frame to a Rerun recording (``ddso run --save-rrd``:
+:class:`ddso.viz.RerunView`), the clock covering each frame's ``log`` and the final ``close``, to
+measure what watching costs. With ``--repeat N`` each run is repeated and the fastest kept (shared machines are noisy; the APE
 of the kept run is printed). The table is printed and written to ``DIR/bench_speed.md`` (and
 ``.json``).
 """
@@ -64,20 +67,33 @@ def load_sequences(names: list[str]):
         yield open_sequence(path)
 
 
-def run_once(seq, frames, mode: str, mapping: str, threads: int) -> dict:
+def run_once(seq, frames, mode: str, mapping: str, threads: int, viewer: str = "none") -> dict:
+    import tempfile
+
     import ddso
     from ddso.evaluation import evaluate
     from ddso.priors import TrajNetPrior
 
     prior = TrajNetPrior() if mode == "trajnet" else None
     tracker = ddso.Tracker(seq.camera, prior=prior, settings={"threads": threads}, mapping=mapping)
+    view = None
+    if viewer == "rrd":
+        from ddso.viz import RerunView
+
+        scratch = tempfile.TemporaryDirectory()
+        view = RerunView(tracker, save=Path(scratch.name) / "bench.rrd")
     per_frame = []
     t_start = time.perf_counter()
     for image, stamp in frames:
         t0 = time.perf_counter()
         r = tracker.track(image, stamp)
+        if view is not None:
+            view.log(r, image)
         per_frame.append((time.perf_counter() - t0, r.is_keyframe))
     tracker.flush()
+    if view is not None:
+        view.close()
+        scratch.cleanup()
     wall = time.perf_counter() - t_start
     stats = tracker.stats()
     traj = tracker.trajectory()
@@ -114,6 +130,8 @@ def main() -> None:
                         help="plain DSO and/or DDSO with the shipped TrajNet (default: both)")
     parser.add_argument("--mapping", nargs="+", default=["sequential", "concurrent"], choices=["sequential", "concurrent"],
                         help="window optimization on the tracking thread and/or on a mapping thread (default: both)")
+    parser.add_argument("--viewer", nargs="+", default=["none"], choices=["none", "rrd"],
+                        help="none: no viewer; rrd: also log every frame to a Rerun recording (ddso run --save-rrd)")
     parser.add_argument("--threads", type=int, default=0, help="core worker threads (0 = one per core)")
     parser.add_argument("--repeat", type=int, default=1, help="runs per configuration; the fastest is kept")
     parser.add_argument("--out", default="bench", help="folder for bench_speed.md / .json (default: bench)")
@@ -124,11 +142,13 @@ def main() -> None:
         frames = [(f.image, f.timestamp) for f in seq]
         for mode in args.modes:
             for mapping in args.mapping:
-                runs = [run_once(seq, frames, mode, mapping, args.threads) for _ in range(max(args.repeat, 1))]
-                best = max(runs, key=lambda r: r["fps"])
-                rows.append({"sequence": seq.name, "frames": len(frames), "mode": mode, "mapping": mapping, **best})
-                print(f"{seq.name} {mode} {mapping}: {best['fps']:.1f} fps, keyframe {best['kf_mean']:.1f} ms, "
-                      f"other {best['other_mean']:.1f} ms, APE {best['ape_rmse']}", flush=True)
+                for viewer in args.viewer:
+                    runs = [run_once(seq, frames, mode, mapping, args.threads, viewer) for _ in range(max(args.repeat, 1))]
+                    best = max(runs, key=lambda r: r["fps"])
+                    label = mapping if viewer == "none" else f"{mapping} + rrd"
+                    rows.append({"sequence": seq.name, "frames": len(frames), "mode": mode, "mapping": label, **best})
+                    print(f"{seq.name} {mode} {label}: {best['fps']:.1f} fps, keyframe {best['kf_mean']:.1f} ms, "
+                          f"other {best['other_mean']:.1f} ms, APE {best['ape_rmse']}", flush=True)
 
     head = ("| sequence | mode | mapping | fps | DSO C++ fps ST / MT | ms per keyframe mean / p90 | DSO C++ ms per keyframe ST / MT "
             "| ms per other frame mean / p90 | DSO C++ ms per other frame ST / MT | keyframes | init | lost | APE RMSE | DSO C++ APE | threads |")

@@ -10,6 +10,7 @@ import pytest
 
 from ddso.cli import main
 from ddso.demo import demo_sequence
+from ddso.trajectory import Trajectory
 
 rr = pytest.importorskip("rerun")
 
@@ -33,9 +34,11 @@ def test_demo_recording_has_every_frame(tmp_path) -> None:
     assert main(["demo", "--out", str(tmp_path / "out"), "--save-rrd", str(rrd), "--no-progress", "--mapping", "sequential"]) == 0
     frames = len(demo_sequence())
     rows, components = _entries(rrd)
-    for entity in ("/world/camera", "/world/camera/image", "/world/camera/image/points", "/world/points/active",
-                   "/world/trajectory", "/world/keyframes", "/status/active_points"):
+    for entity in ("/world/camera", "/world/camera/image", "/world/camera/image/points", "/world/trajectory",
+                   "/world/keyframes", "/status/points_and_keyframes"):
         assert rows[entity] >= frames, (entity, rows[entity])
+    keyframes = len(Trajectory.load(tmp_path / "out" / "ddso" / "keyframes.txt"))
+    assert rows["/world/points/active"] >= keyframes  # the window changes with each keyframe
     assert any(c.startswith("Pinhole:") for c in components["/world/camera/image"])
     assert any(c.startswith("EncodedImage:") or c.startswith("Image:") for c in components["/world/camera/image"])
     assert any(c.startswith("Transform3D:") for c in components["/world/camera"])

@@ -394,11 +394,12 @@ class Odometry:
         """``id``, ``frame_index``, ``timestamp``, ``pose`` (K, 4, 4) of the keyframes."""
     def point_cloud(self, include_active: bool = True) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]:
         """World points (N, 3) and intensities (N,)."""
-    def map_points(self, include_active: bool = True, include_map: bool = True) -> dict[str, npt.NDArray[Any]]:
+    def map_points(self, include_active: bool = True, include_map: bool = True, wait: bool = True) -> dict[str, npt.NDArray[Any]] | None:
         """The points of :meth:`point_cloud` with their provenance: ``position`` (N, 3),
         ``intensity`` (N,), ``keyframe`` (N,; host keyframe id), ``segment`` (N,), ``pixel``
         (N, 2; host pixel), ``idepth`` (N,; inverse depth in the host) and ``observers`` (N, 8;
         ids of the other keyframes where the point was an inlier when it left the window, -1
-        padded). ``include_map=False``: the window's active points only."""
+        padded). ``include_map=False``: the window's active points only. ``wait=False``:
+        ``None`` instead of waiting while the mapping thread works."""
     def stats(self) -> dict[str, Any]:
         """Counters and cumulative seconds per stage."""

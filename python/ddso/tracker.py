@@ -411,13 +411,16 @@ class Tracker:
         cloud = self.point_cloud(include_active)
         save_ply(path, cloud.points, intensities=cloud.intensities)
 
-    def map_points(self, include_active: bool = True, include_map: bool = True) -> MapPoints:
+    def map_points(self, include_active: bool = True, include_map: bool = True, wait: bool = True) -> MapPoints | None:
         """The points of :meth:`point_cloud` with their host keyframe, host pixel, inverse depth
         and observing keyframes (by frame index), each placed by its host's latest pose. Points
         of abandoned initializations are left out. ``include_map=False``: only the window's
-        active points (those the tracker aligns the next frames with)."""
+        active points (those the tracker aligns the next frames with). ``wait=False`` (for
+        viewers): ``None`` instead of waiting while the mapping thread is busy."""
         with self._lock:
-            m = self._odometry.map_points(include_active, include_map)
+            m = self._odometry.map_points(include_active, include_map, wait)
+            if m is None:
+                return None
             k = self._odometry.keyframes()
         hosts, observers = np.asarray(m["keyframe"]), np.asarray(m["observers"])
         size = int(max(hosts.max(initial=-1), observers.max(initial=-1), np.max(k["id"], initial=-1))) + 1
@@ -442,14 +445,14 @@ class Tracker:
         frames by index, or a callable) adds the keyframe images as ``images/<frame>.png``."""
         from ddso.export import write_colmap
 
-        return write_colmap(directory, self._camera, self.keyframes(), self.map_points(include_active), images)
+        return write_colmap(directory, self._camera, self.keyframes(), self.map_points(include_active), images)  # type: ignore[arg-type]
 
     def save_nerfstudio(self, directory: str | Path, images: ImageSource | None = None, include_active: bool = True) -> Path:
         """Write nerfstudio's ``transforms.json`` (keyframes), ``sparse_pc.ply`` (the map) and,
         with ``images``, the keyframe images under ``directory`` (:func:`ddso.export.write_nerfstudio`)."""
         from ddso.export import write_nerfstudio
 
-        return write_nerfstudio(directory, self._camera, self.keyframes(), self.map_points(include_active), images)
+        return write_nerfstudio(directory, self._camera, self.keyframes(), self.map_points(include_active), images)  # type: ignore[arg-type]
 
     def results(self) -> list[TrackResult]:
         """The :class:`TrackResult` of every frame so far."""

@@ -17,10 +17,11 @@ Entities, on the ``frame`` timeline (and ``time``, the frame's timestamp):
   into it, coloured by inverse depth (near: warm, far: cool);
 - ``world/trajectory``: every frame's latest pose as a line (so keyframe refinements move it) and
   ``world/keyframes`` the keyframe positions;
-- ``world/points/active`` the active points, ``world/points/map`` the marginalized map (logged
-  every :attr:`RerunView.MAP_KEYFRAMES` keyframes and at the end);
-- ``status/rmse``, ``status/active_points``, ``status/keyframes``, ``timing/track_ms`` as scalars,
-  and ``status/log`` a text entry whenever the status changes.
+- ``world/points/active`` the active points (logged when the window changes, i.e. with each new
+  keyframe), ``world/points/map`` the marginalized map (every :attr:`RerunView.MAP_KEYFRAMES`
+  keyframes and at the end);
+- ``status/rmse``, ``status/points_and_keyframes`` (active points, keyframes), ``timing/track_ms``
+  as scalars, and ``status/log`` a text entry whenever the status changes.
 
 Logging runs on a thread of its own, so that tracking waits only for a snapshot of the frame's
 data (the image, the active points, the trajectory: well under a millisecond); the queue between
@@ -31,6 +32,7 @@ them is bounded (:attr:`RerunView.QUEUE`): when the viewer falls that far behind
 
 from __future__ import annotations
 
+import io
 import queue
 import threading
 import time
@@ -83,6 +85,8 @@ class RerunView:
     TRAJECTORY_FRAMES = 500
     #: The marginalized map is re-logged every this many new keyframes (and at the end).
     MAP_KEYFRAMES = 10
+    #: JPEG quality of the logged images.
+    JPEG_QUALITY = 85
 
     def __init__(self, tracker: Tracker, *, spawn: bool = False, save: str | Path | None = None,
                  name: str = "ddso", compress: bool = True) -> None:
@@ -104,6 +108,8 @@ class RerunView:
         self._queue: queue.Queue = queue.Queue(maxsize=self.QUEUE)
         self._last_status: str | None = None
         self._keyframes = 0  # at the last map logged
+        self._active_keyframes = -1  # at the last active points read
+        self._active: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
         self._last_call: float | None = None
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="ddso-rerun-view", daemon=True)
@@ -125,14 +131,24 @@ class RerunView:
         now = time.perf_counter()
         elapsed = None if self._last_call is None else now - self._last_call
         self._last_call = now
-        active = self.tracker.map_points(include_active=True, include_map=False)
+        # Only what the tracker has ready: the trajectory store, and the mapper's points when
+        # the mapping thread is idle (else on a later frame), so that logging never waits for it.
+        trajectory = self.tracker.trajectory()
+        keyframes = int(np.count_nonzero(trajectory.is_keyframe))
+        active = None
+        if keyframes != self._active_keyframes:
+            # The active points move only when the window is optimized, i.e. with a new keyframe.
+            active = self.tracker.map_points(include_active=True, include_map=False, wait=False)
+            if active is not None:
+                self._active_keyframes = keyframes
         stride = result.index // self.TRAJECTORY_FRAMES + 1
-        trajectory = self.tracker.trajectory() if result.index % stride == 0 else None
-        keyframes = self.tracker.stats()["keyframes"]
+        if result.index % stride != 0:
+            trajectory = None
         cloud = None
         if keyframes >= self._keyframes + self.MAP_KEYFRAMES:
-            self._keyframes = keyframes
-            cloud = self.tracker.map_points(include_active=False)
+            cloud = self.tracker.map_points(include_active=False, wait=False)
+            if cloud is not None:
+                self._keyframes = keyframes
         self._queue.put((result, np.array(image, copy=True), elapsed, active, trajectory, keyframes, cloud))
 
     def close(self) -> None:
@@ -141,7 +157,7 @@ class RerunView:
         self._thread.join()
         if self._error is None:
             self._log_trajectory(self.tracker.trajectory())
-            self._log_map(self.tracker.map_points(include_active=False))
+            self._log_map(self.tracker.map_points(include_active=False))  # type: ignore[arg-type]
         self.recording.flush()
         self.recording.disconnect()
         if self._error is not None:
@@ -167,23 +183,36 @@ class RerunView:
             except BaseException as e:  # noqa: BLE001 - reported by log()/close()
                 self._error = e
 
-    def _log_frame(self, result: TrackResult, image: np.ndarray, elapsed: float | None, active: MapPoints,
+    def _image(self, image: np.ndarray) -> Any:
+        rr = self._rr
+        gray = image if image.dtype == np.uint8 else np.clip(np.rint(image), 0, 255).astype(np.uint8)
+        if not self.compress:
+            return rr.Image(gray)
+        # Encoded by PIL straight from the array (rerun's Image.compress converts twice).
+        from PIL import Image
+
+        buffer = io.BytesIO()
+        Image.fromarray(gray).save(buffer, format="JPEG", quality=self.JPEG_QUALITY)
+        return rr.EncodedImage(contents=buffer.getvalue(), media_type="image/jpeg")
+
+    def _log_frame(self, result: TrackResult, image: np.ndarray, elapsed: float | None, active: MapPoints | None,
                    trajectory: Trajectory | None, keyframes: int, cloud: MapPoints | None) -> None:
         rr, rec = self._rr, self.recording
         rec.set_time("frame", sequence=result.index)
         rec.set_time("time", duration=float(result.timestamp))
-        img = rr.Image(image if image.dtype == np.uint8 else np.clip(np.rint(image), 0, 255).astype(np.uint8))
-        rec.log("world/camera/image", img.compress(jpeg_quality=85) if self.compress else img)
+        rec.log("world/camera/image", self._image(image))
         if result.pose is not None:
             rec.log("world/camera", rr.Transform3D(translation=result.pose[:3, 3], mat3x3=result.pose[:3, :3]))
         else:
             rec.log("world/camera", rr.Clear(recursive=False))  # no pose for this frame (yet)
-        colors = inverse_depth_colors(active.idepth)
-        rec.log("world/points/active", rr.Points3D(active.position, colors=colors, radii=rr.Radius.ui_points(2.0)))
+        if active is not None:
+            self._active = (active.position, inverse_depth_colors(active.idepth))
+            rec.log("world/points/active", rr.Points3D(self._active[0], colors=self._active[1], radii=rr.Radius.ui_points(2.0)))
+        position, colors = self._active
         uv = np.zeros((0, 2))
-        if result.pose is not None and len(active):
+        if result.pose is not None and len(position):
             world_to_camera = np.linalg.inv(result.pose)
-            p = active.position @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+            p = position @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
             cam = self.tracker.camera
             uv = cam.project(p)
             inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
@@ -195,8 +224,7 @@ class RerunView:
             self._log_map(cloud)
         if np.isfinite(result.rmse):
             rec.log("status/rmse", rr.Scalars(result.rmse))
-        rec.log("status/active_points", rr.Scalars(float(result.active_points)))
-        rec.log("status/keyframes", rr.Scalars(float(keyframes)))
+        rec.log("status/points_and_keyframes", rr.Scalars([float(result.active_points), float(keyframes)]))
         if elapsed is not None:
             rec.log("timing/track_ms", rr.Scalars(1000.0 * elapsed))
         if result.status != self._last_status:
@@ -217,3 +245,105 @@ class RerunView:
         rr = self._rr
         gray = np.repeat(cloud.intensity[:, None], 3, axis=1)
         self.recording.log("world/points/map", rr.Points3D(cloud.position, colors=gray, radii=rr.Radius.ui_points(1.5)))
+
+
+# Reading a recording back ---------------------------------------------------------------------
+
+
+def _last_rows(path: str | Path, entities: dict[str, str]) -> dict[str, Any]:
+    """The value of ``entities[entity]`` (a component column) at the latest ``frame`` of each
+    entity of the recording at ``path`` (Arrow → Python lists)."""
+    _import_rerun()
+    from rerun.chunk import RrdReader
+
+    best: dict[str, tuple[int, Any]] = {}
+    for chunk in RrdReader(path).stream():
+        column = entities.get(chunk.entity_path)
+        if column is None:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if column not in names:
+            continue
+        frames = batch.column("frame").to_pylist() if "frame" in names else [-1] * batch.num_rows
+        values = batch.column(column)
+        for row, frame in enumerate(frames):
+            frame = -1 if frame is None else frame
+            if values[row].is_valid and (chunk.entity_path not in best or frame >= best[chunk.entity_path][0]):
+                best[chunk.entity_path] = (frame, values[row])
+    return {entity: value.as_py() for entity, (_, value) in best.items()}
+
+
+def _unpack_colors(packed: list[int] | None, n: int) -> np.ndarray | None:
+    if not packed:
+        return None
+    c = np.asarray(packed, dtype=np.uint32)
+    rgba = np.stack([(c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255, c & 255], axis=1) / 255.0
+    return np.broadcast_to(rgba, (n, 4)) if len(rgba) == 1 else rgba
+
+
+def snapshot(recording: str | Path, path: str | Path, title: str | None = None) -> Path:
+    """Render the last frame of a recording written by :class:`RerunView` as a PNG: the image
+    with the active points coloured by inverse depth, and a top view (x–z) of the map, the
+    trajectory and the keyframes. What the Rerun viewer shows, for places without one (a
+    README, a report)."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    rows = _last_rows(recording, {
+        "/world/camera/image": "EncodedImage:blob",
+        "/world/camera/image/points": "Points2D:positions",
+        "/world/trajectory": "LineStrips3D:strips",
+        "/world/keyframes": "Points3D:positions",
+        "/world/points/map": "Points3D:positions",
+    })
+    colors = _last_rows(recording, {"/world/camera/image/points": "Points2D:colors", "/world/points/map": "Points3D:colors"})
+    if "/world/camera/image" not in rows:
+        raise InvalidInput(f"{recording} holds no image: not a recording of ddso.viz.RerunView?")
+    image = np.asarray(Image.open(io.BytesIO(bytes(rows["/world/camera/image"][0]))).convert("L"))
+    h, w = image.shape
+    fig = plt.figure(figsize=(12, 4.8))
+    ax_img = fig.add_axes((0.02, 0.1, 0.56, 0.8))
+    ax_img.imshow(image, cmap="gray", vmin=0, vmax=255)
+    uv = np.asarray(rows.get("/world/camera/image/points") or np.zeros((0, 2)), dtype=np.float64).reshape(-1, 2)
+    ax_img.scatter(uv[:, 0], uv[:, 1], s=3, c=_unpack_colors(colors.get("/world/camera/image/points"), len(uv)), linewidths=0)
+    ax_img.set_xlim(-0.5, w - 0.5)
+    ax_img.set_ylim(h - 0.5, -0.5)
+    ax_img.set_axis_off()
+    ax_img.set_title(f"frame with {len(uv)} active points (colour: inverse depth)", fontsize=10)
+    ax_map = fig.add_axes((0.64, 0.1, 0.34, 0.8))
+    cloud = np.asarray(rows.get("/world/points/map") or np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
+    if len(cloud):
+        pick = np.random.default_rng(0).permutation(len(cloud))[:30000]
+        ax_map.scatter(cloud[pick, 0], cloud[pick, 2], s=0.3, c="0.55", linewidths=0)
+    strips = rows.get("/world/trajectory") or []
+    for strip in strips:
+        xyz = np.asarray(strip, dtype=np.float64).reshape(-1, 3)
+        ax_map.plot(xyz[:, 0], xyz[:, 2], color="tab:blue", lw=1.5, label="trajectory")
+    kf = np.asarray(rows.get("/world/keyframes") or np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
+    ax_map.scatter(kf[:, 0], kf[:, 2], s=10, color="tab:orange", zorder=3, label="keyframes")
+    if strips:
+        # Frame the trajectory with a margin; far map points would otherwise shrink it to a dot.
+        xyz = np.concatenate([np.asarray(s, dtype=np.float64).reshape(-1, 3) for s in strips])
+        lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+        span = max(hi[0] - lo[0], hi[2] - lo[2], 1e-6)
+        cx, cz = (lo[0] + hi[0]) / 2, (lo[2] + hi[2]) / 2
+        ax_map.set_xlim(cx - 0.75 * span, cx + 0.75 * span)
+        ax_map.set_ylim(cz - 0.75 * span, cz + 0.75 * span)
+    ax_map.set_aspect("equal", adjustable="box")
+    ax_map.set_xlabel("x")
+    ax_map.set_ylabel("z")
+    ax_map.legend(loc="upper left", fontsize=8)
+    ax_map.set_title(f"map ({len(cloud)} points), top view", fontsize=10)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

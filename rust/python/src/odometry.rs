@@ -262,11 +262,15 @@ impl PyOdometry {
     /// host camera) and ``observers`` (N, MAX_OBSERVERS; ids of the other keyframes in which
     /// the point was an inlier when it left the window, padded with -1). ``include_map=False``
     /// leaves the marginalized points out (only the window's active points, with
-    /// ``include_active``).
-    #[pyo3(signature = (include_active = true, include_map = true))]
-    fn map_points<'py>(&self, py: Python<'py>, include_active: bool, include_map: bool) -> PyResult<Bound<'py, PyDict>> {
+    /// ``include_active``). ``wait=False`` returns ``None`` instead of waiting while the mapping
+    /// thread is working (concurrent mapping).
+    #[pyo3(signature = (include_active = true, include_map = true, wait = true))]
+    fn map_points<'py>(&self, py: Python<'py>, include_active: bool, include_map: bool, wait: bool) -> PyResult<Option<Bound<'py, PyDict>>> {
         boundary(|| {
-            let pts = self.with(py, |o| Ok(o.points(include_map, include_active)))?;
+            let pts = self.with(py, |o| Ok(if wait { Some(o.points(include_map, include_active)) } else { o.try_points(include_map, include_active) }))?;
+            let Some(pts) = pts else {
+                return Ok(None);
+            };
             let n = pts.len();
             let mut xyz = Array2::<f64>::zeros((n, 3));
             let mut pixel = Array2::<f64>::zeros((n, 2));
@@ -289,7 +293,7 @@ impl PyOdometry {
             d.set_item("pixel", pixel.into_pyarray(py))?;
             d.set_item("idepth", Array1::from_iter(pts.iter().map(|p| p.idepth)).into_pyarray(py))?;
             d.set_item("observers", observers.into_pyarray(py))?;
-            Ok(d)
+            Ok(Some(d))
         })
     }
 

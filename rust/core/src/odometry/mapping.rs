@@ -213,6 +213,18 @@ impl Mapping {
         }
     }
 
+    /// Read the mapper if it is not working right now (`None` while a concurrent job runs).
+    pub fn try_read<R>(&self, f: impl FnOnce(&Mapper) -> R) -> Option<R> {
+        match self {
+            Mapping::Sequential(m) => Some(f(m)),
+            Mapping::Concurrent { shared, .. } => match shared.mapper.try_lock() {
+                Ok(m) => Some(f(&m)),
+                Err(std::sync::TryLockError::Poisoned(p)) => Some(f(&p.into_inner())),
+                Err(std::sync::TryLockError::WouldBlock) => None,
+            },
+        }
+    }
+
     /// Seconds the mapping thread has worked (0 in sequential mapping).
     pub fn busy_seconds(&self) -> f64 {
         match self {

@@ -820,6 +820,12 @@ impl Odometry {
         self.mapping.read(|m| m.points(map, active))
     }
 
+    /// [`Self::points`] without waiting: `None` while the mapping thread is working (a viewer
+    /// asks again on the next frame instead of holding up tracking).
+    pub fn try_points(&self, map: bool, active: bool) -> Option<Vec<MapPoint>> {
+        self.mapping.try_read(|m| m.points(map, active))
+    }
+
     /// Candidates (immature points) currently traced.
     pub fn candidate_count(&self) -> usize {
         self.mapping.read(|m| m.candidates.len())

@@ -368,6 +368,29 @@ fn the_map_cap_drops_the_oldest_points() {
 }
 
 #[test]
+fn a_map_point_keeps_its_inlier_observers_and_follows_its_host() {
+    use crate::map::MapPoint;
+    use crate::window::{PointResidual, ResidualState};
+    let cam = camera();
+    let patch = crate::residual::HostPatch::new(Pyramid::new(&render_corridor(&cam, &Se3::identity(), 1.0).0, 1).level(0), 120.0, 90.0, &PATTERN8, &RobustCost::default()).unwrap();
+    let mut p = WindowPoint::new(3, patch, 0.25);
+    for (target, state) in [(4, ResidualState::Inlier), (5, ResidualState::Outlier), (6, ResidualState::Inlier), (7, ResidualState::OutOfBounds)] {
+        p.residuals.push(PointResidual { target, state, energy: 0.0 });
+    }
+    let pose = Se3::new(So3::exp(&Vector3::new(0.05, -0.1, 0.2)), Vector3::new(0.5, 0.0, -1.0));
+    let mut m = MapPoint::of_window_point(&p, &pose, &cam, 0).unwrap();
+    assert_eq!(m.observers().collect::<Vec<_>>(), vec![4, 6], "only the residuals the optimizer used");
+    assert_eq!((m.pixel, m.idepth, m.keyframe), ([120.0, 90.0], 0.25, 3));
+    // Placed by a later host pose, the point still projects to its host pixel at depth 1/ρ.
+    let later = Se3::new(So3::exp(&Vector3::new(0.0, 0.3, 0.0)), Vector3::new(-2.0, 1.0, 0.5));
+    m.place(&later.inverse(), &cam);
+    let back = later.transform(&Vector3::new(m.position[0], m.position[1], m.position[2]));
+    let uv = cam.project(&back).unwrap();
+    assert!((uv.x - 120.0).abs() < 1e-9 && (uv.y - 90.0).abs() < 1e-9 && (back.z - 4.0).abs() < 1e-9);
+    assert!(MapPoint::of_window_point(&WindowPoint::new(3, p.patch.clone(), -1.0), &pose, &cam, 0).is_none());
+}
+
+#[test]
 fn a_runaway_pose_is_not_plausible() {
     // The pose a diverged window produced on room seed 221 after four dropped frames: a
     // translation of 1.2e14 map units, with which no later map could compose its poses.
