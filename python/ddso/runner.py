@@ -222,8 +222,11 @@ def run_sequence(
                 bar.update(1)
                 bar.set_postfix_str(f"{result.status}, {tracker.stats()['keyframes']} kf, {1.0 / max(elapsed, 1e-6):.0f} fps", refresh=False)
     except KeyboardInterrupt:
-        # Ctrl-C ends the run; what was tracked is still written below.
+        # Ctrl-C ends the run; what was tracked is still written below. An interrupt during
+        # track() arrives after the core took the frame: keep its image, it may be a keyframe.
         interrupted = True
+        if keep_images is not None and tracker.frame_count > tracked:
+            keep_images.images[tracker.frame_count - 1] = frame.image
     finally:
         if stream is not None:
             dataset.close()  # type: ignore[attr-defined]
