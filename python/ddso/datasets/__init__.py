@@ -15,6 +15,7 @@ keeps whole images), float64 ``timestamps`` in seconds, and ``groundtruth`` (a
   ``camera.txt``, ``pcalib.txt``, ``vignette.png``)
 - :class:`ImageFolder`: any folder of images with a small calibration file
 - :class:`Video`: a video file (needs the optional OpenCV dependency)
+- :class:`LiveCamera`: a camera, stream or video replayed in real time, as frames arrive (OpenCV)
 - :func:`open_sequence`: pick the reader from what a path holds
 - :func:`~ddso.datasets.synthetic.render_sequence`: rendered sequences with exact poses and depth
 """
@@ -28,6 +29,7 @@ from ddso.datasets.base import CROP_MULTIPLE, Dataset, Frame, pyramid_crop
 from ddso.datasets.euroc import EurocMav, euroc_root
 from ddso.datasets.folder import ImageFolder
 from ddso.datasets.kitti import KittiOdometry
+from ddso.datasets.live import LiveCamera
 from ddso.datasets.synthetic import SyntheticSequence, load_synthetic, render_sequence
 from ddso.datasets.tum import TumRgbd
 from ddso.datasets.tum_mono import TumMonoVO, is_tum_mono
@@ -41,6 +43,7 @@ __all__ = [
     "Frame",
     "ImageFolder",
     "KittiOdometry",
+    "LiveCamera",
     "SyntheticSequence",
     "TumRgbd",
     "TumMonoVO",
