@@ -24,10 +24,14 @@ Entities, on the ``frame`` timeline (and ``time``, the frame's timestamp):
   as scalars, and ``status/log`` a text entry whenever the status changes.
 
 Logging runs on a thread of its own, so that tracking waits only for a snapshot of the frame's
-data (the image, the active points, the trajectory: well under a millisecond); the queue between
-them is bounded (:attr:`RerunView.QUEUE`): when the viewer falls that far behind,
-``log`` waits. On long runs the trajectory line is re-logged every k-th frame only
-(k = frames / :attr:`RerunView.TRAJECTORY_FRAMES` + 1), which keeps the recording linear in length.
+data (the image, the trajectory; the mapper's points only when the mapping thread is idle); the
+queue between them is bounded (:attr:`RerunView.QUEUE`): when the viewer falls that far behind,
+``log`` waits. What watching may cost is bounded too: once the logging thread has used more than
+:attr:`RerunView.BUDGET` of the run's wall time, frames are logged light (camera pose, scalars)
+until it is back within budget, so at high frame rates the image, the trajectory line and the map
+come at a lower rate (:attr:`RerunView.frames_in_full` counts the full ones). On long runs the
+trajectory line is re-logged every k-th frame only (k = frames / :attr:`RerunView.TRAJECTORY_FRAMES`
++ 1), which keeps the recording linear in length.
 """
 
 from __future__ import annotations
@@ -87,6 +91,12 @@ class RerunView:
     MAP_KEYFRAMES = 10
     #: JPEG quality of the logged images.
     JPEG_QUALITY = 85
+    #: Share of the run's wall time the logging thread may spend (CPU) before frames are logged
+    #: without image, image points and trajectory: a running tracker competes with it for the
+    #: cores (and the interpreter), so this bounds what watching costs …
+    BUDGET = 0.05
+    #: … after this many seconds of logging allowed up front.
+    BUDGET_GRACE = 0.25
 
     def __init__(self, tracker: Tracker, *, spawn: bool = False, save: str | Path | None = None,
                  name: str = "ddso", compress: bool = True) -> None:
@@ -107,14 +117,19 @@ class RerunView:
         self._log_static()
         self._queue: queue.Queue = queue.Queue(maxsize=self.QUEUE)
         self._last_status: str | None = None
-        self._keyframes = 0  # at the last map logged
+        self._keyframes_seen = 0  # frames that became (or were queued as) keyframes
+        self._map_keyframes = 0  # at the last map logged
         self._active_keyframes = -1  # at the last active points read
+        self._busy = 0.0  # CPU seconds of the logging thread
+        self._started = time.perf_counter()
         self._active: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
         self._last_call: float | None = None
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="ddso-rerun-view", daemon=True)
         self._thread.start()
+        #: Frames logged, and of those the ones with image, image points and trajectory.
         self.frames_logged = 0
+        self.frames_in_full = 0
 
     def _log_static(self) -> None:
         rr, cam = self._rr, self.tracker.camera
@@ -124,32 +139,36 @@ class RerunView:
 
     def log(self, result: TrackResult, image: np.ndarray) -> None:
         """Log one tracked frame (its result and the image given to the tracker). What the
-        frame shows is read from the tracker here (a fraction of a millisecond); the Rerun
-        calls run on the logging thread."""
+        frame shows is read from the tracker here, never waiting for the mapping thread; the
+        Rerun calls run on the logging thread."""
         if self._error is not None:
             raise RuntimeError(f"the Rerun view failed: {self._error}") from self._error
         now = time.perf_counter()
         elapsed = None if self._last_call is None else now - self._last_call
         self._last_call = now
-        # Only what the tracker has ready: the trajectory store, and the mapper's points when
-        # the mapping thread is idle (else on a later frame), so that logging never waits for it.
-        trajectory = self.tracker.trajectory()
-        keyframes = int(np.count_nonzero(trajectory.is_keyframe))
+        self._keyframes_seen += int(result.is_keyframe)
         active = None
-        if keyframes != self._active_keyframes:
-            # The active points move only when the window is optimized, i.e. with a new keyframe.
+        if self._keyframes_seen != self._active_keyframes:
+            # The active points move only when the window is optimized, i.e. with a new keyframe;
+            # while the mapping thread works on it, ask again on the next frame.
             active = self.tracker.map_points(include_active=True, include_map=False, wait=False)
             if active is not None:
-                self._active_keyframes = keyframes
+                self._active_keyframes = self._keyframes_seen
+        full = self._within_budget()
         stride = result.index // self.TRAJECTORY_FRAMES + 1
-        if result.index % stride != 0:
-            trajectory = None
+        trajectory = self.tracker.trajectory() if full and result.index % stride == 0 else None
         cloud = None
-        if keyframes >= self._keyframes + self.MAP_KEYFRAMES:
+        if full and self._keyframes_seen >= self._map_keyframes + self.MAP_KEYFRAMES:
             cloud = self.tracker.map_points(include_active=False, wait=False)
             if cloud is not None:
-                self._keyframes = keyframes
-        self._queue.put((result, np.array(image, copy=True), elapsed, active, trajectory, keyframes, cloud))
+                self._map_keyframes = self._keyframes_seen
+        frame = np.array(image, copy=True) if full else None
+        self._queue.put((result, frame, elapsed, active, trajectory, self._keyframes_seen, cloud))
+
+    def _within_budget(self) -> bool:
+        """Whether the logging thread's CPU time is within :attr:`BUDGET` of the run's wall
+        time (plus :attr:`BUDGET_GRACE`): then this frame is logged in full."""
+        return self._busy <= self.BUDGET * (time.perf_counter() - self._started) + self.BUDGET_GRACE
 
     def close(self) -> None:
         """Log what is queued, the final trajectory and map, and close the recording."""
@@ -195,12 +214,19 @@ class RerunView:
         Image.fromarray(gray).save(buffer, format="JPEG", quality=self.JPEG_QUALITY)
         return rr.EncodedImage(contents=buffer.getvalue(), media_type="image/jpeg")
 
-    def _log_frame(self, result: TrackResult, image: np.ndarray, elapsed: float | None, active: MapPoints | None,
+    def _log_frame(self, result: TrackResult, image: np.ndarray | None, elapsed: float | None, active: MapPoints | None,
                    trajectory: Trajectory | None, keyframes: int, cloud: MapPoints | None) -> None:
+        cpu = time.thread_time()
+        try:
+            self._log_frame_data(result, image, elapsed, active, trajectory, keyframes, cloud)
+        finally:
+            self._busy += time.thread_time() - cpu
+
+    def _log_frame_data(self, result: TrackResult, image: np.ndarray | None, elapsed: float | None, active: MapPoints | None,
+                        trajectory: Trajectory | None, keyframes: int, cloud: MapPoints | None) -> None:
         rr, rec = self._rr, self.recording
         rec.set_time("frame", sequence=result.index)
         rec.set_time("time", duration=float(result.timestamp))
-        rec.log("world/camera/image", self._image(image))
         if result.pose is not None:
             rec.log("world/camera", rr.Transform3D(translation=result.pose[:3, 3], mat3x3=result.pose[:3, :3]))
         else:
@@ -208,16 +234,8 @@ class RerunView:
         if active is not None:
             self._active = (active.position, inverse_depth_colors(active.idepth))
             rec.log("world/points/active", rr.Points3D(self._active[0], colors=self._active[1], radii=rr.Radius.ui_points(2.0)))
-        position, colors = self._active
-        uv = np.zeros((0, 2))
-        if result.pose is not None and len(position):
-            world_to_camera = np.linalg.inv(result.pose)
-            p = position @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
-            cam = self.tracker.camera
-            uv = cam.project(p)
-            inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
-            uv, colors = uv[inside], colors[inside]
-        rec.log("world/camera/image/points", rr.Points2D(uv, colors=colors if len(uv) else None, radii=rr.Radius.ui_points(2.0)))
+        if image is not None:
+            self._log_image(result, image)
         if trajectory is not None:
             self._log_trajectory(trajectory)
         if cloud is not None:
@@ -232,6 +250,22 @@ class RerunView:
             rec.log("status/log", rr.TextLog(f"frame {result.index}: {result.status}", level=level))
             self._last_status = result.status
         self.frames_logged += 1
+        self.frames_in_full += int(image is not None)
+
+    def _log_image(self, result: TrackResult, image: np.ndarray) -> None:
+        """The frame, with the active points that project into it."""
+        rr, rec = self._rr, self.recording
+        rec.log("world/camera/image", self._image(image))
+        position, colors = self._active
+        uv = np.zeros((0, 2))
+        if result.pose is not None and len(position):
+            world_to_camera = np.linalg.inv(result.pose)
+            p = position @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+            cam = self.tracker.camera
+            uv = cam.project(p)
+            inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            uv, colors = uv[inside], colors[inside]
+        rec.log("world/camera/image/points", rr.Points2D(uv, colors=colors if len(uv) else None, radii=rr.Radius.ui_points(2.0)))
 
     def _log_trajectory(self, trajectory: Trajectory) -> None:
         rr, rec = self._rr, self.recording
