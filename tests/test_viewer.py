@@ -35,10 +35,11 @@ def test_demo_recording_has_every_frame(tmp_path) -> None:
     frames = len(demo_sequence())
     rows, components = _entries(rrd)
     for entity in ("/world/camera", "/world/camera/image", "/world/camera/image/points", "/world/trajectory",
-                   "/world/keyframes", "/status/points_and_keyframes"):
+                   "/status/points_and_keyframes"):
         assert rows[entity] >= frames, (entity, rows[entity])
     keyframes = len(Trajectory.load(tmp_path / "out" / "ddso" / "keyframes.txt"))
     assert rows["/world/points/active"] >= keyframes  # the window changes with each keyframe
+    assert rows["/world/keyframes"] >= keyframes
     assert any(c.startswith("Pinhole:") for c in components["/world/camera/image"])
     assert any(c.startswith("EncodedImage:") or c.startswith("Image:") for c in components["/world/camera/image"])
     assert any(c.startswith("Transform3D:") for c in components["/world/camera"])

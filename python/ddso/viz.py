@@ -16,7 +16,7 @@ Entities, on the ``frame`` timeline (and ``time``, the frame's timestamp):
   ``compress=False``) and ``world/camera/image/points`` the window's active points that project
   into it, coloured by inverse depth (near: warm, far: cool);
 - ``world/trajectory``: every frame's latest pose as a line (so keyframe refinements move it) and
-  ``world/keyframes`` the keyframe positions;
+  ``world/keyframes`` the keyframe positions (re-logged with each new keyframe);
 - ``world/points/active`` the active points (logged when the window changes, i.e. with each new
   keyframe), ``world/points/map`` the marginalized map (every :attr:`RerunView.MAP_KEYFRAMES`
   keyframes and at the end);
@@ -58,12 +58,23 @@ def _import_rerun() -> Any:
     return rr
 
 
+#: Packed 0xRRGGBBAA colours (rerun takes them as they are, without converting per call).
+_TRAJECTORY_COLOR = np.array([0xF0F0F0FF], dtype=np.uint32)
+_KEYFRAME_COLOR = np.array([0xFF8C00FF], dtype=np.uint32)
+
+
+def _packed(colors: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 RGB as packed opaque 0xRRGGBBAA (what rerun stores, so it converts nothing)."""
+    c = colors.astype(np.uint32)
+    return (c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | np.uint32(0xFF)
+
+
 def inverse_depth_colors(idepth: np.ndarray) -> np.ndarray:
     """(N, 3) uint8 colours of inverse depths: a red-yellow-cyan-blue ramp from the nearest (the
     98th percentile of inverse depth) to the farthest (the 2nd)."""
     if len(idepth) == 0:
         return np.zeros((0, 3), np.uint8)
-    lo, hi = np.percentile(idepth, [2, 98])
+    lo, hi = np.quantile(idepth, [0.02, 0.98])
     t = np.clip((idepth - lo) / max(hi - lo, 1e-12), 0.0, 1.0)  # 1 = near
     stops = np.array([[40, 60, 230], [0, 200, 230], [250, 230, 40], [230, 40, 30]], dtype=np.float64)
     x = t * (len(stops) - 1)
@@ -94,7 +105,7 @@ class RerunView:
     #: Share of the run's wall time the logging thread may spend (CPU) before frames are logged
     #: without image, image points and trajectory: a running tracker competes with it for the
     #: cores (and the interpreter), so this bounds what watching costs …
-    BUDGET = 0.05
+    BUDGET = 0.04
     #: … after this many seconds of logging allowed up front.
     BUDGET_GRACE = 0.25
 
@@ -122,7 +133,8 @@ class RerunView:
         self._active_keyframes = -1  # at the last active points read
         self._busy = 0.0  # CPU seconds of the logging thread
         self._started = time.perf_counter()
-        self._active: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+        self._active: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 3)), np.zeros(0, np.uint32))
+        self._radius = rr.Radius.ui_points(2.0)
         self._last_call: float | None = None
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="ddso-rerun-view", daemon=True)
@@ -175,7 +187,7 @@ class RerunView:
         self._queue.put(None)
         self._thread.join()
         if self._error is None:
-            self._log_trajectory(self.tracker.trajectory())
+            self._log_trajectory(self.tracker.trajectory(), keyframes=True)
             self._log_map(self.tracker.map_points(include_active=False))  # type: ignore[arg-type]
         self.recording.flush()
         self.recording.disconnect()
@@ -232,12 +244,12 @@ class RerunView:
         else:
             rec.log("world/camera", rr.Clear(recursive=False))  # no pose for this frame (yet)
         if active is not None:
-            self._active = (active.position, inverse_depth_colors(active.idepth))
-            rec.log("world/points/active", rr.Points3D(self._active[0], colors=self._active[1], radii=rr.Radius.ui_points(2.0)))
+            self._active = (active.position, _packed(inverse_depth_colors(active.idepth)))
+            rec.log("world/points/active", rr.Points3D(self._active[0], colors=self._active[1], radii=self._radius))
         if image is not None:
             self._log_image(result, image)
         if trajectory is not None:
-            self._log_trajectory(trajectory)
+            self._log_trajectory(trajectory, keyframes=active is not None)
         if cloud is not None:
             self._log_map(cloud)
         if np.isfinite(result.rmse):
@@ -265,15 +277,17 @@ class RerunView:
             uv = cam.project(p)
             inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
             uv, colors = uv[inside], colors[inside]
-        rec.log("world/camera/image/points", rr.Points2D(uv, colors=colors if len(uv) else None, radii=rr.Radius.ui_points(2.0)))
+        rec.log("world/camera/image/points", rr.Points2D(uv, colors=colors if len(uv) else None, radii=self._radius))
 
-    def _log_trajectory(self, trajectory: Trajectory) -> None:
+    def _log_trajectory(self, trajectory: Trajectory, keyframes: bool) -> None:
+        """The trajectory line, and with ``keyframes`` the keyframe markers (they move only when
+        the window is optimized, i.e. with a new keyframe)."""
         rr, rec = self._rr, self.recording
         valid = trajectory.valid
-        positions = trajectory.positions[valid]
-        rec.log("world/trajectory", rr.LineStrips3D([positions], colors=[[240, 240, 240]]))
-        kf = valid & np.asarray(trajectory.is_keyframe, dtype=bool)
-        rec.log("world/keyframes", rr.Points3D(trajectory.positions[kf], colors=[[255, 140, 0]], radii=rr.Radius.ui_points(4.0)))
+        rec.log("world/trajectory", rr.LineStrips3D([trajectory.positions[valid]], colors=_TRAJECTORY_COLOR))
+        if keyframes:
+            kf = valid & np.asarray(trajectory.is_keyframe, dtype=bool)
+            rec.log("world/keyframes", rr.Points3D(trajectory.positions[kf], colors=_KEYFRAME_COLOR, radii=rr.Radius.ui_points(4.0)))
 
     def _log_map(self, cloud: MapPoints) -> None:
         rr = self._rr
