@@ -72,6 +72,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
+from ddso.datasets.images import block_mean
 from ddso.errors import CalibrationError, InvalidInput, ModelError
 
 __all__ = [
@@ -367,21 +368,6 @@ def _axis_taps(coords: np.ndarray, size: int, padding: str) -> tuple[np.ndarray,
     return np.clip(i0, 0, size - 1), np.clip(i1, 0, size - 1), w0, w1
 
 
-def _pool(image: np.ndarray, kx: int, ky: int) -> np.ndarray:
-    """``kx × ky`` block means as float32."""
-    if kx == 1 and ky == 1:
-        return image.astype(np.float32, copy=False)
-    h, w = image.shape
-    hp, wp = h // ky, w // kx
-    a = image[: hp * ky, : wp * kx]
-    if a.dtype.kind in "ui" and a.dtype.itemsize <= 2:
-        # 8- and 16-bit frames: exact integer block sums (4× faster than a float mean), then the
-        # same float32 division numpy's mean ends with, so the result is bit-identical to it.
-        sums = a.reshape(hp, ky, wp * kx).sum(axis=1, dtype=np.int64).reshape(hp, wp, kx).sum(axis=2, dtype=np.int64)
-        return sums.astype(np.float32) / np.float32(kx * ky)
-    return a.astype(np.float32, copy=False).reshape(hp, ky, wp, kx).mean(axis=(1, 3), dtype=np.float32)
-
-
 def to_canonical(image: np.ndarray, warp: CanonicalWarp) -> np.ndarray:
     """An image of the warp's source camera (2-D, any real dtype, 0..255 units) seen by the
     canonical camera: a float32 ``(height, width)`` array (see :class:`CanonicalWarp`)."""
@@ -391,7 +377,7 @@ def to_canonical(image: np.ndarray, warp: CanonicalWarp) -> np.ndarray:
         raise InvalidInput(f"expected a 2-D gray image, got shape {a.shape}")
     if a.shape != (h, w):
         raise CalibrationError(f"the camera is for {w}×{h} images, but the image is {a.shape[1]}×{a.shape[0]}")
-    pooled = _pool(a, warp.pool_x, warp.pool_y)
+    pooled = block_mean(a, warp.pool_x, warp.pool_y)
     xs, ys = warp.sample_coordinates()
     pad = warp.canonical.padding
     y0, y1, wy0, wy1 = _axis_taps(ys, pooled.shape[0], pad)

@@ -13,7 +13,7 @@ Entities, on the ``frame`` timeline (and ``time``, the frame's timestamp):
 
 - ``world/camera``: the camera's pose (cleared on frames without one; a frustum, from the static ``Pinhole`` of
   ``world/camera/image``), ``world/camera/image`` the frame (JPEG-compressed unless
-  ``compress=False``) and ``world/camera/image/points`` the window's active points that project
+  ``compress=False``; at half size when wider than :attr:`RerunView.MAX_IMAGE_WIDTH`) and ``world/camera/image/points`` the window's active points that project
   into it, coloured by inverse depth (near: warm, far: cool);
 - ``world/trajectory``: every frame's latest pose as a line (so keyframe refinements move it) and
   ``world/keyframes`` the keyframe positions (re-logged with each new keyframe);
@@ -26,8 +26,9 @@ Entities, on the ``frame`` timeline (and ``time``, the frame's timestamp):
 Logging runs on a thread of its own, so that tracking waits only for a snapshot of the frame's
 data (the image, the trajectory; the mapper's points only when the mapping thread is idle); the
 queue between them is bounded (:attr:`RerunView.QUEUE`): when the viewer falls that far behind,
-``log`` waits. What watching may cost is bounded too: once the logging thread has used more than
-:attr:`RerunView.BUDGET` of the run's wall time, frames are logged light (camera pose, scalars)
+``log`` waits. What watching may cost is bounded too: after the first :attr:`RerunView.BUDGET_FRAMES`
+frames, once the logging thread has used more than :attr:`RerunView.BUDGET` of the run's wall
+time, frames are logged light (camera pose, scalars)
 until it is back within budget, so at high frame rates the image, the trajectory line and the map
 come at a lower rate (:attr:`RerunView.frames_in_full` counts the full ones). On long runs the
 trajectory line is re-logged every k-th frame only (k = frames / :attr:`RerunView.TRAJECTORY_FRAMES`
@@ -45,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from ddso.datasets.images import block_mean
 from ddso.errors import InvalidInput
 from ddso.tracker import MapPoints, Tracker, TrackResult
 from ddso.trajectory import Trajectory
@@ -106,8 +108,10 @@ class RerunView:
     #: without image, image points and trajectory: a running tracker competes with it for the
     #: cores (and the interpreter), so this bounds what watching costs …
     BUDGET = 0.04
-    #: … after this many seconds of logging allowed up front.
-    BUDGET_GRACE = 0.25
+    #: … after the first frames, which are always logged in full (a short run is recorded whole).
+    BUDGET_FRAMES = 150
+    #: Wider images are logged at half size (2×2 block means): a quarter of the encoding work.
+    MAX_IMAGE_WIDTH = 800
 
     def __init__(self, tracker: Tracker, *, spawn: bool = False, save: str | Path | None = None,
                  name: str = "ddso", compress: bool = True) -> None:
@@ -125,6 +129,9 @@ class RerunView:
             self.recording.save(str(save))
         if spawn:
             self.recording.spawn(connect=save is None)
+        self._halve = tracker.camera.width > self.MAX_IMAGE_WIDTH
+        #: The camera of the logged images (the tracker's, or its half-size level).
+        self._view_camera = tracker.camera.at_level(1) if self._halve else tracker.camera
         self._log_static()
         self._queue: queue.Queue = queue.Queue(maxsize=self.QUEUE)
         self._last_status: str | None = None
@@ -132,6 +139,7 @@ class RerunView:
         self._map_keyframes = 0  # at the last map logged
         self._active_keyframes = -1  # at the last active points read
         self._busy = 0.0  # CPU seconds of the logging thread
+        self._queued = 0
         self._started = time.perf_counter()
         self._active: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 3)), np.zeros(0, np.uint32))
         self._radius = rr.Radius.ui_points(2.0)
@@ -144,7 +152,8 @@ class RerunView:
         self.frames_in_full = 0
 
     def _log_static(self) -> None:
-        rr, cam = self._rr, self.tracker.camera
+        rr = self._rr
+        cam = self._view_camera
         self.recording.log("world", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)
         self.recording.log("world/camera/image", rr.Pinhole(image_from_camera=cam.K, width=cam.width, height=cam.height,
                                                             camera_xyz=rr.ViewCoordinates.RDF), static=True)
@@ -178,9 +187,10 @@ class RerunView:
         self._queue.put((result, frame, elapsed, active, trajectory, self._keyframes_seen, cloud))
 
     def _within_budget(self) -> bool:
-        """Whether the logging thread's CPU time is within :attr:`BUDGET` of the run's wall
-        time (plus :attr:`BUDGET_GRACE`): then this frame is logged in full."""
-        return self._busy <= self.BUDGET * (time.perf_counter() - self._started) + self.BUDGET_GRACE
+        """Whether this frame is logged in full: among the first :attr:`BUDGET_FRAMES`, or the
+        logging thread's CPU time is within :attr:`BUDGET` of the run's wall time."""
+        self._queued += 1
+        return self._queued <= self.BUDGET_FRAMES or self._busy <= self.BUDGET * (time.perf_counter() - self._started)
 
     def close(self) -> None:
         """Log what is queued, the final trajectory and map, and close the recording."""
@@ -216,6 +226,14 @@ class RerunView:
 
     def _image(self, image: np.ndarray) -> Any:
         rr = self._rr
+        if self._halve:
+            if image.dtype == np.uint8:
+                # 2×2 means rounded in integers (no float round trip for the common case).
+                a = image[: image.shape[0] // 2 * 2, : image.shape[1] // 2 * 2]
+                total = a[0::2, 0::2].astype(np.uint16) + a[1::2, 0::2] + a[0::2, 1::2] + a[1::2, 1::2]
+                image = ((total + 2) >> 2).astype(np.uint8)
+            else:
+                image = block_mean(image, 2, 2)
         gray = image if image.dtype == np.uint8 else np.clip(np.rint(image), 0, 255).astype(np.uint8)
         if not self.compress:
             return rr.Image(gray)
@@ -273,7 +291,7 @@ class RerunView:
         if result.pose is not None and len(position):
             world_to_camera = np.linalg.inv(result.pose)
             p = position @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
-            cam = self.tracker.camera
+            cam = self._view_camera
             uv = cam.project(p)
             inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
             uv, colors = uv[inside], colors[inside]

@@ -83,3 +83,23 @@ def read_gray(path: str | Path) -> np.ndarray:
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
         # Truncated or corrupt files surface as OSError/SyntaxError from the decoders.
         raise DatasetError(f"cannot read image {path}: {e}") from e
+
+
+def block_mean(image: np.ndarray, kx: int, ky: int) -> np.ndarray:
+    """The ``kx × ky`` block means of a 2-D image as float32 (trailing rows and columns that do
+    not fill a block are dropped)."""
+    if kx == 1 and ky == 1:
+        return image.astype(np.float32, copy=False)
+    h, w = image.shape
+    hp, wp = h // ky, w // kx
+    a = image[: hp * ky, : wp * kx]
+    if a.dtype.kind in "ui" and a.dtype.itemsize <= 2:
+        # 8- and 16-bit frames: exact integer block sums, one strided slice per block offset
+        # (numpy reduces short axes slowly), then the same float32 division numpy's mean ends
+        # with, so the result is bit-identical to the float mean.
+        sums = np.zeros((hp, wp), dtype=np.int32 if kx * ky <= 32768 else np.int64)
+        for dy in range(ky):
+            for dx in range(kx):
+                sums += a[dy::ky, dx::kx]
+        return sums.astype(np.float32) / np.float32(kx * ky)
+    return a.astype(np.float32, copy=False).reshape(hp, ky, wp, kx).mean(axis=(1, 3), dtype=np.float32)
