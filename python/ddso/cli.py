@@ -395,11 +395,12 @@ def add_run_parser(subparsers: Any) -> None:
         "run",
         help="track a sequence and write its trajectory, keyframes, point cloud and metrics",
         description=(
-            "Track a sequence (a KITTI-layout folder, a TUM RGB-D folder, a TUM monoVO folder, an "
-            "image folder with a calibration file, or a video) and write trajectory.txt, keyframes.txt, points.ply, "
+            "Track a sequence (a KITTI-layout folder, a TUM RGB-D folder, an EuRoC MAV folder, a TUM monoVO folder, "
+            "an image folder with a calibration file, a video, or live input with --camera-device) and write "
+            "trajectory.txt, keyframes.txt, points.ply, "
             "run.json, log.txt, trajectory.png and, when the sequence has ground truth, "
-            "metrics.json into DIR. The trajectory is written as frames are tracked, so an "
-            "interrupted run keeps its poses."
+            "metrics.json into DIR. The trajectory is written as frames are tracked; Ctrl-C ends the run "
+            "and still writes every output."
         ),
     )
     p.add_argument("sequence", nargs="?", help="the sequence: a dataset folder or a video file (or --camera-device)")
