@@ -53,3 +53,23 @@ def test_inverse_depth_colours_run_from_far_to_near() -> None:
     c = inverse_depth_colors(np.array([0.1, 0.5, 1.0, 2.0]))
     assert c.shape == (4, 3) and c.dtype == np.uint8
     assert c[0, 2] > c[0, 0] and c[-1, 0] > c[-1, 2]  # far blue, near red
+
+
+def test_a_viewer_without_a_display_is_refused_up_front(monkeypatch, tmp_path) -> None:
+    import sys
+
+    from ddso import Tracker
+    from ddso.errors import InvalidInput
+    from ddso.viz import RerunView
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is for Linux")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    tracker = Tracker(demo_sequence().camera)
+    with pytest.raises(InvalidInput, match="needs a display"):
+        RerunView(tracker, spawn=True)
+    with pytest.warns(RuntimeWarning, match="recording to the file only"):
+        view = RerunView(tracker, spawn=True, save=tmp_path / "v.rrd")
+    view.close()
+    assert (tmp_path / "v.rrd").stat().st_size > 0

@@ -19,8 +19,9 @@ atomically:
 ========================  ========================================================================
 
 and on request a COLMAP model (``colmap=DIR``) and nerfstudio's ``transforms.json``
-(``nerfstudio=DIR``) with the keyframe images. Ctrl-C (``KeyboardInterrupt``) ends the run
-early: everything above is still written, and ``run.json`` says ``"interrupted": true``. A live
+(``nerfstudio=DIR``) with the keyframe images. Ctrl-C ends the run after the frame in progress
+(a second Ctrl-C interrupts at once): everything above is still written, and ``run.json`` says
+``"interrupted": true``. A live
 source (:class:`~ddso.datasets.live.LiveCamera`) is tracked until it ends or is interrupted, and
 ``run.json`` counts the frames it skipped.
 """
@@ -30,7 +31,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -190,8 +194,9 @@ def run_sequence(
     tracked = 0
     start = time.perf_counter()
     stream = iter(dataset) if live_source else None
+    stop = _StopOnCtrlC()
     try:
-        while n is None or tracked < n:
+        while (n is None or tracked < n) and not stop.requested:
             t0 = time.perf_counter()
             if stream is not None:
                 frame = next(stream, None)
@@ -222,12 +227,12 @@ def run_sequence(
                 bar.update(1)
                 bar.set_postfix_str(f"{result.status}, {tracker.stats()['keyframes']} kf, {1.0 / max(elapsed, 1e-6):.0f} fps", refresh=False)
     except KeyboardInterrupt:
-        # Ctrl-C ends the run; what was tracked is still written below. An interrupt during
-        # track() arrives after the core took the frame: keep its image, it may be a keyframe.
+        # Only where Ctrl-C could not be deferred (not the main thread): it may have hit between
+        # the core taking a frame and the bookkeeping above, so the tracker's count is the truth.
         interrupted = True
-        if keep_images is not None and tracker.frame_count > tracked:
-            keep_images.images[tracker.frame_count - 1] = frame.image
     finally:
+        stop.restore()
+        interrupted = interrupted or stop.requested
         if stream is not None:
             dataset.close()  # type: ignore[attr-defined]
         if bar is not None:
@@ -239,9 +244,12 @@ def run_sequence(
     # The mapping thread's last keyframes are part of the run.
     tracker.flush()
     if viewer is not None:
-        viewer.close()
+        try:
+            viewer.close()
+        except Exception as e:  # noqa: BLE001 - the view is optional, the run's outputs are not
+            warnings.warn(f"the viewer failed: {e}", RuntimeWarning, stacklevel=2)
     wall = time.perf_counter() - start
-    n = tracker.frame_count  # a Ctrl-C during track() interrupts after the core took the frame
+    n = tracker.frame_count
     if n == 0:
         raise InvalidInput("no frame was tracked" + (" (interrupted)" if interrupted else ""))
     trajectory = tracker.trajectory()
@@ -270,10 +278,12 @@ def run_sequence(
         "interrupted": interrupted,
     }
     if live_source:
+        delivered = int(getattr(dataset, "delivered", n))
         run["live"] = {
             "source": str(getattr(dataset, "source", "")),
-            "delivered": int(getattr(dataset, "delivered", n)),
-            "skipped": int(getattr(dataset, "skipped", 0)),
+            "delivered": n,
+            # Frames replaced before they were asked for, and any handed over but not tracked.
+            "skipped": int(getattr(dataset, "skipped", 0)) + max(delivered - n, 0),
             "rule": "the newest frame: frames the source replaced before the tracker asked for one are skipped",
         }
     metrics = None
@@ -297,12 +307,35 @@ def run_sequence(
     return RunSummary(tracker=tracker, trajectory=trajectory, run=run, metrics=metrics)
 
 
+class _StopOnCtrlC:
+    """Ctrl-C during a run asks it to stop after the frame in progress (a second one interrupts
+    at once): the frame is either tracked and logged or not read, never half-recorded."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+
 class _KeyframeImages:
     """The images of a live run's frames that are or may become keyframes: every frame flagged
-    as one, and the latest frames before a map exists (the initializer's first frame becomes the
-    first keyframe only when the map is made)."""
+    as one, the latest frames before a map exists (the initializer's first frame becomes the
+    first keyframe only when the map is made), and the latest tracked frames (with concurrent
+    mapping, a frame that asked while the mapper was busy becomes a keyframe only when the mapper
+    takes it, a few frames later)."""
 
-    #: Frames kept while initializing (the initializer restarts long before this).
+    #: Unflagged frames kept, newest first (the initializer restarts long before this).
     UNSETTLED = 300
 
     def __init__(self) -> None:
@@ -312,11 +345,9 @@ class _KeyframeImages:
         self._unsettled: OrderedDict[int, np.ndarray] = OrderedDict()
 
     def add(self, result: TrackResult, image: np.ndarray) -> None:
-        if result.is_keyframe:
-            self.images[result.index] = image
-        elif not result.tracked:
+        self.images[result.index] = image
+        if not result.is_keyframe:
             self._unsettled[result.index] = image
-            self.images[result.index] = image
             while len(self._unsettled) > self.UNSETTLED:
                 old, _ = self._unsettled.popitem(last=False)
                 self.images.pop(old, None)

@@ -38,9 +38,12 @@ trajectory line is re-logged every k-th frame only (k = frames / :attr:`RerunVie
 from __future__ import annotations
 
 import io
+import os
 import queue
+import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -127,6 +130,13 @@ class RerunView:
         if save is not None:
             Path(save).parent.mkdir(parents=True, exist_ok=True)
             self.recording.save(str(save))
+        if spawn and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            # The viewer would start, fail to open a window and leave the stream unconnected.
+            if save is None:
+                raise InvalidInput("the Rerun viewer needs a display (DISPLAY or WAYLAND_DISPLAY is not set): "
+                                   "record with save=FILE (ddso run --save-rrd FILE) and open it elsewhere")
+            warnings.warn("no display for the Rerun viewer: recording to the file only", RuntimeWarning, stacklevel=2)
+            spawn = False
         if spawn:
             self.recording.spawn(connect=save is None)
         self._halve = tracker.camera.width > self.MAX_IMAGE_WIDTH
@@ -193,14 +203,19 @@ class RerunView:
         return self._queued <= self.BUDGET_FRAMES or self._busy <= self.BUDGET * (time.perf_counter() - self._started)
 
     def close(self) -> None:
-        """Log what is queued, the final trajectory and map, and close the recording."""
+        """Log what is queued, the final trajectory and map, and close the recording. A viewer
+        that cannot be reached (``spawn=True`` on a machine without a display) is reported with
+        a warning, not an error: watching must not cost the run its results."""
         self._queue.put(None)
         self._thread.join()
-        if self._error is None:
-            self._log_trajectory(self.tracker.trajectory(), keyframes=True)
-            self._log_map(self.tracker.map_points(include_active=False))  # type: ignore[arg-type]
-        self.recording.flush()
-        self.recording.disconnect()
+        try:
+            if self._error is None:
+                self._log_trajectory(self.tracker.trajectory(), keyframes=True)
+                self._log_map(self.tracker.map_points(include_active=False))  # type: ignore[arg-type]
+            self.recording.flush()
+            self.recording.disconnect()
+        except Exception as e:  # noqa: BLE001 - rerun raises RuntimeError for unreachable viewers
+            warnings.warn(f"the Rerun view could not deliver the recording: {e}", RuntimeWarning, stacklevel=2)
         if self._error is not None:
             raise RuntimeError(f"the Rerun view failed: {self._error}") from self._error
 
