@@ -21,9 +21,8 @@ atomically:
 and on request a COLMAP model (``colmap=DIR``) and nerfstudio's ``transforms.json``
 (``nerfstudio=DIR``) with the keyframe images. Ctrl-C ends the run after the frame in progress
 (a second Ctrl-C interrupts at once): everything above is still written, and ``run.json`` says
-``"interrupted": true``. A live
-source (:class:`~ddso.datasets.live.LiveCamera`) is tracked until it ends or is interrupted, and
-``run.json`` counts the frames it skipped.
+``"interrupted": true``. A live source (:class:`~ddso.datasets.live.LiveCamera`) is tracked
+until it ends or is interrupted, and ``run.json`` counts the frames it skipped.
 """
 
 from __future__ import annotations
@@ -192,6 +191,7 @@ def run_sequence(
     read_seconds = 0.0
     interrupted = False
     tracked = 0
+    keyframes_flagged = 0  # for the progress bar: stats() would wait for the mapping thread
     start = time.perf_counter()
     stream = iter(dataset) if live_source else None
     stop = _StopOnCtrlC()
@@ -209,6 +209,7 @@ def run_sequence(
             result = tracker.track(frame.image, frame.timestamp, frame.exposure if exposures is not None else None)
             elapsed = time.perf_counter() - t1
             tracked += 1
+            keyframes_flagged += int(result.is_keyframe)
             if keep_images is not None:
                 keep_images.add(result, frame.image)
             if viewer is not None:
@@ -225,7 +226,7 @@ def run_sequence(
                 on_frame(result)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix_str(f"{result.status}, {tracker.stats()['keyframes']} kf, {1.0 / max(elapsed, 1e-6):.0f} fps", refresh=False)
+                bar.set_postfix_str(f"{result.status}, {keyframes_flagged} kf, {1.0 / max(elapsed, 1e-6):.0f} fps", refresh=False)
     except KeyboardInterrupt:
         # Only where Ctrl-C could not be deferred (not the main thread): it may have hit between
         # the core taking a frame and the bookkeeping above, so the tracker's count is the truth.
