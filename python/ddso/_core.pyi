@@ -277,6 +277,12 @@ class Settings:
     """Keep marginalized points as the map (point cloud)."""
     map_max_points: int
     """Most map points kept (0 = no limit); the oldest are dropped first."""
+    loop_closure: bool
+    """Recognize revisited places among the keyframes that left the window and correct the trajectory with a Sim(3) pose graph."""
+    loop_min_keyframe_gap: int
+    """A loop candidate must be at least this many keyframes older than the new keyframe."""
+    loop_min_inliers: int
+    """Geometric inliers (3D–3D matches reprojecting within 3 px in both keyframes) a loop needs."""
     threads: int
     """Worker threads for residual and Hessian accumulation (0 = one per core)."""
     concurrent_mapping: bool
@@ -401,5 +407,9 @@ class Odometry:
         ids of the other keyframes where the point was an inlier when it left the window, -1
         padded). ``include_map=False``: the window's active points only. ``wait=False``:
         ``None`` instead of waiting while the mapping thread works."""
+    def loops(self) -> tuple[list[dict[str, Any]], int]:
+        """Loops closed so far (dicts: ``query_frame``, ``candidate_frame``, ``query_keyframe``,
+        ``candidate_keyframe``, ``inliers``, ``photometric_ratio``, ``scale``, ``cost_before``,
+        ``cost_after``) and the number of refused candidates."""
     def stats(self) -> dict[str, Any]:
         """Counters and cumulative seconds per stage."""

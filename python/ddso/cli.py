@@ -457,6 +457,13 @@ def add_run_parser(subparsers: Any) -> None:
         "ddso.Settings.fields() for the list",
     )
     add_mapping_argument(p, "concurrent")
+    p.add_argument(
+        "--loops",
+        action="store_true",
+        help="loop closure: recognize places revisited after the window forgot them (binary descriptors of "
+        "each keyframe's map points, checked by a 3D-3D similarity and a photometric test) and correct the "
+        "trajectory, keyframes and point cloud with a Sim(3) pose graph; run.json lists the loops. Off by default",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_run)
 
@@ -510,6 +517,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         colmap=args.colmap,
         nerfstudio=args.nerfstudio,
         view=view_factory(args),
+        loops=args.loops,
     )
     run = summary.run
     print(
@@ -517,6 +525,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{run['initialized_at_frame']}, {run['lost_events']} tracking losses, {run['keyframes']} keyframes, "
         f"{run['fps']:.1f} frames/s"
         + (f", {run['live']['skipped']} live frames skipped" if "live" in run else "")
+        + (f", {len(run['loops'])} loops closed" if "loops" in run else "")
         + (" (interrupted)" if run["interrupted"] else "")
     )
     if summary.metrics is not None and "t_err" in summary.metrics:

@@ -138,6 +138,7 @@ def run_sequence(
     colmap: str | os.PathLike | None = None,
     nerfstudio: str | os.PathLike | None = None,
     view: Any = None,
+    loops: bool = False,
 ) -> RunSummary:
     """Track ``dataset`` and (with ``out``) write the outputs listed in the module docstring.
 
@@ -160,6 +161,8 @@ def run_sequence(
         nerfstudio: write nerfstudio's ``transforms.json`` with the keyframe images here.
         view: a factory ``view(tracker)`` of a viewer with ``log(result, image)`` and
             ``close()`` (e.g. :class:`ddso.viz.RerunView`), fed every frame.
+        loops: loop closure (see :class:`ddso.Tracker`); the loops closed are listed in
+            ``run.json`` → ``loops``.
     """
     if format not in ("tum", "kitti"):
         raise InvalidInput(f"format must be 'tum' or 'kitti', got {format!r}")
@@ -175,7 +178,8 @@ def run_sequence(
         out_dir.mkdir(parents=True, exist_ok=True)
     calibration = getattr(dataset, "photometric", None) if photometric else None
     exposures = getattr(dataset, "exposures", None) if photometric else None
-    tracker = Tracker(dataset.camera, prior=prior, settings=settings, photometric=calibration, mapping=mapping)
+    tracker = Tracker(dataset.camera, prior=prior, settings=settings, photometric=calibration, mapping=mapping,
+                      loop_closure=True if loops else None)
     live = _LiveTrajectory(out_dir / "trajectory.txt") if out_dir is not None else None
     log = open(out_dir / "log.txt", "w", encoding="utf-8") if out_dir is not None else None
     if log is not None:
@@ -278,6 +282,8 @@ def run_sequence(
         "format": format,
         "interrupted": interrupted,
     }
+    if tracker.settings.loop_closure:
+        run["loops"] = [{k: v for k, v in vars(c).items() if k != "relative_pose"} for c in tracker.loops()]
     if live_source:
         delivered = int(getattr(dataset, "delivered", n))
         run["live"] = {

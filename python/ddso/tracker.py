@@ -151,6 +151,31 @@ def _bind_prior(prior: Any, camera: Camera) -> Any:
     return for_camera(camera) if callable(for_camera) else prior
 
 
+@dataclass(frozen=True)
+class LoopClosure:
+    """A loop the tracker closed: keyframe ``query_keyframe`` (made from input frame
+    ``query_frame``) revisits the earlier ``candidate_keyframe`` (frame ``candidate_frame``).
+
+    ``inliers``: descriptor matches that agreed on the similarity between the two keyframes;
+    ``photometric_ratio``: the intensity residual after carrying the query's points into the
+    candidate, over the intensities' spread (small: the images agree); ``scale``: how much larger
+    the candidate's map is than the query's (the scale drift the loop undid);
+    ``cost_before`` / ``cost_after``: the pose graph's cost before and after the correction;
+    ``relative_pose``: the measured 4×4 similarity from the candidate's camera to the query's
+    (window units, before the correction)."""
+
+    query_frame: int
+    candidate_frame: int
+    query_keyframe: int
+    candidate_keyframe: int
+    inliers: int
+    photometric_ratio: float
+    scale: float
+    cost_before: float
+    cost_after: float
+    relative_pose: np.ndarray
+
+
 #: Below this brightest pixel (in 0..255 units) the first frames are taken as a units mistake.
 DIM_FRAME_MAX = 16.0
 #: How many first frames are checked for it.
@@ -180,6 +205,9 @@ class Tracker:
             mapper is busy, of several frames that ask to become keyframes only the newest does;
             :meth:`track` may return before a keyframe is optimized (``trajectory()`` reflects it
             once done; :meth:`flush` waits).
+        loop_closure: recognize revisited places among the keyframes that left the window and
+            correct the trajectory, the keyframes and the point cloud with a Sim(3) pose graph
+            (``settings.loop_closure``; off by default). :meth:`loops` lists the loops closed.
 
     Example::
 
@@ -195,7 +223,8 @@ class Tracker:
     """
 
     def __init__(self, camera: Camera, prior: PriorCallable | None = None, settings: Settings | Mapping[str, Any] | None = None,
-                 photometric: Any = None, intensity_scale: float | None = None, mapping: str | None = None) -> None:
+                 photometric: Any = None, intensity_scale: float | None = None, mapping: str | None = None,
+                 loop_closure: bool | None = None) -> None:
         if not isinstance(camera, Camera):
             raise CalibrationError(f"camera must be a ddso.Camera, got {type(camera).__name__}")
         self._prior = _bind_prior(prior, camera)
@@ -206,6 +235,11 @@ class Tracker:
                 raise InvalidInput(f"mapping must be one of {', '.join(MAPPING_MODES)}, got {mapping!r}")
             settings = Settings() if settings is None else settings.copy()
             settings.concurrent_mapping = mapping == "concurrent"
+        if loop_closure is not None:
+            if not isinstance(loop_closure, bool):
+                raise InvalidInput(f"loop_closure must be True or False, got {loop_closure!r}")
+            settings = Settings() if settings is None else settings.copy()
+            settings.loop_closure = loop_closure
         if intensity_scale is not None:
             try:
                 intensity_scale = float(intensity_scale)
@@ -398,6 +432,12 @@ class Tracker:
             k = self._odometry.keyframes()
         idx = np.asarray(k["frame_index"], dtype=np.int64)
         return Trajectory(np.asarray(k["timestamp"]), k["pose"], frame_indices=idx, is_keyframe=np.ones(len(idx), dtype=bool))
+
+    def loops(self) -> list[LoopClosure]:
+        """The loops closed so far (empty without ``loop_closure``), oldest first."""
+        with self._lock:
+            events, _ = self._odometry.loops()
+        return [LoopClosure(**e) for e in events]
 
     def point_cloud(self, include_active: bool = True) -> PointCloud:
         """The map: points marginalized from the window (and, with ``include_active``, the

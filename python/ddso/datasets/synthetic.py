@@ -1209,6 +1209,27 @@ def _room_trajectory(rng: np.random.Generator, region: np.ndarray, n: int, step:
     return rotations(k), centres
 
 
+def _orbit_trajectory(rng: np.random.Generator, region: np.ndarray, n: int, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """A camera circling the room: a circle of 60–75 % of the free ``region``'s smaller half-extent
+    (a circle turns the camera at a constant rate; an ellipse's ends would turn it fast), walked at
+    ``step`` metres per frame, looking outward at the walls and 30° ahead, with a small height,
+    pitch and roll wobble that repeats every lap. After one lap it sees its first views again
+    from nearly the same places (what loop closure needs)."""
+    a = b = float(region.min()) * rng.uniform(0.6, 0.75)
+    # Arc length of the ellipse, sampled finely; θ(s) by interpolation.
+    theta = np.linspace(0.0, 2 * np.pi, 4097)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(a * np.cos(theta)), np.diff(b * np.sin(theta))))])
+    lap = arc[-1]
+    s = np.arange(n) * step
+    th0 = rng.uniform(0, 2 * np.pi)
+    th = th0 + 2 * np.pi * np.floor(s / lap) + np.interp(s % lap, arc, theta)
+    centres = np.stack([a * np.cos(th), -1.5 + 0.08 * np.sin(2 * th + 0.4), b * np.sin(th)], 1)
+    yaw = np.pi / 2 - th - np.radians(30.0)
+    pitch = np.radians(-6.0) + np.radians(3.0) * np.sin(3 * th)
+    roll = np.radians(2.0) * np.sin(2 * th + 1.0)
+    return _rot_y(yaw) @ _rot_x(pitch) @ _rot_z(roll), centres
+
+
 def _rotation_angles(rot: np.ndarray) -> np.ndarray:
     """Angles (radians) of the relative rotations between consecutive rotation matrices."""
     rel = np.einsum("nji,njk->nik", rot[:-1], rot[1:])
@@ -1518,6 +1539,7 @@ def render_sequence(
     speed: float | None = None,
     rotation_speed: float | None = None,
     winding: bool = False,
+    orbit: bool = False,
     turn_angle_deg: float = 60.0,
     ramp_frames: int = 0,
     jitter_deg: float = 0.4,
@@ -1556,6 +1578,9 @@ def render_sequence(
         winding: driving only: the road makes a ``turn_angle_deg`` turn (left or right, by seed)
             starting 8–15 m ahead and further random turns every 60–140 m; otherwise it is
             nearly straight.
+        orbit: room only: the camera circles the room looking outward (ahead by 30°) instead of
+            wandering; after one lap (about 2π·1.5 m) it revisits its first views — the loop
+            closure benchmark's scene. ``rotation_speed`` is then ignored.
         ramp_frames: driving only: a gentle start — the car starts at a tenth of ``speed`` and
             reaches it after this many frames (0: full speed from the first frame).
         jitter_deg: driving only: RMS of the camera's pitch wobble (roll half, yaw 0.3×).
@@ -1644,7 +1669,10 @@ def render_sequence(
         rot_sc, centres = _driving_trajectory(path_rng, road, n_frames, step, fps, jitter_deg, ramp_frames)
     else:
         scene, region = _room_scene(scene_rng)
-        rot_sc, centres = _room_trajectory(path_rng, region, n_frames, step, fps, rotation_speed)
+        if orbit:
+            rot_sc, centres = _orbit_trajectory(path_rng, region, n_frames, step)
+        else:
+            rot_sc, centres = _room_trajectory(path_rng, region, n_frames, step, fps, rotation_speed)
 
     # World frame = first camera: T_w_ci = T_s_c0⁻¹ · T_s_ci.
     r0, c0 = rot_sc[0], centres[0]
@@ -1690,7 +1718,7 @@ def render_sequence(
     metadata = {
         "kind": kind, "seed": seed, "n_frames": n_frames, "width": width, "height": height,
         "fx": fx, "fy": fy, "cx": cx, "cy": cy, "fps": fps, "speed": speed, "step": step,
-        "rotation_speed": rotation_speed, "winding": winding, "turn_angle_deg": turn_angle_deg, "ramp_frames": int(ramp_frames),
+        "rotation_speed": rotation_speed, "winding": winding, "orbit": orbit, "turn_angle_deg": turn_angle_deg, "ramp_frames": int(ramp_frames),
         "jitter_deg": jitter_deg, "sky": sky, "exposure_drift": exposure_drift, "exposure_jumps": jumps,
         "vignetting": vignetting, "gamma": gamma, "noise_sigma": noise_sigma, "quantize": quantize, "blur_sigma": blur_sigma,
         "samples": samples, "anisotropy": anisotropy,

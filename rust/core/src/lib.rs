@@ -14,6 +14,7 @@ pub mod geometry;
 pub mod image;
 pub mod init;
 pub mod lens;
+pub mod loops;
 pub mod map;
 pub mod motion;
 pub mod normal_equations;

@@ -328,6 +328,15 @@ define_settings! {
     /// Most map points kept (0 = no limit); the oldest are dropped first.
     map_max_points: usize = 0,
 
+    // --- loop closure ---
+    /// Recognize revisited places among the keyframes that left the window and correct the
+    /// trajectory with a Sim(3) pose graph (see the `loops` module).
+    loop_closure: bool = false,
+    /// A loop candidate must be at least this many keyframes older than the new keyframe.
+    loop_min_keyframe_gap: usize = 20,
+    /// Geometric inliers (3D–3D matches reprojecting within 3 px in both keyframes) a loop needs.
+    loop_min_inliers: usize = 30,
+
     // --- parallelism / determinism ---
     /// Worker threads for residual and Hessian accumulation (0 = one per core).
     threads: usize = 0,
@@ -431,6 +440,12 @@ impl Settings {
             return Err(Error::input(format!(
                 "setting tracker_iterations must be 1..1000 per level, got {:?}",
                 self.tracker_iterations
+            )));
+        }
+        if self.loop_min_keyframe_gap == 0 || self.loop_min_inliers < 6 {
+            return Err(Error::input(format!(
+                "settings loop_min_keyframe_gap must be >= 1 and loop_min_inliers >= 6, got {} and {}",
+                self.loop_min_keyframe_gap, self.loop_min_inliers
             )));
         }
         if self.candidates_per_keyframe == 0 || self.candidates_per_keyframe > 100_000 {

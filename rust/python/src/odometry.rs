@@ -15,7 +15,7 @@ use nalgebra::Matrix4;
 use numpy::ndarray::{Array1, Array2, Array3};
 use numpy::IntoPyArray;
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyList};
 
 use crate::arrays::{image_from_py, matrix_from_py, matrix_to_py};
 use crate::camera::PyCamera;
@@ -239,6 +239,33 @@ impl PyOdometry {
         })
     }
 
+    /// Loops closed so far: ``(loops, refused)``, each loop a dict with ``query_frame`` and
+    /// ``candidate_frame`` (input frame indices of the keyframe that closed it and of the
+    /// earlier one it revisits), ``query_keyframe``, ``candidate_keyframe``, ``inliers``,
+    /// ``photometric_ratio``, ``scale`` and the pose graph's ``cost_before`` / ``cost_after``;
+    /// ``refused`` counts candidates that failed verification or the pose graph's check.
+    fn loops<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyList>, usize)> {
+        boundary(|| {
+            let (events, refused) = self.with(py, |o| Ok(o.loops()))?;
+            let out = PyList::empty(py);
+            for e in events {
+                let d = PyDict::new(py);
+                d.set_item("query_frame", e.query_frame)?;
+                d.set_item("candidate_frame", e.candidate_frame)?;
+                d.set_item("query_keyframe", e.query)?;
+                d.set_item("candidate_keyframe", e.candidate)?;
+                d.set_item("inliers", e.inliers)?;
+                d.set_item("photometric_ratio", e.photometric_ratio)?;
+                d.set_item("scale", e.scale)?;
+                d.set_item("relative_pose", matrix_to_py(py, &e.s_qc.matrix()))?;
+                d.set_item("cost_before", e.cost_before)?;
+                d.set_item("cost_after", e.cost_after)?;
+                out.append(d)?;
+            }
+            Ok((out, refused))
+        })
+    }
+
     /// The point cloud: ``(points (N, 3) float64 world coordinates, intensities (N,) float32)``;
     /// marginalized points, plus the window's active points with ``include_active``.
     #[pyo3(signature = (include_active = true))]
@@ -331,6 +358,7 @@ impl PyOdometry {
             s.set_item("optimization", t.optimization)?;
             s.set_item("marginalization", t.marginalization)?;
             s.set_item("keyframe_other", t.keyframe_other)?;
+            s.set_item("loop_closure", t.loop_closure)?;
             d.set_item("seconds", s)?;
             Ok(d)
         })

@@ -5,6 +5,7 @@
 //! (concurrent mapping, see [`super::mapping`]); either way it hands the tracking side a new
 //! [`TrackingReference`] after each keyframe.
 
+use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 use std::time::Instant;
 
@@ -13,7 +14,7 @@ use rayon::prelude::*;
 use crate::camera::PinholeCamera;
 #[cfg(test)]
 use crate::error::Error;
-use crate::geometry::Se3;
+use crate::geometry::{Se3, Sim3};
 use crate::image::Pyramid;
 use crate::map::{MapPoint, PointMap};
 use crate::points::{optimize_candidate, ActivationTarget, ImmaturePoint, TraceProjection, TraceSettings};
@@ -27,6 +28,7 @@ use crate::window::solve::{ConditioningScales, ReducedSolver, SolverChoice};
 use crate::window::{optimize, Keyframe, PointResidual, ResidualState, Window, WindowOptions, WindowPoint};
 
 use super::store::{PoseLink, TrajectoryStore};
+use crate::loops::{LoopCloser, Place};
 use super::StageTimings;
 
 /// Per-keyframe bookkeeping for the marginalization decision.
@@ -91,6 +93,11 @@ pub(crate) struct Mapper {
     /// The pixel selector's block size at the last keyframe: where the next search starts.
     selection_block: Option<usize>,
     pub timings: StageTimings,
+    /// Place recognition and loop correction (with `Settings::loop_closure`).
+    pub loops: Option<LoopCloser>,
+    /// Map points of keyframes still in the window (level-0 pixel, inverse depth), gathered as
+    /// they are marginalized, to describe the keyframe when it leaves.
+    loop_points: HashMap<usize, Vec<([f64; 2], f64)>>,
     /// Fault injection for the tests: the next tracking-reference build fails.
     #[cfg(test)]
     pub fail_next_reference: bool,
@@ -113,6 +120,8 @@ impl Mapper {
             min_activation_distance: 2.0,
             selection_block: None,
             timings: StageTimings::default(),
+            loops: settings.loop_closure.then(|| LoopCloser::new(settings.loop_min_keyframe_gap, settings.loop_min_inliers)),
+            loop_points: HashMap::new(),
             #[cfg(test)]
             fail_next_reference: false,
         }
@@ -169,6 +178,10 @@ impl Mapper {
             }
         }
         self.clear_segment();
+        // Loops are closed within a map; the next map continues in the latest correction.
+        if let Some(loops) = &mut self.loops {
+            loops.clear();
+        }
         self.segment += 1;
     }
 
@@ -176,6 +189,7 @@ impl Mapper {
     pub fn clear_segment(&mut self) {
         self.window = Self::empty_window(&self.settings, self.camera);
         self.candidates.clear();
+        self.loop_points.clear();
         self.segment_keyframes = 0;
     }
 
@@ -518,6 +532,11 @@ impl Mapper {
             .collect();
         let options = self.window_options();
         let gone = marginalize_points(&mut self.window, &marg, &options);
+        if self.loops.is_some() {
+            for p in &gone {
+                self.loop_points.entry(p.host).or_default().push(([p.patch.u, p.patch.v], p.idepth));
+            }
+        }
         if self.settings.keep_map {
             for p in &gone {
                 if let Some(kf) = self.window.keyframe(p.host) {
@@ -543,6 +562,21 @@ impl Mapper {
             }
             store.keyframe_poses[id]
         };
+        // Describe the keyframe while its image is at hand: its points that went to the map
+        // earlier and those that go now (the well-constrained ones).
+        let place = self.loops.as_ref().and_then(|_| {
+            let t = Instant::now();
+            let kf = self.window.keyframe(id)?;
+            let mut points = self.loop_points.remove(&id).unwrap_or_default();
+            let min_h = self.settings.map_min_idepth_hessian;
+            points.extend(self.window.points.iter().filter(|p| p.host == id && p.idepth_hessian >= min_h).map(|p| ([p.patch.u, p.patch.v], p.idepth)));
+            let place = Place::new(id, self.segment, &kf.pyramid, &points);
+            self.timings.loop_closure += t.elapsed().as_secs_f64();
+            if crate::diagnostics::enabled() {
+                eprintln!("place kf {id}: {} points, {} features, {:.2} ms", points.len(), place.features.len(), 1e3 * t.elapsed().as_secs_f64());
+            }
+            Some(place)
+        });
         let out = marginalize_keyframe(&mut self.window, id, &options, self.settings.map_min_idepth_hessian);
         if self.settings.keep_map {
             for p in &out.points {
@@ -550,6 +584,40 @@ impl Mapper {
             }
         }
         self.candidates.retain(|c| c.host != id);
+        if let Some(place) = place {
+            let t = Instant::now();
+            self.close_loop(place);
+            self.timings.loop_closure += t.elapsed().as_secs_f64();
+            if crate::diagnostics::enabled() {
+                eprintln!("close_loop kf {id}: {:.2} ms", 1e3 * t.elapsed().as_secs_f64());
+            }
+        }
+    }
+
+    /// Add a keyframe that left the window to the place database; when it revisits an earlier
+    /// one, solve the pose graph and store the corrections (see [`crate::loops`]).
+    fn close_loop(&mut self, place: Place) {
+        let Some(loops) = &mut self.loops else { return };
+        let Some(found) = loops.add(place, &self.camera) else { return };
+        let mut store = self.store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let mut ids: Vec<usize> = loops.database.places.iter().map(|p| p.keyframe).collect();
+        ids.sort_unstable();
+        let nodes: Vec<(usize, Se3, Sim3)> =
+            ids.iter().map(|&id| (id, store.keyframe_poses[id], store.keyframe_corrections[id])).collect();
+        let Ok(Some(corrections)) = loops.correct(found, &nodes) else { return };
+        if let Some(event) = loops.loops.last_mut() {
+            event.query_frame = store.keyframe_frames[event.query];
+            event.candidate_frame = store.keyframe_frames[event.candidate];
+        }
+        for (&id, w) in ids.iter().zip(&corrections) {
+            store.keyframe_corrections[id] = *w;
+        }
+        // The window's keyframes (and the ones to come) follow the keyframe that closed it.
+        let at_query = corrections[ids.binary_search(&found.query).expect("the query is a node")];
+        for kf in &self.window.keyframes {
+            store.keyframe_corrections[kf.id] = at_query;
+        }
+        store.current_correction = at_query;
     }
 
     /// New candidates on a keyframe (DSO's `makeNewTraces`).
@@ -713,18 +781,33 @@ impl Mapper {
     /// in [`Self::point_cloud`].
     pub fn points(&self, map: bool, active: bool) -> Vec<MapPoint> {
         let marginalized = if map { self.map.len() } else { 0 };
-        // Camera-to-world poses by keyframe id: the window's current ones, else the store's.
-        let host_to_world: Vec<Se3> = if marginalized > 0 {
+        // Camera-to-world poses by keyframe id: the window's current ones, else the store's; and
+        // the loop corrections (only when a loop was closed).
+        let (host_to_world, corrections): (Vec<Se3>, Vec<Sim3>) = {
             let store = self.store();
-            let mut poses: Vec<Se3> = store.keyframe_poses.iter().map(|t| t.inverse()).collect();
-            for kf in &self.window.keyframes {
-                if let Some(p) = poses.get_mut(kf.id) {
-                    *p = kf.pose.inverse();
+            let corrections = if store.keyframe_corrections.iter().any(|w| *w != Sim3::identity()) {
+                store.keyframe_corrections.clone()
+            } else {
+                Vec::new()
+            };
+            let poses = if marginalized > 0 {
+                let mut poses: Vec<Se3> = store.keyframe_poses.iter().map(|t| t.inverse()).collect();
+                for kf in &self.window.keyframes {
+                    if let Some(p) = poses.get_mut(kf.id) {
+                        *p = kf.pose.inverse();
+                    }
                 }
+                poses
+            } else {
+                Vec::new()
+            };
+            (poses, corrections)
+        };
+        let correct = |m: &mut MapPoint| {
+            if let Some(w) = corrections.get(m.keyframe) {
+                let p = w.transform(&m.position.into());
+                m.position = [p.x, p.y, p.z];
             }
-            poses
-        } else {
-            Vec::new()
         };
         let mut out: Vec<MapPoint> = self
             .map
@@ -735,13 +818,17 @@ impl Mapper {
                 if let Some(pose) = host_to_world.get(m.keyframe) {
                     m.place(pose, &self.camera);
                 }
+                correct(&mut m);
                 m
             })
             .collect();
         if active {
             for p in &self.window.points {
                 if let Some(kf) = self.window.keyframe(p.host) {
-                    out.extend(MapPoint::of_window_point(p, &kf.pose, &self.camera, self.segment));
+                    out.extend(MapPoint::of_window_point(p, &kf.pose, &self.camera, self.segment).map(|mut m| {
+                        correct(&mut m);
+                        m
+                    }));
                 }
             }
         }

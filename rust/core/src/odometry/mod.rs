@@ -112,6 +112,8 @@ pub struct StageTimings {
     pub optimization: f64,
     pub marginalization: f64,
     pub keyframe_other: f64,
+    /// Describing keyframes, finding and verifying loops, and the pose graph.
+    pub loop_closure: f64,
     pub frames: usize,
     pub keyframes: usize,
 }
@@ -128,6 +130,7 @@ impl StageTimings {
             optimization: self.optimization + o.optimization,
             marginalization: self.marginalization + o.marginalization,
             keyframe_other: self.keyframe_other + o.keyframe_other,
+            loop_closure: self.loop_closure + o.loop_closure,
             frames: self.frames + o.frames,
             keyframes: self.keyframes + o.keyframes,
         }
@@ -427,7 +430,7 @@ impl Odometry {
             index,
             status: rec.status,
             is_keyframe: rec.is_keyframe || queued_keyframe,
-            pose: store.frame_pose(rec).map(|t| t.inverse()),
+            pose: store.reported_pose(rec),
             rmse,
             hypothesis,
             tried,
@@ -827,6 +830,12 @@ impl Odometry {
     }
 
     /// Candidates (immature points) currently traced.
+    /// The loops closed so far (empty without `Settings::loop_closure`), and how many candidates
+    /// were refused.
+    pub fn loops(&self) -> (Vec<crate::loops::LoopEvent>, usize) {
+        self.mapping.read(|m| m.loops.as_ref().map(|l| (l.loops.clone(), l.refused)).unwrap_or_default())
+    }
+
     pub fn candidate_count(&self) -> usize {
         self.mapping.read(|m| m.candidates.len())
     }

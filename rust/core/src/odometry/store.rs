@@ -5,7 +5,8 @@
 //! readers of the trajectory, behind one `RwLock`: in concurrent mapping those are different
 //! threads.
 
-use crate::geometry::Se3;
+use crate::geometry::{Se3, Sim3};
+use crate::loops::corrected_camera_to_world;
 
 use super::{FrameStatus, KeyframeEntry, TrajectoryEntry};
 
@@ -38,6 +39,12 @@ pub(crate) struct TrajectoryStore {
     pub keyframe_poses: Vec<Se3>,
     /// The frame each keyframe was made from, by id.
     pub keyframe_frames: Vec<usize>,
+    /// Loop-closure correction of every keyframe, by id (identity without loops): the
+    /// similarity from the window's world frame to the corrected one that the keyframe and the
+    /// frames linked to it are reported in (see [`crate::loops`]).
+    pub keyframe_corrections: Vec<Sim3>,
+    /// The correction new keyframes get: the latest loop's, until the map segment ends.
+    pub current_correction: Sim3,
 }
 
 impl TrajectoryStore {
@@ -46,6 +53,7 @@ impl TrajectoryStore {
         let id = self.keyframe_poses.len();
         self.keyframe_poses.push(pose);
         self.keyframe_frames.push(frame_index);
+        self.keyframe_corrections.push(self.current_correction);
         id
     }
 
@@ -62,13 +70,27 @@ impl TrajectoryStore {
         self.frames.get(index).and_then(|r| self.frame_pose(r))
     }
 
+    /// Camera-to-world pose of a frame as reported: through its keyframe's loop correction.
+    pub fn reported_pose(&self, rec: &FrameRecord) -> Option<Se3> {
+        match rec.link {
+            PoseLink::None => None,
+            PoseLink::Keyframe { kf, .. } => {
+                let t_cw = self.frame_pose(rec)?;
+                Some(match self.keyframe_corrections.get(kf) {
+                    Some(w) if *w != Sim3::identity() => corrected_camera_to_world(&t_cw, w),
+                    _ => t_cw.inverse(),
+                })
+            }
+        }
+    }
+
     pub fn trajectory(&self) -> Vec<TrajectoryEntry> {
         self.frames
             .iter()
             .map(|r| TrajectoryEntry {
                 index: r.index,
                 timestamp: r.timestamp,
-                pose: self.frame_pose(r).map(|t| t.inverse()),
+                pose: self.reported_pose(r),
                 status: r.status,
                 is_keyframe: r.is_keyframe,
                 segment: r.segment,
@@ -84,7 +106,11 @@ impl TrajectoryStore {
             .enumerate()
             .filter_map(|(id, t)| {
                 let rec = &self.frames[self.keyframe_frames[id]];
-                rec.is_keyframe.then(|| KeyframeEntry { id, frame_index: rec.index, timestamp: rec.timestamp, pose: t.inverse() })
+                let pose = match self.keyframe_corrections.get(id) {
+                    Some(w) if *w != Sim3::identity() => corrected_camera_to_world(t, w),
+                    _ => t.inverse(),
+                };
+                rec.is_keyframe.then_some(KeyframeEntry { id, frame_index: rec.index, timestamp: rec.timestamp, pose })
             })
             .collect()
     }

@@ -1,0 +1,141 @@
+"""Loop closure: APE online and with loops, the loops found and the false ones, and what loop
+closure costs, on rendered rooms the camera circles (it revisits its first views after each
+lap) and on the shared real sequences (which have no revisit: every loop found there is false).
+
+    python benchmarks/bench_loops.py [--orbits 941 942] [--frames 300] [--shared] [--out DIR]
+
+Orbits (``render_sequence("room", orbit=True)``, 480×360, 2 cm per frame; seeds 941+ are
+reserved for this benchmark) are rendered once into ``--cache`` (default
+``~/.cache/ddso/bench_loops``). They are tracked twice: ``raw``, from the images as the camera
+gave them (vignetting and response not undone, as for most users' cameras: the map's scale
+drifts, which is what loop closure is for), and ``calibrated``, with the renderer's photometric
+calibration (DSO's best case: little drift is left to remove). Each sequence runs in
+sequential mapping (deterministic) without and with loop closure, and in concurrent mapping
+with both for the speed row.
+
+A loop is **false** when the ground truth says the two keyframes do not see the same place the
+way the loop claims: the measured relative rotation is off the true one by more than 5°, or the
+cameras are farther apart than 25 % of the sequence's path length. The table is printed and
+written to ``DIR/bench_loops.md`` (and ``.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def orbit(seed: int, frames: int, cache: Path):
+    from ddso.datasets import open_sequence
+    from ddso.datasets.synthetic import render_sequence
+
+    path = cache / f"orbit-{seed}-{frames}"
+    if not (path / "poses.txt").exists():
+        seq = render_sequence("room", orbit=True, n_frames=frames, width=480, height=360, seed=seed, speed=0.6, progress=True)
+        seq.write_kitti(path)
+    seq = open_sequence(path)
+    seq.name = f"orbit-{seed}"
+    return seq
+
+
+def false_loops(loops, groundtruth: np.ndarray, path_length: float) -> int:
+    bad = 0
+    for c in loops:
+        t = np.linalg.inv(groundtruth[c.query_frame]) @ groundtruth[c.candidate_frame]
+        s = c.relative_pose
+        r = s[:3, :3] / np.cbrt(np.linalg.det(s[:3, :3]))
+        angle = np.degrees(np.arccos(np.clip((np.trace(r.T @ t[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        if angle > 5.0 or np.linalg.norm(t[:3, 3]) > 0.25 * path_length:
+            bad += 1
+    return bad
+
+
+def run(seq, loops: bool, mapping: str, photometric: bool = True) -> dict:
+    from ddso import Tracker
+    from ddso.evaluation import ape
+
+    images = [f.image for f in seq]
+    stamps = [f.timestamp for f in seq]
+    calibration = getattr(seq, "photometric", None) if photometric else None
+    tracker = Tracker(seq.camera, photometric=calibration, mapping=mapping, loop_closure=loops)
+    start = time.perf_counter()
+    for image, stamp in zip(images, stamps):
+        tracker.track(image, stamp)
+    tracker.flush()
+    wall = time.perf_counter() - start
+    stats = tracker.stats()
+    gt = seq.groundtruth.poses
+    path_length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+    found = tracker.loops()
+    return {
+        "fps": len(images) / wall,
+        "ape": ape(tracker.trajectory(), seq.groundtruth)["rmse"],
+        "path": path_length,
+        "loops": len(found),
+        "false": false_loops(found, gt, path_length),
+        "refused": tracker._odometry.loops()[1],
+        "keyframes": stats["keyframes"],
+        "loop_ms_per_keyframe": 1000.0 * stats["seconds"]["loop_closure"] / max(stats["keyframes"], 1),
+        "lost": stats["lost_events"],
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--orbits", type=int, nargs="*", default=[941, 942], help="seeds of the rendered orbits")
+    p.add_argument("--frames", type=int, default=360, help="frames per orbit (1.5 to 2 laps)")
+    p.add_argument("--shared", action=argparse.BooleanOptionalAction, default=True,
+                   help="also the shared real sequences (../shared/data), when present")
+    p.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "ddso" / "bench_loops")
+    p.add_argument("--out", type=Path, default=Path("bench_out"))
+    args = p.parse_args()
+    from ddso.datasets import open_sequence
+
+    sequences = []
+    for s in args.orbits:
+        seq = orbit(s, args.frames, args.cache)
+        sequences += [(seq, False, f"{seq.name} raw"), (seq, True, f"{seq.name} calibrated")]
+    if args.shared:
+        for name in ("kitti00-0000-0159", "7scenes-redkitchen-0000-0499"):
+            if (SHARED / name).exists():
+                seq = open_sequence(SHARED / name)
+                sequences.append((seq, True, name))
+    rows = []
+    for seq, photometric, name in sequences:
+        online = run(seq, False, "sequential", photometric)
+        closed = run(seq, True, "sequential", photometric)
+        speed_off = run(seq, False, "concurrent", photometric)
+        speed_on = run(seq, True, "concurrent", photometric)
+        row = {"sequence": name, "frames": len(seq), "online": online, "loops": closed,
+               "concurrent_fps": [speed_off["fps"], speed_on["fps"]], "concurrent_loops": speed_on["loops"],
+               "concurrent_false": speed_on["false"], "concurrent_ape": [speed_off["ape"], speed_on["ape"]]}
+        rows.append(row)
+        print(json.dumps(row, default=float))
+    lines = [
+        "| sequence | frames | APE online | APE with loops | ratio | loops (false) | refused | loop ms / keyframe | "
+        "concurrent fps off / on | concurrent APE off / on, loops (false) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        o, c = r["online"], r["loops"]
+        lines.append(
+            f"| {r['sequence']} | {r['frames']} | {o['ape']:.4f} | {c['ape']:.4f} | {c['ape'] / o['ape']:.2f} | "
+            f"{c['loops']} ({c['false']}) | {c['refused']} | {c['loop_ms_per_keyframe']:.1f} | "
+            f"{r['concurrent_fps'][0]:.1f} / {r['concurrent_fps'][1]:.1f} | "
+            f"{r['concurrent_ape'][0]:.4f} / {r['concurrent_ape'][1]:.4f}, {r['concurrent_loops']} ({r['concurrent_false']}) |"
+        )
+    table = "\n".join(lines)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_loops.md").write_text(table + "\n", encoding="utf-8")
+    (args.out / "bench_loops.json").write_text(json.dumps(rows, indent=2, default=float), encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
