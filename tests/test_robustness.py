@@ -295,6 +295,7 @@ def _entry_points() -> dict[str, object]:
         "Odometry.point_cloud": lambda: odo.point_cloud(),
         "Odometry.map_points": lambda: odo.map_points(wait=False),
         "Odometry.stats": lambda: odo.stats(),
+        "Odometry.loops": lambda: odo.loops(),
         **{name: (lambda f=getattr(core, name), v=v: f(v)) for name, v in {
             "so3_exp": np.zeros(3), "so3_log": np.eye(3), "se3_exp": np.zeros(6), "se3_log": eye, "se3_adjoint": eye,
             "sim3_exp": np.zeros(7), "sim3_log": eye, "sim3_adjoint": eye}.items()},
