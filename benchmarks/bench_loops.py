@@ -1,8 +1,9 @@
-"""Loop closure: APE online and with loops, the loops found and the false ones, and what loop
-closure costs, on rendered rooms the camera circles (it revisits its first views after each
+"""Loop closure and the global refinement: APE online, with loops and refined (offline global
+photometric bundle adjustment, ``Tracker.refine``, after the online run and after the run with
+loops), the loops found and the false ones, and what each costs, on rendered rooms the camera circles (it revisits its first views after each
 lap) and on the shared real sequences (which have no revisit: every loop found there is false).
 
-    python benchmarks/bench_loops.py [--orbits 941 942] [--frames 300] [--shared] [--out DIR]
+    python benchmarks/bench_loops.py [--orbits 941 942] [--frames 300] [--shared] [--no-speed] [--out DIR]
 
 Orbits (``render_sequence("room", orbit=True)``, 480×360, 2 cm per frame; seeds 941+ are
 reserved for this benchmark) are rendered once into ``--cache`` (default
@@ -10,8 +11,9 @@ reserved for this benchmark) are rendered once into ``--cache`` (default
 gave them (vignetting and response not undone, as for most users' cameras: the map's scale
 drifts, which is what loop closure is for), and ``calibrated``, with the renderer's photometric
 calibration (DSO's best case: little drift is left to remove). Each sequence runs in
-sequential mapping (deterministic) without and with loop closure, and in concurrent mapping
-with both for the speed row.
+sequential mapping (deterministic) without and with loop closure, each followed by the
+refinement (whose photometric energy before / after is reported), and in concurrent mapping with
+both for the speed row (``--no-speed`` skips it).
 
 A loop is **false** when the ground truth says the two keyframes do not see the same place the
 way the loop claims: the measured relative rotation is off the true one by more than 5°, or the
@@ -56,14 +58,14 @@ def false_loops(loops, groundtruth: np.ndarray, path_length: float) -> int:
     return bad
 
 
-def run(seq, loops: bool, mapping: str, photometric: bool = True) -> dict:
+def run(seq, loops: bool, mapping: str, photometric: bool = True, refine: bool = False) -> dict:
     from ddso import Tracker
     from ddso.evaluation import ape
 
     images = [f.image for f in seq]
     stamps = [f.timestamp for f in seq]
     calibration = getattr(seq, "photometric", None) if photometric else None
-    tracker = Tracker(seq.camera, photometric=calibration, mapping=mapping, loop_closure=loops)
+    tracker = Tracker(seq.camera, photometric=calibration, mapping=mapping, loop_closure=loops, refinement=refine)
     start = time.perf_counter()
     for image, stamp in zip(images, stamps):
         tracker.track(image, stamp)
@@ -73,7 +75,13 @@ def run(seq, loops: bool, mapping: str, photometric: bool = True) -> dict:
     gt = seq.groundtruth.poses
     path_length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
     found = tracker.loops()
+    refined = {}
+    if refine:
+        r = tracker.refine(iterations=30)
+        refined = {"refined_ape": ape(r.trajectory, seq.groundtruth)["rmse"], "refine_seconds": r.seconds,
+                   "refine_iterations": r.iterations, "energy": [r.initial_energy, r.final_energy]}
     return {
+        **refined,
         "fps": len(images) / wall,
         "ape": ape(tracker.trajectory(), seq.groundtruth)["rmse"],
         "path": path_length,
@@ -92,6 +100,8 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=360, help="frames per orbit (1.5 to 2 laps)")
     p.add_argument("--shared", action=argparse.BooleanOptionalAction, default=True,
                    help="also the shared real sequences (../shared/data), when present")
+    p.add_argument("--speed", action=argparse.BooleanOptionalAction, default=True,
+                   help="also the concurrent runs of the speed columns")
     p.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "ddso" / "bench_loops")
     p.add_argument("--out", type=Path, default=Path("bench_out"))
     args = p.parse_args()
@@ -108,27 +118,33 @@ def main() -> None:
                 sequences.append((seq, True, name))
     rows = []
     for seq, photometric, name in sequences:
-        online = run(seq, False, "sequential", photometric)
-        closed = run(seq, True, "sequential", photometric)
-        speed_off = run(seq, False, "concurrent", photometric)
-        speed_on = run(seq, True, "concurrent", photometric)
-        row = {"sequence": name, "frames": len(seq), "online": online, "loops": closed,
-               "concurrent_fps": [speed_off["fps"], speed_on["fps"]], "concurrent_loops": speed_on["loops"],
-               "concurrent_false": speed_on["false"], "concurrent_ape": [speed_off["ape"], speed_on["ape"]]}
+        online = run(seq, False, "sequential", photometric, refine=True)
+        closed = run(seq, True, "sequential", photometric, refine=True)
+        row = {"sequence": name, "frames": len(seq), "online": online, "loops": closed}
+        if args.speed:
+            speed_off = run(seq, False, "concurrent", photometric)
+            speed_on = run(seq, True, "concurrent", photometric)
+            row.update({"concurrent_fps": [speed_off["fps"], speed_on["fps"]], "concurrent_loops": speed_on["loops"],
+                        "concurrent_false": speed_on["false"], "concurrent_ape": [speed_off["ape"], speed_on["ape"]]})
         rows.append(row)
         print(json.dumps(row, default=float))
     lines = [
-        "| sequence | frames | APE online | APE with loops | ratio | loops (false) | refused | loop ms / keyframe | "
-        "concurrent fps off / on | concurrent APE off / on, loops (false) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| sequence | frames | APE online | APE with loops | ratio | refined (energy ratio) | refined after loops (energy ratio) | "
+        "loops (false) | refused | loop ms / keyframe | refinement s | concurrent fps off / on | "
+        "concurrent APE off / on, loops (false) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         o, c = r["online"], r["loops"]
+        speed = (f"{r['concurrent_fps'][0]:.1f} / {r['concurrent_fps'][1]:.1f} | "
+                 f"{r['concurrent_ape'][0]:.4f} / {r['concurrent_ape'][1]:.4f}, {r['concurrent_loops']} ({r['concurrent_false']})"
+                 if "concurrent_fps" in r else "- | -")
         lines.append(
             f"| {r['sequence']} | {r['frames']} | {o['ape']:.4f} | {c['ape']:.4f} | {c['ape'] / o['ape']:.2f} | "
+            f"{o['refined_ape']:.4f} ({o['energy'][1] / o['energy'][0]:.2f}) | "
+            f"{c['refined_ape']:.4f} ({c['energy'][1] / c['energy'][0]:.2f}) | "
             f"{c['loops']} ({c['false']}) | {c['refused']} | {c['loop_ms_per_keyframe']:.1f} | "
-            f"{r['concurrent_fps'][0]:.1f} / {r['concurrent_fps'][1]:.1f} | "
-            f"{r['concurrent_ape'][0]:.4f} / {r['concurrent_ape'][1]:.4f}, {r['concurrent_loops']} ({r['concurrent_false']}) |"
+            f"{o['refine_seconds']:.1f} / {c['refine_seconds']:.1f} | {speed} |"
         )
     table = "\n".join(lines)
     print(table)

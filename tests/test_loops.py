@@ -1,5 +1,5 @@
 """Loop closure (Tracker(loop_closure=True), ddso run --loops): the loops found on a rendered
-room orbit are true and remove the drift; none is found where there is no revisit; bad
+room orbit are true and remove the drift, and the global refinement after them lowers it further; none is found where there is no revisit; bad
 options are named errors."""
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ def _orbit():
     return rendered(**ORBIT)
 
 
-def _track(seq, loops: bool) -> Tracker:
+def _track(seq, loops: bool, refinement: bool = False) -> Tracker:
     # The raw images (vignetting not undone): the map's scale drifts around the room, the
     # drift a loop must remove.
-    tracker = Tracker(seq.camera, loop_closure=loops)
+    tracker = Tracker(seq.camera, loop_closure=loops, refinement=refinement)
     for frame in seq:
         tracker.track(frame.image, frame.timestamp)
     tracker.flush()
@@ -43,7 +43,7 @@ def _rotation_error_deg(loop, poses: np.ndarray) -> float:
 def test_loops_on_an_orbit_are_true_and_remove_the_drift() -> None:
     seq = _orbit()
     online = _track(seq, False)
-    closed = _track(seq, True)
+    closed = _track(seq, True, refinement=True)
     assert online.loops() == []
     loops = closed.loops()
     assert len(loops) >= 3, loops
@@ -59,6 +59,12 @@ def test_loops_on_an_orbit_are_true_and_remove_the_drift() -> None:
     # positions (from the renderer's depth at each point's host pixel), its points are closer
     # to the truth than online ones.
     assert _map_error(closed, seq) < _map_error(online, seq)
+    # The global refinement after the loops (points are offered the keyframes across each
+    # loop): lower photometric energy and a trajectory at least as good (measured 0.0133 ->
+    # 0.0094).
+    refined = closed.refine()
+    assert refined.final_energy < 0.8 * refined.initial_energy
+    assert ape(refined.trajectory, seq.groundtruth)["rmse"] <= after, (after, ape(refined.trajectory, seq.groundtruth))
 
 
 def _map_error(tracker: Tracker, seq) -> float:

@@ -248,6 +248,8 @@ def _entry_points() -> dict[str, object]:
     pts = np.array([[40.0, 30.0, 0.5], [80.0, 60.0, 0.4]])
     ft.set_reference(img, pts)
     odo = core.Odometry(cam)
+    refinable = core.Odometry(cam, core.Settings(keep_keyframe_images=True))
+    refinement = refinable.refinement()
     odo.track(img, 0.0)
     eye = np.eye(4)
     return {
@@ -296,6 +298,15 @@ def _entry_points() -> dict[str, object]:
         "Odometry.map_points": lambda: odo.map_points(wait=False),
         "Odometry.stats": lambda: odo.stats(),
         "Odometry.loops": lambda: odo.loops(),
+        "Odometry.refinement": lambda: refinable.refinement(),
+        # Made only by Odometry.refinement (no constructor of its own).
+        "Refinement": lambda: refinable.refinement(),
+        "Refinement.size": lambda: refinement.size,
+        "Refinement.step": lambda: refinement.step(),
+        "Refinement.trajectory": lambda: refinement.trajectory(),
+        "Refinement.keyframes": lambda: refinement.keyframes(),
+        "Refinement.point_cloud": lambda: refinement.point_cloud(),
+        "Refinement.finish": lambda: refinement.finish(),
         **{name: (lambda f=getattr(core, name), v=v: f(v)) for name, v in {
             "so3_exp": np.zeros(3), "so3_log": np.eye(3), "se3_exp": np.zeros(6), "se3_log": eye, "se3_adjoint": eye,
             "sim3_exp": np.zeros(7), "sim3_log": eye, "sim3_adjoint": eye}.items()},

@@ -283,6 +283,10 @@ class Settings:
     """A loop candidate must be at least this many keyframes older than the new keyframe."""
     loop_min_inliers: int
     """Geometric inliers (3D–3D matches reprojecting within 3 px in both keyframes) a loop needs."""
+    keep_keyframe_images: bool
+    """Keep each keyframe's level-0 image (2 bytes per pixel) for the offline global refinement."""
+    refinement_reassociation_span: int
+    """The refinement offers each point the keyframes within this many of its host as new observations (0: off)."""
     threads: int
     """Worker threads for residual and Hessian accumulation (0 = one per core)."""
     concurrent_mapping: bool
@@ -411,5 +415,29 @@ class Odometry:
         """Loops closed so far (dicts: ``query_frame``, ``candidate_frame``, ``query_keyframe``,
         ``candidate_keyframe``, ``inliers``, ``photometric_ratio``, ``scale``, ``cost_before``,
         ``cost_after``) and the number of refused candidates."""
+    def refinement(self) -> Refinement:
+        """The offline global refinement over every keyframe so far and the map's points (waits
+        for the mapping thread); needs ``keep_keyframe_images`` from the start of the run."""
     def stats(self) -> dict[str, Any]:
         """Counters and cumulative seconds per stage."""
+
+class Refinement:
+    """A photometric bundle adjustment over every keyframe of a run and its map's points, made
+    by :meth:`Odometry.refinement`: :meth:`step` until ``done``, then :meth:`finish`."""
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(keyframes, points)`` in the problem."""
+    def step(self) -> dict[str, Any]:
+        """One Levenberg-Marquardt iteration: ``iteration``, ``energy_before``, ``energy_after``,
+        ``accepted``, ``done``."""
+    def finish(self) -> dict[str, Any]:
+        """End it (a segment whose photometric energy would rise is put back): ``iterations``,
+        ``segments``, ``keyframes``, ``points``, ``residuals``, ``rejected_residuals``,
+        ``initial_photometric_energy``, ``final_photometric_energy``, ``reverted_segments``."""
+    def trajectory(self) -> dict[str, Any]:
+        """Every frame with its keyframe refined, as :meth:`Odometry.trajectory`."""
+    def keyframes(self) -> dict[str, Any]:
+        """``id`` (K,) and ``pose`` (K, 4, 4 camera-to-world) of the refined keyframes."""
+    def point_cloud(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]:
+        """Refined world points (N, 3) and intensities (N,)."""

@@ -464,6 +464,14 @@ def add_run_parser(subparsers: Any) -> None:
         "each keyframe's map points, checked by a 3D-3D similarity and a photometric test) and correct the "
         "trajectory, keyframes and point cloud with a Sim(3) pose graph; run.json lists the loops. Off by default",
     )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="after the run, a global photometric bundle adjustment over every keyframe and the map's points "
+        "(sparse reduced camera system); writes trajectory_refined.txt, keyframes_refined.txt and "
+        "points_refined.ply beside the online outputs, the energy per iteration in run.json. Keeps each "
+        "keyframe's image during the run (2 bytes per pixel)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_run)
 
@@ -518,6 +526,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         nerfstudio=args.nerfstudio,
         view=view_factory(args),
         loops=args.loops,
+        refine=args.refine,
     )
     run = summary.run
     print(
@@ -532,6 +541,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         m = summary.metrics
         t_err = "-" if m.get("t_err") is None else f"{m['t_err']:.3f} %"
         print(f"t_err {t_err}, APE rmse {m['ape']['rmse']:.4g} (Sim(3) aligned)")
+        r = m.get("refined")
+        if r is not None and "ape" in r:
+            print(f"refined: t_err {'-' if r.get('t_err') is None else format(r['t_err'], '.3f') + ' %'}, "
+                  f"APE rmse {r['ape']['rmse']:.4g}")
+    if "refinement" in run:
+        ref = run["refinement"]
+        print(f"refinement: {ref['iterations']} iterations over {ref['keyframes']} keyframes and {ref['points']} points "
+              f"in {ref['seconds']:.1f} s, photometric energy {ref['initial_photometric_energy']:.4g} -> "
+              f"{ref['final_photometric_energy']:.4g}")
     print(f"outputs in {args.out}")
     return 0
 

@@ -18,6 +18,11 @@ atomically:
 ``log.txt``               one line per frame: index, timestamp, status, keyframe flag, RMSE
 ========================  ========================================================================
 
+With ``refine=True`` also ``trajectory_refined.txt``, ``keyframes_refined.txt`` and
+``points_refined.ply`` after the offline global refinement (:meth:`ddso.Tracker.refine`);
+``run.json`` → ``refinement`` has its energy per iteration and ``metrics.json`` → ``refined`` its
+errors.
+
 and on request a COLMAP model (``colmap=DIR``) and nerfstudio's ``transforms.json``
 (``nerfstudio=DIR``) with the keyframe images. Ctrl-C ends the run after the frame in progress
 (a second Ctrl-C interrupts at once): everything above is still written, and ``run.json`` says
@@ -42,7 +47,7 @@ import numpy as np
 
 from ddso.datasets.base import Dataset
 from ddso.errors import InvalidInput
-from ddso.io import atomic_write, quaternion_from_rotation, save_trajectory
+from ddso.io import atomic_write, quaternion_from_rotation, save_ply, save_trajectory
 from ddso.tracker import Tracker, TrackResult
 from ddso.trajectory import Trajectory
 
@@ -139,6 +144,7 @@ def run_sequence(
     nerfstudio: str | os.PathLike | None = None,
     view: Any = None,
     loops: bool = False,
+    refine: bool = False,
 ) -> RunSummary:
     """Track ``dataset`` and (with ``out``) write the outputs listed in the module docstring.
 
@@ -163,6 +169,8 @@ def run_sequence(
             ``close()`` (e.g. :class:`ddso.viz.RerunView`), fed every frame.
         loops: loop closure (see :class:`ddso.Tracker`); the loops closed are listed in
             ``run.json`` → ``loops``.
+        refine: after the run, the offline global refinement (:meth:`ddso.Tracker.refine`);
+            its outputs are written beside the online ones.
     """
     if format not in ("tum", "kitti"):
         raise InvalidInput(f"format must be 'tum' or 'kitti', got {format!r}")
@@ -179,7 +187,7 @@ def run_sequence(
     calibration = getattr(dataset, "photometric", None) if photometric else None
     exposures = getattr(dataset, "exposures", None) if photometric else None
     tracker = Tracker(dataset.camera, prior=prior, settings=settings, photometric=calibration, mapping=mapping,
-                      loop_closure=True if loops else None)
+                      loop_closure=True if loops else None, refinement=True if refine else None)
     live = _LiveTrajectory(out_dir / "trajectory.txt") if out_dir is not None else None
     log = open(out_dir / "log.txt", "w", encoding="utf-8") if out_dir is not None else None
     if log is not None:
@@ -293,14 +301,34 @@ def run_sequence(
             "skipped": int(getattr(dataset, "skipped", 0)) + max(delivered - n, 0),
             "rule": "the newest frame: frames the source replaced before the tracker asked for one are skipped",
         }
+    refined = tracker.refine(progress=progress) if refine else None
+    if refined is not None:
+        run["refinement"] = {
+            "seconds": refined.seconds,
+            "iterations": refined.iterations,
+            "keyframes": refined.keyframe_count,
+            "points": refined.point_count,
+            "residuals": refined.residuals,
+            "rejected_residuals": refined.rejected_residuals,
+            "initial_photometric_energy": refined.initial_energy,
+            "final_photometric_energy": refined.final_energy,
+            "reverted_segments": refined.reverted_segments,
+            "energy_per_iteration": [list(e) for e in refined.energies],
+        }
     metrics = None
     gt = getattr(dataset, "groundtruth", None)
     if evaluate and gt is not None:
         metrics = _evaluate(trajectory, gt.subset(np.arange(n)), run)
+        if refined is not None:
+            metrics["refined"] = _evaluate(refined.trajectory, gt.subset(np.arange(n)), run)
     if out_dir is not None:
         save_trajectory(trajectory, out_dir / "trajectory.txt", format=format)
         save_trajectory(tracker.keyframes(), out_dir / "keyframes.txt", format="tum")
         tracker.save_point_cloud(str(out_dir / "points.ply"))
+        if refined is not None:
+            save_trajectory(refined.trajectory, out_dir / "trajectory_refined.txt", format=format)
+            save_trajectory(refined.keyframes, out_dir / "keyframes_refined.txt", format="tum")
+            save_ply(str(out_dir / "points_refined.ply"), refined.point_cloud.points, intensities=refined.point_cloud.intensities)
         write_json(out_dir / "run.json", run)
         if metrics is not None:
             write_json(out_dir / "metrics.json", metrics)

@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ddso._core import ROTATION_TOLERANCE, Camera, Odometry, Settings
-from ddso.errors import CalibrationError, IntensityWarning, InvalidInput
+from ddso.errors import CalibrationError, IntensityWarning, InvalidInput, TrackerStateError
 from ddso.export.images import ImageSource
 from ddso.io import PointCloud, save_ply
 from ddso.trajectory import Trajectory
@@ -176,6 +176,31 @@ class LoopClosure:
     relative_pose: np.ndarray
 
 
+@dataclass(frozen=True)
+class RefinedMap:
+    """The result of :meth:`Tracker.refine`: the trajectory, keyframes and point cloud after
+    the global photometric bundle adjustment, and how it went.
+
+    ``energies``: per iteration the total energy (photometric and frame priors) before and
+    after it; ``initial_energy`` / ``final_energy``: the photometric energy over the same
+    residuals at the start and the end (the refinement never raises it: a map segment whose
+    energy would rise is left as it was, counted in ``reverted_segments``)."""
+
+    trajectory: Trajectory
+    keyframes: Trajectory
+    point_cloud: PointCloud
+    energies: list[tuple[float, float]]
+    initial_energy: float
+    final_energy: float
+    iterations: int
+    keyframe_count: int
+    point_count: int
+    residuals: int
+    rejected_residuals: int
+    reverted_segments: int
+    seconds: float
+
+
 #: Below this brightest pixel (in 0..255 units) the first frames are taken as a units mistake.
 DIM_FRAME_MAX = 16.0
 #: How many first frames are checked for it.
@@ -208,6 +233,9 @@ class Tracker:
         loop_closure: recognize revisited places among the keyframes that left the window and
             correct the trajectory, the keyframes and the point cloud with a Sim(3) pose graph
             (``settings.loop_closure``; off by default). :meth:`loops` lists the loops closed.
+        refinement: keep what :meth:`refine` needs, each keyframe's image at 2 bytes per pixel
+            (``settings.keep_keyframe_images``; off by default: 0.9 MB per keyframe at KITTI
+            size).
 
     Example::
 
@@ -224,7 +252,7 @@ class Tracker:
 
     def __init__(self, camera: Camera, prior: PriorCallable | None = None, settings: Settings | Mapping[str, Any] | None = None,
                  photometric: Any = None, intensity_scale: float | None = None, mapping: str | None = None,
-                 loop_closure: bool | None = None) -> None:
+                 loop_closure: bool | None = None, refinement: bool | None = None) -> None:
         if not isinstance(camera, Camera):
             raise CalibrationError(f"camera must be a ddso.Camera, got {type(camera).__name__}")
         self._prior = _bind_prior(prior, camera)
@@ -240,6 +268,11 @@ class Tracker:
                 raise InvalidInput(f"loop_closure must be True or False, got {loop_closure!r}")
             settings = Settings() if settings is None else settings.copy()
             settings.loop_closure = loop_closure
+        if refinement is not None:
+            if not isinstance(refinement, bool):
+                raise InvalidInput(f"refinement must be True or False, got {refinement!r}")
+            settings = Settings() if settings is None else settings.copy()
+            settings.keep_keyframe_images = refinement
         if intensity_scale is not None:
             try:
                 intensity_scale = float(intensity_scale)
@@ -438,6 +471,74 @@ class Tracker:
         with self._lock:
             events, _ = self._odometry.loops()
         return [LoopClosure(**e) for e in events]
+
+    def refine(self, iterations: int = 20, progress: bool = False) -> RefinedMap:
+        """Offline global refinement: a photometric bundle adjustment over every keyframe of the
+        run and the points its map kept (the window's residuals and Jacobians; the reduced
+        camera system solved with a sparse Cholesky), after the run (it waits for the mapping
+        thread). Needs ``Tracker(..., refinement=True)`` from the start. The online estimates
+        stay as they are; the refined ones are returned.
+
+        Args:
+            iterations: at most this many Levenberg-Marquardt iterations (fewer when converged).
+            progress: show a progress bar with the energy per iteration.
+        """
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+            raise InvalidInput(f"iterations must be a positive integer, got {iterations!r}")
+        if not self.settings.keep_keyframe_images:
+            raise TrackerStateError("refine() needs the keyframes' images: construct the tracker with "
+                                    "Tracker(..., refinement=True) (settings.keep_keyframe_images) before the run")
+        start = time.perf_counter()
+        with self._lock:
+            problem = self._odometry.refinement()
+            known = self._odometry.keyframes()
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            keyframes, points = problem.size
+            bar = tqdm(total=iterations, desc=f"refining {keyframes} keyframes, {points} points", unit="it", dynamic_ncols=True)
+        energies: list[tuple[float, float]] = []
+        try:
+            for _ in range(iterations):
+                it = problem.step()
+                energies.append((float(it["energy_before"]), float(it["energy_after"])))
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"energy {it['energy_after']:.6g}", refresh=False)
+                if it["done"]:
+                    break
+        finally:
+            if bar is not None:
+                bar.close()
+        summary = problem.finish()
+        t = problem.trajectory()
+        trajectory = Trajectory(
+            t["timestamp"], t["pose"], frame_indices=t["index"], segments=t["segment"],
+            status=np.array(t["status"], dtype=object), is_keyframe=t["is_keyframe"],
+        )
+        k = problem.keyframes()
+        frame_of = dict(zip(known["id"].tolist(), known["frame_index"].tolist()))
+        kf_frames = np.array([frame_of[i] for i in k["id"].tolist()], dtype=np.int64)
+        stamps = np.asarray(t["timestamp"])[kf_frames] if len(kf_frames) else np.zeros(0)
+        keyframes_t = Trajectory(stamps, k["pose"], frame_indices=kf_frames, is_keyframe=np.ones(len(kf_frames), dtype=bool))
+        pts, inten = problem.point_cloud()
+        cloud = PointCloud(points=np.asarray(pts), intensities=np.clip(np.rint(inten), 0, 255).astype(np.uint8))
+        return RefinedMap(
+            trajectory=trajectory,
+            keyframes=keyframes_t,
+            point_cloud=cloud,
+            energies=energies,
+            initial_energy=float(summary["initial_photometric_energy"]),
+            final_energy=float(summary["final_photometric_energy"]),
+            iterations=int(summary["iterations"]),
+            keyframe_count=int(summary["keyframes"]),
+            point_count=int(summary["points"]),
+            residuals=int(summary["residuals"]),
+            rejected_residuals=int(summary["rejected_residuals"]),
+            reverted_segments=int(summary["reverted_segments"]),
+            seconds=time.perf_counter() - start,
+        )
 
     def point_cloud(self, include_active: bool = True) -> PointCloud:
         """The map: points marginalized from the window (and, with ``include_active``, the

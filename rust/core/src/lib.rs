@@ -22,6 +22,7 @@ pub mod odometry;
 pub mod photometric;
 pub mod points;
 pub mod prior;
+pub mod refine;
 pub mod residual;
 pub mod select;
 pub mod settings;

@@ -337,6 +337,15 @@ define_settings! {
     /// Geometric inliers (3D–3D matches reprojecting within 3 px in both keyframes) a loop needs.
     loop_min_inliers: usize = 30,
 
+    // --- global refinement ---
+    /// Keep each keyframe's level-0 image (2 bytes per pixel: 0.9 MB at KITTI size) when it
+    /// leaves the window, for the offline global refinement (`Odometry::refinement`).
+    keep_keyframe_images: bool = false,
+    /// The refinement offers each point every keyframe of its segment within this many
+    /// keyframes of its host as a new observation (0: only the window's own). Off by default:
+    /// on the shared sequences a span of 4 moved APE by -0.7 % (7-Scenes) and +1.6 % (kitti00).
+    refinement_reassociation_span: usize = 0,
+
     // --- parallelism / determinism ---
     /// Worker threads for residual and Hessian accumulation (0 = one per core).
     threads: usize = 0,

@@ -10,6 +10,7 @@ mod geometry;
 mod image;
 mod lens;
 mod odometry;
+mod refine;
 mod settings;
 mod tracking;
 

@@ -8,8 +8,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
 use ddso_core::geometry::Se3;
-use ddso_core::map::MAX_OBSERVERS;
-use ddso_core::odometry::{FrameResult, Odometry};
+use ddso_core::map::{MapPoint, MAX_OBSERVERS};
+use ddso_core::odometry::{FrameResult, Odometry, TrajectoryEntry};
 use ddso_core::photometric::PhotometricCalibration;
 use nalgebra::Matrix4;
 use numpy::ndarray::{Array1, Array2, Array3};
@@ -53,7 +53,7 @@ fn frame_result<'py>(py: Python<'py>, r: &FrameResult) -> PyResult<Bound<'py, Py
     Ok(d)
 }
 
-fn poses_to_array(poses: impl ExactSizeIterator<Item = Option<Matrix4<f64>>>) -> Array3<f64> {
+pub(crate) fn poses_to_array(poses: impl ExactSizeIterator<Item = Option<Matrix4<f64>>>) -> Array3<f64> {
     let mut out = Array3::<f64>::from_elem((poses.len(), 4, 4), f64::NAN);
     for (i, m) in poses.enumerate() {
         if let Some(m) = m {
@@ -65,6 +65,34 @@ fn poses_to_array(poses: impl ExactSizeIterator<Item = Option<Matrix4<f64>>>) ->
         }
     }
     out
+}
+
+/// A trajectory as the dict of arrays that :meth:`Odometry.trajectory` returns.
+pub(crate) fn trajectory_dict<'py>(py: Python<'py>, t: &[TrajectoryEntry]) -> PyResult<Bound<'py, PyDict>> {
+    let poses = poses_to_array(t.iter().map(|e| e.pose.map(|p| p.matrix())));
+    let d = PyDict::new(py);
+    d.set_item("index", Array1::from_iter(t.iter().map(|e| e.index as i64)).into_pyarray(py))?;
+    d.set_item("timestamp", Array1::from_iter(t.iter().map(|e| e.timestamp)).into_pyarray(py))?;
+    d.set_item("pose", poses.into_pyarray(py))?;
+    d.set_item("status", t.iter().map(|e| e.status.as_str()).collect::<Vec<_>>())?;
+    d.set_item("is_keyframe", Array1::from_iter(t.iter().map(|e| e.is_keyframe)).into_pyarray(py))?;
+    d.set_item("segment", Array1::from_iter(t.iter().map(|e| e.segment as i64)).into_pyarray(py))?;
+    d.set_item("from_initializer", Array1::from_iter(t.iter().map(|e| e.from_initializer)).into_pyarray(py))?;
+    Ok(d)
+}
+
+/// Points as ``(positions (N, 3) float64, intensities (N,) float32)``.
+pub(crate) type PointArrays<'py> = (Bound<'py, numpy::PyArray2<f64>>, Bound<'py, numpy::PyArray1<f32>>);
+
+pub(crate) fn point_arrays<'py>(py: Python<'py>, pts: &[MapPoint]) -> PyResult<PointArrays<'py>> {
+    let mut xyz = Array2::<f64>::zeros((pts.len(), 3));
+    for (i, p) in pts.iter().enumerate() {
+        for k in 0..3 {
+            xyz[[i, k]] = p.position[k];
+        }
+    }
+    let inten = Array1::from_iter(pts.iter().map(|p| p.intensity));
+    Ok((xyz.into_pyarray(py), inten.into_pyarray(py)))
 }
 
 impl PyOdometry {
@@ -211,16 +239,18 @@ impl PyOdometry {
     fn trajectory<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         boundary(|| {
             let t = self.with(py, |o| Ok(o.trajectory()))?;
-            let poses = poses_to_array(t.iter().map(|e| e.pose.map(|p| p.matrix())));
-            let d = PyDict::new(py);
-            d.set_item("index", Array1::from_iter(t.iter().map(|e| e.index as i64)).into_pyarray(py))?;
-            d.set_item("timestamp", Array1::from_iter(t.iter().map(|e| e.timestamp)).into_pyarray(py))?;
-            d.set_item("pose", poses.into_pyarray(py))?;
-            d.set_item("status", t.iter().map(|e| e.status.as_str()).collect::<Vec<_>>())?;
-            d.set_item("is_keyframe", Array1::from_iter(t.iter().map(|e| e.is_keyframe)).into_pyarray(py))?;
-            d.set_item("segment", Array1::from_iter(t.iter().map(|e| e.segment as i64)).into_pyarray(py))?;
-            d.set_item("from_initializer", Array1::from_iter(t.iter().map(|e| e.from_initializer)).into_pyarray(py))?;
-            Ok(d)
+            trajectory_dict(py, &t)
+        })
+    }
+
+    /// The offline global refinement over every keyframe so far and the map's points
+    /// (:class:`Refinement`; waits for the mapping thread). Needs ``keep_keyframe_images`` in
+    /// the settings from the start of the run.
+    fn refinement(&self, py: Python<'_>) -> PyResult<crate::refine::PyRefinement> {
+        boundary(|| {
+            self.check_usable()?;
+            let r = self.with(py, |o| o.refinement())?;
+            Ok(crate::refine::PyRefinement::new(r))
         })
     }
 
@@ -269,17 +299,10 @@ impl PyOdometry {
     /// The point cloud: ``(points (N, 3) float64 world coordinates, intensities (N,) float32)``;
     /// marginalized points, plus the window's active points with ``include_active``.
     #[pyo3(signature = (include_active = true))]
-    fn point_cloud<'py>(&self, py: Python<'py>, include_active: bool) -> PyResult<(Bound<'py, numpy::PyArray2<f64>>, Bound<'py, numpy::PyArray1<f32>>)> {
+    fn point_cloud<'py>(&self, py: Python<'py>, include_active: bool) -> PyResult<PointArrays<'py>> {
         boundary(|| {
             let pts = self.with(py, |o| Ok(o.point_cloud(include_active)))?;
-            let mut xyz = Array2::<f64>::zeros((pts.len(), 3));
-            for (i, p) in pts.iter().enumerate() {
-                for k in 0..3 {
-                    xyz[[i, k]] = p.position[k];
-                }
-            }
-            let inten = Array1::from_iter(pts.iter().map(|p| p.intensity));
-            Ok((xyz.into_pyarray(py), inten.into_pyarray(py)))
+            point_arrays(py, &pts)
         })
     }
 
@@ -367,5 +390,6 @@ impl PyOdometry {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyOdometry>()?;
+    m.add_class::<crate::refine::PyRefinement>()?;
     m.add("ROTATION_TOLERANCE", ddso_core::geometry::ROTATION_TOLERANCE)
 }

@@ -29,6 +29,7 @@ use crate::window::{optimize, Keyframe, PointResidual, ResidualState, Window, Wi
 
 use super::store::{PoseLink, TrajectoryStore};
 use crate::loops::{LoopCloser, Place};
+use crate::refine::{KeptKeyframe, RefinementPoint, StoredImage};
 use super::StageTimings;
 
 /// Per-keyframe bookkeeping for the marginalization decision.
@@ -98,6 +99,9 @@ pub(crate) struct Mapper {
     /// Map points of keyframes still in the window (level-0 pixel, inverse depth), gathered as
     /// they are marginalized, to describe the keyframe when it leaves.
     loop_points: HashMap<usize, Vec<([f64; 2], f64)>>,
+    /// Keyframes that left the window, for the global refinement (with
+    /// `Settings::keep_keyframe_images`).
+    pub kept_keyframes: Vec<KeptKeyframe>,
     /// Fault injection for the tests: the next tracking-reference build fails.
     #[cfg(test)]
     pub fail_next_reference: bool,
@@ -122,6 +126,7 @@ impl Mapper {
             timings: StageTimings::default(),
             loops: settings.loop_closure.then(|| LoopCloser::new(settings.loop_min_keyframe_gap, settings.loop_min_inliers)),
             loop_points: HashMap::new(),
+            kept_keyframes: Vec::new(),
             #[cfg(test)]
             fail_next_reference: false,
         }
@@ -168,6 +173,8 @@ impl Mapper {
                 store.keyframe_poses[kf.id] = kf.pose;
             }
         }
+        let kept: Vec<KeptKeyframe> = self.window.keyframes.iter().filter_map(|kf| self.kept(kf)).collect();
+        self.kept_keyframes.extend(kept);
         if self.settings.keep_map {
             for p in &self.window.points {
                 if p.idepth_hessian >= self.settings.map_min_idepth_hessian {
@@ -183,6 +190,31 @@ impl Mapper {
             loops.clear();
         }
         self.segment += 1;
+    }
+
+    /// What the global refinement keeps of a keyframe leaving the window (with
+    /// `Settings::keep_keyframe_images`).
+    fn kept(&self, kf: &Keyframe) -> Option<KeptKeyframe> {
+        self.settings.keep_keyframe_images.then(|| KeptKeyframe {
+                id: kf.id,
+                frame_index: kf.frame_index,
+                timestamp: kf.timestamp,
+                segment: self.segment,
+                image: StoredImage::new(kf.pyramid.level(0)),
+                affine: kf.affine,
+                exposure: kf.exposure,
+                energy_threshold: kf.energy_threshold,
+        })
+    }
+
+    /// The global refinement's keyframes (those kept and the window's) and points (the map's
+    /// and the window's), as the mapper holds them.
+    pub fn refinement_inputs(&self) -> (Vec<KeptKeyframe>, Vec<RefinementPoint>) {
+        let mut keyframes = self.kept_keyframes.clone();
+        keyframes.extend(self.window.keyframes.iter().filter_map(|kf| self.kept(kf)));
+        let mut points: Vec<RefinementPoint> = self.map.iter().map(RefinementPoint::of_map_point).collect();
+        points.extend(self.window.points.iter().filter(|p| p.idepth_hessian >= self.settings.map_min_idepth_hessian).map(RefinementPoint::of_window_point));
+        (keyframes, points)
     }
 
     /// Drop the young map of a failed initialization (same segment).
@@ -577,6 +609,9 @@ impl Mapper {
             }
             Some(place)
         });
+        if let Some(kept) = self.window.keyframe(id).and_then(|kf| self.kept(kf)) {
+            self.kept_keyframes.push(kept);
+        }
         let out = marginalize_keyframe(&mut self.window, id, &options, self.settings.map_min_idepth_hessian);
         if self.settings.keep_map {
             for p in &out.points {

@@ -14,6 +14,7 @@ mod mapper;
 mod mapping;
 mod store;
 
+use std::collections::BTreeMap;
 use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
 
@@ -26,6 +27,7 @@ use crate::map::MapPoint;
 use crate::motion::MotionHistory;
 use crate::photometric::PhotometricCalibration;
 use crate::prior::PriorScale;
+use crate::refine::{FrameLink, GlobalRefinement, Reassociation, RefinementKeyframe};
 use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, RobustCost, PATTERN8};
 use crate::settings::Settings;
 use crate::track::{DepthSample, FrameTracker, TrackingReference};
@@ -834,6 +836,50 @@ impl Odometry {
     /// were refused.
     pub fn loops(&self) -> (Vec<crate::loops::LoopEvent>, usize) {
         self.mapping.read(|m| m.loops.as_ref().map(|l| (l.loops.clone(), l.refused)).unwrap_or_default())
+    }
+
+    /// The offline global refinement over every keyframe of the run so far and the points the
+    /// map kept (see [`crate::refine`]): it needs `Settings::keep_keyframe_images` (and
+    /// `keep_map`) from the start. Waits for the mapping thread first.
+    pub fn refinement(&mut self) -> Result<GlobalRefinement> {
+        if !self.settings.keep_keyframe_images {
+            return Err(Error::state("the global refinement needs the keyframes' images: set keep_keyframe_images before the run"));
+        }
+        if !self.settings.keep_map {
+            return Err(Error::state("the global refinement needs the map's points: keep_map must be on"));
+        }
+        self.flush();
+        let (kept, points, options) = self.mapping.read(|m| {
+            let (k, p) = m.refinement_inputs();
+            (k, p, m.window_options())
+        });
+        let store = self.store();
+        // Keyframes as reported (loop corrections applied; abandoned initializations left out).
+        let reported: BTreeMap<usize, Se3> = store.keyframes().into_iter().map(|k| (k.id, k.pose)).collect();
+        let keyframes: Vec<RefinementKeyframe> = kept
+            .into_iter()
+            .filter_map(|k| {
+                let c_wk = reported.get(&k.id)?;
+                let depth_scale = store.keyframe_corrections.get(k.id).map_or(1.0, |w| w.scale);
+                Some(RefinementKeyframe { pose: c_wk.inverse(), depth_scale, kept: k })
+            })
+            .collect();
+        let frames = store
+            .trajectory()
+            .into_iter()
+            .zip(&store.frames)
+            .map(|(entry, rec)| {
+                let link = match (rec.link, entry.pose) {
+                    (PoseLink::Keyframe { kf, .. }, Some(c_wf)) => reported.get(&kf).map(|c_wk| FrameLink { keyframe: kf, relative: c_wk.inverse() * c_wf }),
+                    _ => None,
+                };
+                (entry, link)
+            })
+            .collect();
+        drop(store);
+        let loops = self.mapping.read(|m| m.loops.as_ref().map(|l| l.loops.iter().map(|e| (e.query, e.candidate)).collect()).unwrap_or_default());
+        let reassociation = Reassociation { span: self.settings.refinement_reassociation_span, loops };
+        GlobalRefinement::new(self.camera, &options, keyframes, points, frames, &reassociation)
     }
 
     pub fn candidate_count(&self) -> usize {

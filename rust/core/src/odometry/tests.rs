@@ -399,3 +399,53 @@ fn a_runaway_pose_is_not_plausible() {
     assert!(!mapper::plausible_pose(&Se3::new(rotation, Vector3::new(f64::NAN, 0.0, 0.0))));
     assert!(mapper::plausible_pose(&Se3::new(rotation, Vector3::new(350.0, -2.0, 1e4))));
 }
+
+/// RMS position error of `poses` (camera-to-world) against the ground truth from frame
+/// `first` on, after the best scale (the corridor's world frame is frame 0's).
+fn scaled_position_rmse(poses: &[Se3], gts: &[Se3], first: usize) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for i in first..poses.len() {
+        let e = (poses[0].inverse() * poses[i]).translation;
+        let g = (gts[0] * gts[i].inverse()).translation;
+        num += e.dot(&g);
+        den += e.norm_squared();
+    }
+    let scale = num / den;
+    let sq: f64 = (first..poses.len())
+        .map(|i| ((poses[0].inverse() * poses[i]).translation * scale - (gts[0] * gts[i].inverse()).translation).norm_squared())
+        .sum();
+    (sq / (poses.len() - first) as f64).sqrt()
+}
+
+#[test]
+fn global_refinement_lowers_the_energy_and_keeps_the_trajectory() {
+    let (mut plain, _) = run(8, Settings::default());
+    assert!(matches!(plain.refinement(), Err(Error::State(_))), "refinement without kept images must be refused");
+
+    let (mut odo, gts) = run(40, Settings { keep_keyframe_images: true, ..Settings::default() });
+    let first = odo.initialized_at().expect("initialized");
+    let online: Vec<Se3> = odo.trajectory().iter().map(|e| e.pose.expect("pose")).collect();
+    let mut refinement = odo.refinement().unwrap();
+    let (keyframes, points) = refinement.size();
+    assert_eq!(keyframes, odo.keyframes().len(), "every keyframe is a variable");
+    assert!(keyframes > 8 && points > 1000, "{keyframes} keyframes, {points} points");
+    let mut last = f64::INFINITY;
+    for _ in 0..12 {
+        let it = refinement.step().unwrap();
+        assert!(it.energy_after <= it.energy_before, "iteration {}: energy rose {} → {}", it.iteration, it.energy_before, it.energy_after);
+        assert!(it.energy_before <= last * (1.0 + 1e-9));
+        last = it.energy_after;
+        if it.done {
+            break;
+        }
+    }
+    let summary = refinement.finish();
+    assert!(summary.final_photometric_energy <= summary.initial_photometric_energy);
+    assert!(summary.final_photometric_energy < 0.999 * summary.initial_photometric_energy, "{summary:?}");
+    let refined: Vec<Se3> = refinement.trajectory().iter().map(|e| e.pose.expect("pose")).collect();
+    assert_eq!(refined.len(), online.len());
+    let (e_online, e_refined) = (scaled_position_rmse(&online, &gts, first), scaled_position_rmse(&refined, &gts, first));
+    eprintln!("refinement: {summary:?}; position RMSE online {e_online:.5} m, refined {e_refined:.5} m");
+    assert!(e_refined <= e_online * 1.05 + 1e-4, "refined {e_refined} m vs online {e_online} m");
+    assert!(refinement.points().len() >= points);
+}

@@ -13,7 +13,7 @@
 use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 use rayon::prelude::*;
 
-use super::{robust_cost, Matrix8, PairState, ResidualState, Vector8, Window, WindowOptions, WindowPoint, FRAME_DIM, INTRINSICS_DIM, PAIR_DIM};
+use super::{robust_cost, Matrix8, PairState, PairTable, ResidualState, Vector8, Window, WindowOptions, WindowPoint, FRAME_DIM, INTRINSICS_DIM, PAIR_DIM};
 use crate::residual::{center_jacobian, patch_moments, CenterJacobian, PatchMoments, RobustCost};
 
 pub type PairMatrix = SMatrix<f64, PAIR_DIM, PAIR_DIM>;
@@ -341,7 +341,7 @@ pub(crate) fn add_residual(block: &mut (PairMatrix, PairVector), coupling: &mut 
 
 /// Prefetch the target pixels a point's residuals will read (see [`crate::image::ImageLevel::prefetch`]).
 #[inline]
-fn prefetch_residuals(window: &Window, pairs: &[PairState], lookup: &impl Fn(usize) -> Option<usize>, p: &WindowPoint) {
+fn prefetch_residuals(window: &Window, pairs: &PairTable, lookup: &impl Fn(usize) -> Option<usize>, p: &WindowPoint) {
     let k = window.keyframes.len();
     let Some(hi) = lookup(p.host) else { return };
     for res in &p.residuals {
@@ -374,12 +374,16 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
     let lookup = window.index_by_id();
     let lookup = |id: usize| lookup.get(id).copied().flatten();
     let chunk = chunk_size(points.len());
+    // Residuals plus one host share per point (capacities by what is there, not by K: the
+    // global refinement has hundreds of keyframes and a handful of residuals per point).
+    let slots = |points: &[WindowPoint]| points.iter().map(|p| p.residuals.len() + 1).sum::<usize>();
     let accumulate = |points: &[WindowPoint]| -> ChunkAccumulator {
+        let n = slots(points);
         let mut acc = ChunkAccumulator {
-            pairs: vec![None; k * k],
+            pairs: vec![None; pairs.len()],
             points: Vec::with_capacity(points.len()),
-            couplings: Vec::with_capacity(points.len() * k),
-            residual_energies: Vec::with_capacity(points.len() * k),
+            couplings: Vec::with_capacity(n),
+            residual_energies: Vec::with_capacity(n),
             energy: 0.0,
             pixels: 0,
         };
@@ -417,7 +421,7 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
                 acc.pixels += p.patch.len;
                 lin.pixels += p.patch.len;
                 let jc = center_jacobian(&pair.projection.fej, p.patch.u, p.patch.v, p.idepth, intrinsics);
-                let block = acc.pairs[hi * k + ti].get_or_insert_with(|| Box::new((PairMatrix::zeros(), PairVector::zeros())));
+                let block = acc.pairs[pairs.slot(hi * k + ti).expect("pairs of residuals are computed")].get_or_insert_with(|| Box::new((PairMatrix::zeros(), PairVector::zeros())));
                 let mut b = PairVector::zeros();
                 add_residual(block, &mut b, &mut lin.hpp, &mut lin.gp, &m, &jc, intrinsics);
                 let (hc, tc, cc) = split_pair_vector(&b, &pair.host_adjoint);
@@ -444,10 +448,11 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
         points.chunks(chunk).map(accumulate).collect()
     };
     // Ordered reduction of the pair blocks; point shares are concatenated in order.
-    let mut pair_sum: Vec<Option<Box<(PairMatrix, PairVector)>>> = vec![None; k * k];
+    let mut pair_sum: Vec<Option<Box<(PairMatrix, PairVector)>>> = vec![None; pairs.len()];
     let mut point_lin: Vec<PointLinearization> = Vec::with_capacity(points.len());
-    let mut couplings = Vec::with_capacity(points.len() * k);
-    let mut residual_energies = Vec::with_capacity(points.len() * k);
+    let n = slots(points);
+    let mut couplings = Vec::with_capacity(n);
+    let mut residual_energies = Vec::with_capacity(n);
     let (mut energy, mut pixels) = (0.0, 0);
     for part in parts {
         for (sum, p) in pair_sum.iter_mut().zip(part.pairs) {
@@ -474,7 +479,7 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
     let mut frames = FrameSystem::new(k, window.optimize_intrinsics);
     for h in 0..k {
         for t in 0..k {
-            let Some(block) = &pair_sum[h * k + t] else { continue };
+            let Some(block) = pairs.slot(h * k + t).and_then(|s| pair_sum[s].as_ref()) else { continue };
             let (mut hz, gz) = (block.0, block.1);
             for a in 0..PAIR_DIM {
                 for c in 0..a {
@@ -559,7 +564,7 @@ pub fn residual_energies(window: &Window, options: &WindowOptions) -> Vec<Option
     let lookup = |id: usize| lookup.get(id).copied().flatten();
     let chunk = chunk_size(window.points.len());
     let energies_of = |points: &[WindowPoint]| -> Vec<Option<f64>> {
-        let mut out = Vec::with_capacity(points.len() * k);
+        let mut out = Vec::with_capacity(points.iter().map(|p| p.residuals.len()).sum());
         for (n, p) in points.iter().enumerate() {
             if let Some(next) = points.get(n + 2) {
                 prefetch_residuals(window, &pairs, &lookup, next);

@@ -198,23 +198,77 @@ impl Window {
         self.keyframes.len() * FRAME_DIM + if self.optimize_intrinsics { INTRINSICS_DIM } else { 0 }
     }
 
-    /// Residual geometry of every (host, target) pair, by window indices `h * K + t`: the
+    /// Residual geometry of the (host, target) pairs, by window indices `h * K + t`: the
     /// current projection with the First-Estimate geometry for the Jacobians and the brightness
-    /// transfer, and the adjoint that maps host increments to relative ones.
-    pub(crate) fn pair_geometry(&self, margin: f64) -> Vec<PairState> {
+    /// transfer, and the adjoint that maps host increments to relative ones. A sliding window
+    /// uses nearly every pair and gets them all; a large problem (the global refinement: K²
+    /// pairs, few of them observed) only those some point's residual needs.
+    pub(crate) fn pair_geometry(&self, margin: f64) -> PairTable {
         let k = self.keyframes.len();
-        let mut out = Vec::with_capacity(k * k);
-        for h in &self.keyframes {
-            for t in &self.keyframes {
+        let needed: Option<Vec<bool>> = (k > DENSE_PAIR_TABLE_MAX_FRAMES).then(|| {
+            let lookup = self.index_by_id();
+            let lookup = |id: usize| lookup.get(id).copied().flatten();
+            let mut needed = vec![false; k * k];
+            for p in &self.points {
+                let Some(h) = lookup(p.host) else { continue };
+                for r in &p.residuals {
+                    if let Some(t) = lookup(r.target) {
+                        needed[h * k + t] = true;
+                    }
+                }
+            }
+            needed
+        });
+        let mut index = Vec::with_capacity(k * k);
+        let mut states = Vec::with_capacity(if needed.is_some() { 0 } else { k * k });
+        for (hi, h) in self.keyframes.iter().enumerate() {
+            for (ti, t) in self.keyframes.iter().enumerate() {
+                if needed.as_ref().is_some_and(|n| !n[hi * k + ti]) {
+                    index.push(u32::MAX);
+                    continue;
+                }
                 let rel = t.pose * h.pose.inverse();
                 let rel_fej = t.pose_fej * h.pose_fej.inverse();
                 let current = PairGeometry::new(&rel, &self.camera);
                 let fej = PairGeometry::new(&rel_fej, &self.camera_fej);
                 let transfer = BrightnessTransfer::new(h.affine, h.exposure, t.affine, t.exposure);
-                out.push(PairState { projection: PairProjection::new(&current, &fej, transfer, margin), host_adjoint: rel_fej.adjoint() });
+                index.push(states.len() as u32);
+                states.push(PairState { projection: PairProjection::new(&current, &fej, transfer, margin), host_adjoint: rel_fej.adjoint() });
             }
         }
-        out
+        PairTable { index, states }
+    }
+}
+
+/// Above this many keyframes, [`Window::pair_geometry`] computes only the pairs in use.
+const DENSE_PAIR_TABLE_MAX_FRAMES: usize = 32;
+
+/// The pair states of one linearization, indexed `h * K + t` (see [`Window::pair_geometry`]).
+pub(crate) struct PairTable {
+    index: Vec<u32>,
+    states: Vec<PairState>,
+}
+
+impl PairTable {
+    /// Pairs computed.
+    pub fn len(&self) -> usize {
+        self.states.len()
+    }
+
+    /// The compact slot of pair `h * K + t` (`None` when it was not computed).
+    #[inline]
+    pub fn slot(&self, pair: usize) -> Option<usize> {
+        let i = self.index[pair];
+        (i != u32::MAX).then_some(i as usize)
+    }
+}
+
+impl std::ops::Index<usize> for PairTable {
+    type Output = PairState;
+
+    #[inline]
+    fn index(&self, pair: usize) -> &PairState {
+        &self.states[self.index[pair] as usize]
     }
 }
 

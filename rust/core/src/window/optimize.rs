@@ -78,6 +78,9 @@ pub struct OptimizationReport {
     pub pixels: usize,
     pub converged: bool,
     pub used_sparse: bool,
+    /// The Levenberg-Marquardt λ the next iteration would start from (a caller that runs the
+    /// optimizer one iteration at a time passes it back as `lambda_initial`).
+    pub lambda: f64,
     /// The energy of every residual at the final state, in window order (see
     /// [`super::hessian::Linearization::residual_energies`]); empty when nothing was optimized.
     pub residual_energies: Vec<Option<f64>>,
@@ -263,6 +266,7 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
         }
     }
     report.final_energy = energy;
+    report.lambda = lambda;
     // `lin` is the linearization at the final state: each point's depth information there is
     // what activation, outlier and marginalization decisions look at.
     for (p, l) in window.points.iter_mut().zip(&lin.points) {

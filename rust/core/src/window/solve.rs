@@ -149,8 +149,8 @@ impl ReducedSolver {
             self.symbolic_reuses += 1;
         }
         let sym = self.symbolic.as_ref().map(|s| s.2.clone()).expect("set above");
-        let (_, g) = sys.to_dense();
-        let rhs = Mat::<f64>::from_fn(n, 1, |i, _| -scales[i] * g[i]);
+        let g = |i: usize| if i < c0 { sys.g[i / FRAME_DIM][i % FRAME_DIM] } else { sys.g_intrinsics[i - c0] };
+        let rhs = Mat::<f64>::from_fn(n, 1, |i, _| -scales[i] * g(i));
         match SparseLlt::try_new_with_symbolic(sym, mat.as_ref(), Side::Lower) {
             Ok(llt) => {
                 let x = llt.solve(&rhs);
@@ -158,13 +158,24 @@ impl ReducedSolver {
                 if out.iter().all(|v| v.is_finite()) {
                     return Ok(out);
                 }
-                solve_dense_scaled(sys, scales)
+                dense_fallback(sys, scales)
             }
             // Not positive definite (e.g. a frame without constraints): the dense path has the
             // eigenvalue fallback.
-            Err(_) => solve_dense_scaled(sys, scales),
+            Err(_) => dense_fallback(sys, scales),
         }
     }
+}
+
+/// Largest system the dense path takes when the sparse factorization fails (its eigenvalue
+/// fallback is cubic; beyond this a large problem reports the failure instead).
+const DENSE_FALLBACK_MAX_DIM: usize = 2400;
+
+fn dense_fallback(sys: &FrameSystem, scales: &DVector<f64>) -> Result<DVector<f64>> {
+    if sys.dim() > DENSE_FALLBACK_MAX_DIM {
+        return Err(Error::numerical(format!("the sparse reduced system ({} variables) is not positive definite", sys.dim())));
+    }
+    solve_dense_scaled(sys, scales)
 }
 
 /// Dense solve of the scaled system; falls back to a pseudo-inverse when it is not positive
