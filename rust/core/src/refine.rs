@@ -163,6 +163,8 @@ struct Segment {
     solver: ReducedSolver,
     lambda: f64,
     done: bool,
+    /// Total energy at the current state.
+    energy: f64,
     initial_photometric: f64,
     /// Starting state, for a segment whose photometric energy ends higher.
     start_poses: Vec<(Se3, AffineBrightness)>,
@@ -234,6 +236,7 @@ impl GlobalRefinement {
                 solver: ReducedSolver::new(SolverChoice::Sparse, 0),
                 lambda: options.lambda_initial,
                 done: false,
+                energy: 0.0,
                 initial_photometric: 0.0,
                 start_poses: Vec::new(),
                 start_idepths: Vec::new(),
@@ -306,12 +309,13 @@ impl GlobalRefinement {
             // threshold now are left out; an offered one must be well inside it.
             let energies = residual_energies(&seg.window, &options);
             let mut it = energies.into_iter();
-            let thresholds: Vec<(usize, f64)> = seg.window.keyframes.iter().map(|k| (k.id, k.energy_threshold)).collect();
+            let lookup = seg.window.index_by_id();
+            let threshold = |id: usize| lookup.get(id).copied().flatten().map_or(f64::INFINITY, |i| seg.window.keyframes[i].energy_threshold);
             for p in &mut seg.window.points {
                 let original = observed.next().expect("one count per point");
                 let mut kept = Vec::with_capacity(p.residuals.len());
                 for (n, mut r) in p.residuals.drain(..).enumerate() {
-                    let th = thresholds.iter().find(|(id, _)| *id == r.target).map_or(f64::INFINITY, |t| t.1);
+                    let th = threshold(r.target);
                     let e = it.next().flatten();
                     if n >= original {
                         if let Some(e) = e.filter(|&e| e <= REASSOCIATION_ENERGY * th) {
@@ -336,6 +340,7 @@ impl GlobalRefinement {
             seg.start_poses = seg.window.keyframes.iter().map(|k| (k.pose, k.affine)).collect();
             seg.start_idepths = seg.window.points.iter().map(|p| p.idepth).collect();
             seg.done = seg.window.points.is_empty();
+            seg.energy = crate::window::optimize::total_energy(&seg.window, &options);
         }
         Ok(GlobalRefinement { camera, options, segments, frames, iterations: 0, summary: None })
     }
@@ -354,9 +359,8 @@ impl GlobalRefinement {
         let mut it = RefinementIteration { iteration: self.iterations, energy_before: 0.0, energy_after: 0.0, accepted: 0, done: true };
         for seg in &mut self.segments {
             if seg.done {
-                let e = crate::window::optimize::total_energy(&seg.window, &self.options);
-                it.energy_before += e;
-                it.energy_after += e;
+                it.energy_before += seg.energy;
+                it.energy_after += seg.energy;
                 continue;
             }
             // No marginalization prior holds the linearization point: every keyframe but the
@@ -369,6 +373,7 @@ impl GlobalRefinement {
             options.lambda_initial = seg.lambda;
             let report = optimize(&mut seg.window, &options, &mut seg.solver)?;
             seg.lambda = report.lambda;
+            seg.energy = report.final_energy;
             it.energy_before += report.initial_energy;
             it.energy_after += report.final_energy;
             it.accepted += report.accepted;

@@ -196,14 +196,14 @@ impl Mapper {
     /// `Settings::keep_keyframe_images`).
     fn kept(&self, kf: &Keyframe) -> Option<KeptKeyframe> {
         self.settings.keep_keyframe_images.then(|| KeptKeyframe {
-                id: kf.id,
-                frame_index: kf.frame_index,
-                timestamp: kf.timestamp,
-                segment: self.segment,
-                image: StoredImage::new(kf.pyramid.level(0)),
-                affine: kf.affine,
-                exposure: kf.exposure,
-                energy_threshold: kf.energy_threshold,
+            id: kf.id,
+            frame_index: kf.frame_index,
+            timestamp: kf.timestamp,
+            segment: self.segment,
+            image: StoredImage::new(kf.pyramid.level(0)),
+            affine: kf.affine,
+            exposure: kf.exposure,
+            energy_threshold: kf.energy_threshold,
         })
     }
 
