@@ -38,6 +38,21 @@ def video(tmp_path_factory):
     return seq, path, calib
 
 
+@pytest.fixture(scope="module")
+def long_video(video):
+    """The room forth and back twice (about 8 s at 30 fps, continuous motion): long enough that a
+    slow or loaded machine is still tracking when the test presses Ctrl-C."""
+    seq, path, calib = video
+    order = list(range(len(seq))) + list(range(len(seq) - 2, 0, -1))
+    order = order * 2
+    long_path = path.with_name("room-long.avi")
+    writer = cv2.VideoWriter(str(long_path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (seq.camera.width, seq.camera.height), False)
+    for i in order:
+        writer.write(seq.images[i])
+    writer.release()
+    return seq, long_path, calib, len(order)
+
+
 def test_a_slow_consumer_gets_the_newest_frames_and_every_frame_is_accounted_for(video) -> None:
     from ddso.datasets.live import LiveCamera
 
@@ -79,8 +94,8 @@ def test_a_live_source_needs_a_calibration_and_must_exist(video, tmp_path) -> No
         LiveCamera(tmp_path / "nothing.avi", calibration="x")
 
 
-def test_ctrl_c_ends_a_live_run_with_every_output_written(video, tmp_path) -> None:
-    seq, path, calib = video
+def test_ctrl_c_ends_a_live_run_with_every_output_written(long_video, tmp_path) -> None:
+    seq, path, calib, frames = long_video
     out = tmp_path / "out"
     cmd = [sys.executable, "-c", "import sys; from ddso.cli import main; sys.exit(main())", "run",
            "--camera-device", str(path), "--calibration", str(calib), "--prior", "none", "--out", str(out),
@@ -100,9 +115,13 @@ def test_ctrl_c_ends_a_live_run_with_every_output_written(video, tmp_path) -> No
     assert proc.returncode == 0, stderr
     assert "(interrupted)" in stdout
     run = json.loads((out / "run.json").read_text())
-    assert run["interrupted"] is True and 16 <= run["frames"] < len(seq)
+    assert run["interrupted"] is True and 16 <= run["frames"] < frames
     assert run["live"]["delivered"] == run["frames"]
     for name in ("trajectory.txt", "keyframes.txt", "points.ply", "log.txt", "trajectory.png"):
         assert (out / name).is_file(), name
     assert (tmp_path / "colmap" / "images.txt").is_file()
-    assert len(list((tmp_path / "colmap" / "images").glob("*.png"))) == run["keyframes"]
+    # Every exported keyframe has its image (on a loaded machine the live source skips many frames
+    # and the first map may be abandoned: then run.json counts keyframes that the map no longer has).
+    keyframes = [line for line in (out / "keyframes.txt").read_text().splitlines() if line and not line.startswith("#")]
+    assert f"Number of images: {len(keyframes)}," in (tmp_path / "colmap" / "images.txt").read_text()
+    assert len(list((tmp_path / "colmap" / "images").glob("*.png"))) == len(keyframes) <= run["keyframes"]

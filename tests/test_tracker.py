@@ -20,7 +20,7 @@ def track_all(seq, **kwargs) -> ddso.Tracker:
     return tracker
 
 
-def check_accuracy(seq, tracker: ddso.Tracker) -> dict:
+def check_accuracy(seq, tracker: ddso.Tracker, ape_percent_bound: float = 1.0) -> dict:
     traj = tracker.trajectory()
     assert len(traj) == len(seq), "every input frame has a trajectory row"
     assert tracker.initialized_at_frame is not None, "never initialized"
@@ -32,20 +32,22 @@ def check_accuracy(seq, tracker: ddso.Tracker) -> dict:
     res = evaluate(traj, seq.groundtruth, align="sim3")
     length = seq.groundtruth.path_length()
     ape_percent = 100.0 * res["ape"]["rmse"] / length
-    assert ape_percent <= 1.0, f"APE RMSE {res['ape']['rmse']:.3f} = {ape_percent:.2f} % of {length:.1f}"
+    assert ape_percent <= ape_percent_bound, f"APE RMSE {res['ape']['rmse']:.3f} = {ape_percent:.2f} % of {length:.1f}"
     assert res["t_err"] <= 3.0, f"t_err {res['t_err']:.2f} %"
     return res
 
 
 @pytest.mark.parametrize("seed", [201, 202, 203])
 def test_plain_dso_on_synthetic_driving(seed: int) -> None:
-    seq = rendered("driving", 300, seed, ramp_frames=30)
+    # 200 frames (about 140 keyframes, every one marginalized in turn); rendering is most of the
+    # cost. The drives measure 0.005-0.019 % APE at this length (76b7a41): 0.2 % leaves 10x room.
+    seq = rendered("driving", 200, seed, ramp_frames=30)
     tracker = track_all(seq)
-    check_accuracy(seq, tracker)
+    check_accuracy(seq, tracker, ape_percent_bound=0.2)
 
 
 def test_plain_dso_on_synthetic_room() -> None:
-    seq = rendered("room", 300, 204)
+    seq = rendered("room", 200, 204)  # 0.38 % APE, t_err 1.4 % at 76b7a41
     tracker = track_all(seq)
     check_accuracy(seq, tracker)
 

@@ -244,7 +244,6 @@ def run_sequence(
         # the core taking a frame and the bookkeeping above, so the tracker's count is the truth.
         interrupted = True
     finally:
-        stop.restore()
         interrupted = interrupted or stop.requested
         if stream is not None:
             dataset.close()  # type: ignore[attr-defined]
@@ -254,92 +253,97 @@ def run_sequence(
             live.close()
         if log is not None:
             log.close()
-    # The mapping thread's last keyframes are part of the run.
-    tracker.flush()
-    if viewer is not None:
-        try:
-            viewer.close()
-        except Exception as e:  # noqa: BLE001 - the view is optional, the run's outputs are not
-            warnings.warn(f"the viewer failed: {e}", RuntimeWarning, stacklevel=2)
-    wall = time.perf_counter() - start
-    n = tracker.frame_count
-    if n == 0:
-        raise InvalidInput("no frame was tracked" + (" (interrupted)" if interrupted else ""))
-    trajectory = tracker.trajectory()
-    stats = tracker.stats()
-    tracking_wall = max(wall - read_seconds, 1e-9)
-    stages = {k: 1000.0 * v / n for k, v in stats["seconds"].items()}
-    run: dict[str, Any] = {
-        "sequence": getattr(dataset, "name", ""),
-        "frames": n,
-        "initialized_at_frame": stats["initialized_at_frame"],
-        "lost_events": stats["lost_events"],
-        "keyframes": stats["keyframes"],
-        "frames_with_pose": int(trajectory.valid.sum()),
-        "prior": prior_name or ("none" if prior is None else type(prior).__name__),
-        "mapping": tracker.mapping,
-        "fps": n / tracking_wall,
-        "ms_per_frame": 1000.0 * tracking_wall / n,
-        "ms_per_stage": stages,
-        "map_points": stats["map_points"],
-        "camera": {k: getattr(dataset.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")},
-        "lens": _lens_record(dataset),
-        "photometric_calibration": calibration is not None,
-        "exposures": exposures is not None,
-        "settings": tracker.settings.to_dict(),
-        "format": format,
-        "interrupted": interrupted,
-    }
-    if tracker.settings.loop_closure:
-        run["loops"] = [{k: v for k, v in vars(c).items() if k != "relative_pose"} for c in tracker.loops()]
-    if live_source:
-        delivered = int(getattr(dataset, "delivered", n))
-        run["live"] = {
-            "source": str(getattr(dataset, "source", "")),
-            "delivered": n,
-            # Frames replaced before they were asked for, and any handed over but not tracked.
-            "skipped": int(getattr(dataset, "skipped", 0)) + max(delivered - n, 0),
-            "rule": "the newest frame: frames the source replaced before the tracker asked for one are skipped",
+    # Ctrl-C stays deferred until the outputs are written: a press while the map is refined or
+    # the files are saved must not leave them half-written (a second press still interrupts).
+    try:
+        # The mapping thread's last keyframes are part of the run.
+        tracker.flush()
+        if viewer is not None:
+            try:
+                viewer.close()
+            except Exception as e:  # noqa: BLE001 - the view is optional, the run's outputs are not
+                warnings.warn(f"the viewer failed: {e}", RuntimeWarning, stacklevel=2)
+        wall = time.perf_counter() - start
+        n = tracker.frame_count
+        if n == 0:
+            raise InvalidInput("no frame was tracked" + (" (interrupted)" if interrupted else ""))
+        trajectory = tracker.trajectory()
+        stats = tracker.stats()
+        tracking_wall = max(wall - read_seconds, 1e-9)
+        stages = {k: 1000.0 * v / n for k, v in stats["seconds"].items()}
+        run: dict[str, Any] = {
+            "sequence": getattr(dataset, "name", ""),
+            "frames": n,
+            "initialized_at_frame": stats["initialized_at_frame"],
+            "lost_events": stats["lost_events"],
+            "keyframes": stats["keyframes"],
+            "frames_with_pose": int(trajectory.valid.sum()),
+            "prior": prior_name or ("none" if prior is None else type(prior).__name__),
+            "mapping": tracker.mapping,
+            "fps": n / tracking_wall,
+            "ms_per_frame": 1000.0 * tracking_wall / n,
+            "ms_per_stage": stages,
+            "map_points": stats["map_points"],
+            "camera": {k: getattr(dataset.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")},
+            "lens": _lens_record(dataset),
+            "photometric_calibration": calibration is not None,
+            "exposures": exposures is not None,
+            "settings": tracker.settings.to_dict(),
+            "format": format,
+            "interrupted": interrupted,
         }
-    refined = tracker.refine(progress=progress) if refine else None
-    if refined is not None:
-        run["refinement"] = {
-            "seconds": refined.seconds,
-            "iterations": refined.iterations,
-            "keyframes": refined.keyframe_count,
-            "points": refined.point_count,
-            "residuals": refined.residuals,
-            "rejected_residuals": refined.rejected_residuals,
-            "initial_photometric_energy": refined.initial_energy,
-            "final_photometric_energy": refined.final_energy,
-            "reverted_segments": refined.reverted_segments,
-            "energy_per_iteration": [list(e) for e in refined.energies],
-        }
-    metrics = None
-    gt = getattr(dataset, "groundtruth", None)
-    if evaluate and gt is not None:
-        metrics = _evaluate(trajectory, gt.subset(np.arange(n)), run)
+        if tracker.settings.loop_closure:
+            run["loops"] = [{k: v for k, v in vars(c).items() if k != "relative_pose"} for c in tracker.loops()]
+        if live_source:
+            delivered = int(getattr(dataset, "delivered", n))
+            run["live"] = {
+                "source": str(getattr(dataset, "source", "")),
+                "delivered": n,
+                # Frames replaced before they were asked for, and any handed over but not tracked.
+                "skipped": int(getattr(dataset, "skipped", 0)) + max(delivered - n, 0),
+                "rule": "the newest frame: frames the source replaced before the tracker asked for one are skipped",
+            }
+        refined = tracker.refine(progress=progress) if refine else None
         if refined is not None:
-            metrics["refined"] = _evaluate(refined.trajectory, gt.subset(np.arange(n)), run)
-    if out_dir is not None:
-        save_trajectory(trajectory, out_dir / "trajectory.txt", format=format)
-        save_trajectory(tracker.keyframes(), out_dir / "keyframes.txt", format="tum")
-        tracker.save_point_cloud(str(out_dir / "points.ply"))
-        if refined is not None:
-            save_trajectory(refined.trajectory, out_dir / "trajectory_refined.txt", format=format)
-            save_trajectory(refined.keyframes, out_dir / "keyframes_refined.txt", format="tum")
-            save_ply(str(out_dir / "points_refined.ply"), refined.point_cloud.points, intensities=refined.point_cloud.intensities)
-        write_json(out_dir / "run.json", run)
-        if metrics is not None:
-            write_json(out_dir / "metrics.json", metrics)
-        if plot:
-            _plot(trajectory, gt.subset(np.arange(n)) if gt is not None else None, out_dir / "trajectory.png", run)
-    images: Any = keep_images.images if keep_images is not None else dataset
-    if colmap is not None:
-        tracker.save_colmap(colmap, images=images)
-    if nerfstudio is not None:
-        tracker.save_nerfstudio(nerfstudio, images=images)
-    return RunSummary(tracker=tracker, trajectory=trajectory, run=run, metrics=metrics)
+            run["refinement"] = {
+                "seconds": refined.seconds,
+                "iterations": refined.iterations,
+                "keyframes": refined.keyframe_count,
+                "points": refined.point_count,
+                "residuals": refined.residuals,
+                "rejected_residuals": refined.rejected_residuals,
+                "initial_photometric_energy": refined.initial_energy,
+                "final_photometric_energy": refined.final_energy,
+                "reverted_segments": refined.reverted_segments,
+                "energy_per_iteration": [list(e) for e in refined.energies],
+            }
+        metrics = None
+        gt = getattr(dataset, "groundtruth", None)
+        if evaluate and gt is not None:
+            metrics = _evaluate(trajectory, gt.subset(np.arange(n)), run)
+            if refined is not None:
+                metrics["refined"] = _evaluate(refined.trajectory, gt.subset(np.arange(n)), run)
+        if out_dir is not None:
+            save_trajectory(trajectory, out_dir / "trajectory.txt", format=format)
+            save_trajectory(tracker.keyframes(), out_dir / "keyframes.txt", format="tum")
+            tracker.save_point_cloud(str(out_dir / "points.ply"))
+            if refined is not None:
+                save_trajectory(refined.trajectory, out_dir / "trajectory_refined.txt", format=format)
+                save_trajectory(refined.keyframes, out_dir / "keyframes_refined.txt", format="tum")
+                save_ply(str(out_dir / "points_refined.ply"), refined.point_cloud.points, intensities=refined.point_cloud.intensities)
+            write_json(out_dir / "run.json", run)
+            if metrics is not None:
+                write_json(out_dir / "metrics.json", metrics)
+            if plot:
+                _plot(trajectory, gt.subset(np.arange(n)) if gt is not None else None, out_dir / "trajectory.png", run)
+        images: Any = keep_images.images if keep_images is not None else dataset
+        if colmap is not None:
+            tracker.save_colmap(colmap, images=images)
+        if nerfstudio is not None:
+            tracker.save_nerfstudio(nerfstudio, images=images)
+        return RunSummary(tracker=tracker, trajectory=trajectory, run=run, metrics=metrics)
+    finally:
+        stop.restore()
 
 
 class _StopOnCtrlC:

@@ -155,9 +155,8 @@ fn a_constant_exposure_does_not_change_the_keyframes() {
     // between frames mean something.
     let reference = keyframe_indices(&run_with_exposure(30, 1.0));
     assert!(reference.len() >= 4 && reference.len() < 25, "keyframes {reference:?}");
-    for exposure in [10.0, 1000.0] {
-        assert_eq!(keyframe_indices(&run_with_exposure(30, exposure)), reference, "exposure {exposure}");
-    }
+    // Milliseconds instead of seconds (TUM monoVO's unit); one unit change is the whole claim.
+    assert_eq!(keyframe_indices(&run_with_exposure(30, 1000.0)), reference);
 }
 
 fn still_alignment() -> crate::track::Alignment {
