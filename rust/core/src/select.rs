@@ -9,6 +9,8 @@
 //! weakly textured areas still get a few points. The block size d is adapted until about the
 //! requested number of points is found.
 
+use rayon::prelude::*;
+
 use crate::image::{ImageLevel, Pyramid};
 
 /// Side of the regions whose median gradient sets the local threshold.
@@ -46,20 +48,24 @@ pub fn region_thresholds(level: &ImageLevel, add: f32) -> (Vec<f32>, usize, usiz
     let rw = level.width.div_ceil(REGION_SIZE);
     let rh = level.height.div_ceil(REGION_SIZE);
     let mut raw = vec![0.0f32; rw * rh];
-    let mut buf = Vec::with_capacity(REGION_SIZE * REGION_SIZE);
-    for ry in 0..rh {
-        for rx in 0..rw {
+    // One row of regions per task (the medians are independent).
+    raw.par_chunks_mut(rw).enumerate().for_each(|(ry, row)| {
+        let mut buf = Vec::with_capacity(REGION_SIZE * REGION_SIZE);
+        for (rx, out) in row.iter_mut().enumerate() {
             buf.clear();
             for y in ry * REGION_SIZE..((ry + 1) * REGION_SIZE).min(level.height) {
                 for x in rx * REGION_SIZE..((rx + 1) * REGION_SIZE).min(level.width) {
-                    buf.push(level.gradient_sq(x, y).sqrt());
+                    buf.push(level.gradient_sq(x, y).to_bits());
                 }
             }
+            // The square root is monotone: the median magnitude is the root of the median
+            // squared magnitude (the same element), one root per region instead of 1024. Squares
+            // are ≥ +0, whose IEEE bit patterns sort as integers in the order of the values.
             let mid = buf.len() / 2;
-            let (_, median, _) = buf.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-            raw[ry * rw + rx] = *median + add;
+            let (_, median, _) = buf.select_nth_unstable(mid);
+            *out = f32::from_bits(*median).sqrt() + add;
         }
-    }
+    });
     let mut smoothed = vec![0.0f32; rw * rh];
     for ry in 0..rh {
         for rx in 0..rw {
@@ -106,10 +112,10 @@ fn block_hash(seed: u64, level: u64, bx: usize, by: usize) -> u64 {
 /// many block sizes as needed.
 pub struct PixelSelector<'a> {
     levels: [&'a ImageLevel; 3],
-    level_count: usize,
-    thresholds: Vec<f32>,
-    regions_w: usize,
-    settings: SelectionSettings,
+    /// Per level-0 pixel, bit `l` set when level `l`'s gradient passes the pixel's region
+    /// threshold (scaled for that level); 0 within the border. The tests do not depend on the
+    /// block size, so they are made once here rather than in every pass of the size search.
+    passes: Vec<u8>,
     seed: u64,
 }
 
@@ -123,23 +129,36 @@ impl<'a> PixelSelector<'a> {
         let l2 = pyramid.level((first + 2).min(n - 1));
         let level_count = (n - first.min(n - 1)).min(3);
         let (thresholds, regions_w, _) = region_thresholds(l0, settings.gradient_threshold_add);
-        PixelSelector { levels: [l0, l1, l2], level_count, thresholds, regions_w, settings, seed }
-    }
-
-    #[inline]
-    fn threshold(&self, x: usize, y: usize) -> f32 {
-        self.thresholds[(y / REGION_SIZE) * self.regions_w + x / REGION_SIZE]
-    }
-
-    /// Squared gradient of level `l` at the level-0 pixel (x, y), or 0 when the level is absent.
-    #[inline]
-    fn coarse_gradient_sq(&self, l: usize, x: usize, y: usize) -> f32 {
-        if l >= self.level_count {
-            return 0.0;
-        }
-        let lvl = self.levels[l];
-        let (cx, cy) = ((x >> l).min(lvl.width - 1), (y >> l).min(lvl.height - 1));
-        lvl.gradient_sq(cx, cy)
+        let levels = [l0, l1, l2];
+        let dw1 = settings.coarse_level_downweight * settings.coarse_level_downweight;
+        let factors = [1.0, dw1, dw1 * dw1];
+        let (w, h, b) = (l0.width, l0.height, settings.border);
+        let mut passes = vec![0u8; w * h];
+        passes.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+            if y < b || y + b >= h {
+                return;
+            }
+            let region_row = &thresholds[(y / REGION_SIZE) * regions_w..(y / REGION_SIZE + 1) * regions_w];
+            // The rows of each level that hold this pixel (clamped like the coarse lookups).
+            let rows: [&[[f32; 3]]; 3] = std::array::from_fn(|l| {
+                let lvl = levels[l];
+                let cy = (y >> l).min(lvl.height - 1);
+                &lvl.data[cy * lvl.width..(cy + 1) * lvl.width]
+            });
+            let grad_sq = |d: [f32; 3]| d[1] * d[1] + d[2] * d[2];
+            for x in b..w.saturating_sub(b) {
+                let th = region_row[x / REGION_SIZE];
+                let mut bits = (grad_sq(rows[0][x]) > th) as u8;
+                if level_count > 1 && grad_sq(rows[1][(x >> 1).min(rows[1].len() - 1)]) > th * factors[1] {
+                    bits |= 2;
+                }
+                if level_count > 2 && grad_sq(rows[2][(x >> 2).min(rows[2].len() - 1)]) > th * factors[2] {
+                    bits |= 4;
+                }
+                out[x] = bits;
+            }
+        });
+        PixelSelector { levels, passes, seed }
     }
 
     /// |g · dir| of level `l`'s gradient at level-0 pixel (x, y).
@@ -157,80 +176,84 @@ impl<'a> PixelSelector<'a> {
         let d = d.max(1);
         let l0 = self.levels[0];
         let (w, h) = (l0.width, l0.height);
-        let b = self.settings.border;
-        let dw1 = self.settings.coarse_level_downweight * self.settings.coarse_level_downweight;
-        let dw2 = dw1 * dw1;
-        let mut out = Vec::new();
-        let in_bounds = |x: usize, y: usize| x >= b && y >= b && x + b < w && y + b < h;
-        for y4 in (0..h).step_by(4 * d) {
-            for x4 in (0..w).step_by(4 * d) {
-                let dir4 = direction(block_hash(self.seed, 4, x4, y4));
-                let mut best4: Option<(usize, usize, f32)> = None;
-                let mut found_in_4 = false;
-                for y2 in (y4..(y4 + 4 * d).min(h)).step_by(2 * d) {
-                    for x2 in (x4..(x4 + 4 * d).min(w)).step_by(2 * d) {
-                        let dir2 = direction(block_hash(self.seed, 2, x2, y2));
-                        let mut best2: Option<(usize, usize, f32)> = None;
-                        let mut found_in_2 = false;
-                        for y1 in (y2..(y2 + 2 * d).min(h)).step_by(d) {
-                            for x1 in (x2..(x2 + 2 * d).min(w)).step_by(d) {
-                                let dir1 = direction(block_hash(self.seed, 1, x1, y1));
-                                let mut best1: Option<(usize, usize, f32)> = None;
-                                for y in y1..(y1 + d).min(h) {
-                                    for x in x1..(x1 + d).min(w) {
-                                        if !in_bounds(x, y) {
-                                            continue;
-                                        }
-                                        let th = self.threshold(x, y);
-                                        if l0.gradient_sq(x, y) > th {
-                                            let v = self.directional(0, x, y, dir1);
-                                            if best1.is_none_or(|(_, _, bv)| v > bv) {
-                                                best1 = Some((x, y, v));
+        // Each band of 4d-blocks is independent; the bands' pixels are joined in row order, so
+        // the result is the same with any number of threads.
+        let bands: Vec<usize> = (0..h).step_by(4 * d).collect();
+        let per_band: Vec<Vec<SelectedPixel>> = bands
+            .par_iter()
+            .map(|&y4| {
+                let mut out = Vec::new();
+                for x4 in (0..w).step_by(4 * d) {
+                    let dir4 = direction(block_hash(self.seed, 4, x4, y4));
+                    let mut best4: Option<(usize, usize, f32)> = None;
+                    let mut found_in_4 = false;
+                    for y2 in (y4..(y4 + 4 * d).min(h)).step_by(2 * d) {
+                        for x2 in (x4..(x4 + 4 * d).min(w)).step_by(2 * d) {
+                            let dir2 = direction(block_hash(self.seed, 2, x2, y2));
+                            let mut best2: Option<(usize, usize, f32)> = None;
+                            let mut found_in_2 = false;
+                            for y1 in (y2..(y2 + 2 * d).min(h)).step_by(d) {
+                                for x1 in (x2..(x2 + 2 * d).min(w)).step_by(d) {
+                                    let dir1 = direction(block_hash(self.seed, 1, x1, y1));
+                                    let mut best1: Option<(usize, usize, f32)> = None;
+                                    for y in y1..(y1 + d).min(h) {
+                                        let row = &self.passes[y * w..(y + 1) * w];
+                                        for x in x1..(x1 + d).min(w) {
+                                            let bits = row[x];
+                                            if bits == 0 {
+                                                continue;
                                             }
-                                        }
-                                        if found_in_2 || best1.is_some() {
-                                            continue;
-                                        }
-                                        if self.level_count > 1 && self.coarse_gradient_sq(1, x, y) > th * dw1 {
-                                            let v = self.directional(1, x, y, dir2);
-                                            if best2.is_none_or(|(_, _, bv)| v > bv) {
-                                                best2 = Some((x, y, v));
+                                            if bits & 1 != 0 {
+                                                let v = self.directional(0, x, y, dir1);
+                                                if best1.is_none_or(|(_, _, bv)| v > bv) {
+                                                    best1 = Some((x, y, v));
+                                                }
                                             }
-                                        }
-                                        if found_in_4 {
-                                            continue;
-                                        }
-                                        if self.level_count > 2 && self.coarse_gradient_sq(2, x, y) > th * dw2 {
-                                            let v = self.directional(2, x, y, dir4);
-                                            if best4.is_none_or(|(_, _, bv)| v > bv) {
-                                                best4 = Some((x, y, v));
+                                            if found_in_2 || best1.is_some() {
+                                                continue;
+                                            }
+                                            if bits & 2 != 0 {
+                                                let v = self.directional(1, x, y, dir2);
+                                                if best2.is_none_or(|(_, _, bv)| v > bv) {
+                                                    best2 = Some((x, y, v));
+                                                }
+                                            }
+                                            if found_in_4 {
+                                                continue;
+                                            }
+                                            if bits & 4 != 0 {
+                                                let v = self.directional(2, x, y, dir4);
+                                                if best4.is_none_or(|(_, _, bv)| v > bv) {
+                                                    best4 = Some((x, y, v));
+                                                }
                                             }
                                         }
                                     }
+                                    if let Some((x, y, _)) = best1 {
+                                        out.push(SelectedPixel { x, y, kind: 1 });
+                                        found_in_2 = true;
+                                        found_in_4 = true;
+                                    }
                                 }
-                                if let Some((x, y, _)) = best1 {
-                                    out.push(SelectedPixel { x, y, kind: 1 });
-                                    found_in_2 = true;
+                            }
+                            if !found_in_2 {
+                                if let Some((x, y, _)) = best2 {
+                                    out.push(SelectedPixel { x, y, kind: 2 });
                                     found_in_4 = true;
                                 }
                             }
                         }
-                        if !found_in_2 {
-                            if let Some((x, y, _)) = best2 {
-                                out.push(SelectedPixel { x, y, kind: 2 });
-                                found_in_4 = true;
-                            }
+                    }
+                    if !found_in_4 {
+                        if let Some((x, y, _)) = best4 {
+                            out.push(SelectedPixel { x, y, kind: 4 });
                         }
                     }
                 }
-                if !found_in_4 {
-                    if let Some((x, y, _)) = best4 {
-                        out.push(SelectedPixel { x, y, kind: 4 });
-                    }
-                }
-            }
-        }
-        out
+                out
+            })
+            .collect();
+        per_band.concat()
     }
 
     /// About `wanted` pixels: the largest block size whose selection still reaches `wanted`,
@@ -372,6 +395,14 @@ mod tests {
         }
         let c = select_pixels(&pyr, 0, 2000, SelectionSettings::default(), 8);
         assert_ne!(select_pixels(&pyr, 0, 2000, SelectionSettings::default(), 7), c);
+        // Thresholds, pass masks and block bands are computed in parallel: the thread count
+        // must not change the pixels or their order.
+        let with_threads = |n: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
+            pool.install(|| select_pixels(&pyr, 0, 2000, SelectionSettings::default(), 7))
+        };
+        assert_eq!(with_threads(1), with_threads(3));
+        assert_eq!(with_threads(1), select_pixels(&pyr, 0, 2000, SelectionSettings::default(), 7));
     }
 
     #[test]
