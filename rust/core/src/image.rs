@@ -4,6 +4,8 @@
 //! as the Huber width 9, are in these units). Gradients are central differences,
 //! `∂I/∂x (x, y) = (I(x+1, y) − I(x−1, y)) / 2`, and zero on the one-pixel border.
 
+use rayon::prelude::*;
+
 use crate::error::{Error, Result};
 
 /// A row-major single-channel f32 image.
@@ -105,19 +107,28 @@ impl ImageLevel {
     /// differences, zero on the one-pixel border, as [`Image::gradients`]).
     pub fn from_intensities(width: usize, height: usize, intensity: &[f32]) -> Self {
         assert_eq!(intensity.len(), width * height, "intensities do not match the level size");
-        let mut data: Vec<[f32; 3]> = intensity.iter().map(|&i| [i, 0.0, 0.0]).collect();
-        if width < 3 || height < 3 {
-            return ImageLevel { width, height, data };
-        }
-        for y in 1..height - 1 {
+        let mut data: Vec<[f32; 3]> = vec![[0.0; 3]; width * height];
+        let fill_row = |(y, out): (usize, &mut [[f32; 3]])| {
+            let row = &intensity[y * width..(y + 1) * width];
+            for (o, &i) in out.iter_mut().zip(row) {
+                o[0] = i;
+            }
+            if width < 3 || height < 3 || y == 0 || y + 1 == height {
+                return;
+            }
             let above = &intensity[(y - 1) * width + 1..y * width - 1];
             let below = &intensity[(y + 1) * width + 1..(y + 2) * width - 1];
-            let row = &intensity[y * width..(y + 1) * width];
-            let out = &mut data[y * width + 1..(y + 1) * width - 1];
-            for ((((o, left), right), a), b) in out.iter_mut().zip(&row[..width - 2]).zip(&row[2..]).zip(above).zip(below) {
+            for ((((o, left), right), a), b) in out[1..width - 1].iter_mut().zip(&row[..width - 2]).zip(&row[2..]).zip(above).zip(below) {
                 o[1] = 0.5 * (right - left);
                 o[2] = 0.5 * (b - a);
             }
+        };
+        // Rows in parallel for full-size levels (every frame pays for level 0); small levels
+        // are not worth a task.
+        if width * height >= 1 << 16 {
+            data.par_chunks_mut(width).enumerate().with_min_len(8).for_each(fill_row);
+        } else {
+            data.chunks_mut(width).enumerate().for_each(fill_row);
         }
         ImageLevel { width, height, data }
     }
