@@ -123,9 +123,10 @@ impl ImageLevel {
                 o[2] = 0.5 * (b - a);
             }
         };
-        // Rows in parallel for full-size levels (every frame pays for level 0); small levels
-        // are not worth a task.
-        if width * height >= 1 << 16 {
+        // Rows in parallel for full-size levels (every frame pays for level 0; small levels are
+        // not worth a task), and only on a worker of the caller's pool: with concurrent mapping
+        // the tracking thread is outside it and the other core is the mapper's.
+        if width * height >= 1 << 16 && rayon::current_thread_index().is_some() {
             data.par_chunks_mut(width).enumerate().with_min_len(8).for_each(fill_row);
         } else {
             data.chunks_mut(width).enumerate().for_each(fill_row);
