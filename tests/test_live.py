@@ -121,7 +121,8 @@ def test_ctrl_c_ends_a_live_run_with_every_output_written(long_video, tmp_path) 
         assert (out / name).is_file(), name
     assert (tmp_path / "colmap" / "images.txt").is_file()
     # Every exported keyframe has its image (on a loaded machine the live source skips many frames
-    # and the first map may be abandoned: then run.json counts keyframes that the map no longer has).
+    # and the first map may be abandoned: its keyframes count in keyframes_made only).
     keyframes = [line for line in (out / "keyframes.txt").read_text().splitlines() if line and not line.startswith("#")]
     assert f"Number of images: {len(keyframes)}," in (tmp_path / "colmap" / "images.txt").read_text()
-    assert len(list((tmp_path / "colmap" / "images").glob("*.png"))) == len(keyframes) <= run["keyframes"]
+    pngs = len(list((tmp_path / "colmap" / "images").glob("*.png")))
+    assert pngs == len(keyframes) == run["keyframes"] <= run["keyframes_made"], (pngs, len(keyframes), run["keyframes"], run["keyframes_made"], stderr)

@@ -268,6 +268,7 @@ def run_sequence(
         if n == 0:
             raise InvalidInput("no frame was tracked" + (" (interrupted)" if interrupted else ""))
         trajectory = tracker.trajectory()
+        keyframes = tracker.keyframes()
         stats = tracker.stats()
         tracking_wall = max(wall - read_seconds, 1e-9)
         stages = {k: 1000.0 * v / n for k, v in stats["seconds"].items()}
@@ -276,7 +277,10 @@ def run_sequence(
             "frames": n,
             "initialized_at_frame": stats["initialized_at_frame"],
             "lost_events": stats["lost_events"],
-            "keyframes": stats["keyframes"],
+            # The keyframes of the map (keyframes.txt); a first map that was abandoned (a start
+            # found wrong) made keyframes that are not in it.
+            "keyframes": len(keyframes),
+            "keyframes_made": stats["keyframes"],
             "frames_with_pose": int(trajectory.valid.sum()),
             "prior": prior_name or ("none" if prior is None else type(prior).__name__),
             "mapping": tracker.mapping,
@@ -325,7 +329,7 @@ def run_sequence(
                 metrics["refined"] = _evaluate(refined.trajectory, gt.subset(np.arange(n)), run)
         if out_dir is not None:
             save_trajectory(trajectory, out_dir / "trajectory.txt", format=format)
-            save_trajectory(tracker.keyframes(), out_dir / "keyframes.txt", format="tum")
+            save_trajectory(keyframes, out_dir / "keyframes.txt", format="tum")
             tracker.save_point_cloud(str(out_dir / "points.ply"))
             if refined is not None:
                 save_trajectory(refined.trajectory, out_dir / "trajectory_refined.txt", format=format)
