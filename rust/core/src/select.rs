@@ -131,7 +131,7 @@ impl<'a> PixelSelector<'a> {
         let (thresholds, regions_w, _) = region_thresholds(l0, settings.gradient_threshold_add);
         let levels = [l0, l1, l2];
         let dw1 = settings.coarse_level_downweight * settings.coarse_level_downweight;
-        let factors = [1.0, dw1, dw1 * dw1];
+        let dw2 = dw1 * dw1;
         let (w, h, b) = (l0.width, l0.height, settings.border);
         let mut passes = vec![0u8; w * h];
         passes.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
@@ -149,10 +149,10 @@ impl<'a> PixelSelector<'a> {
             for x in b..w.saturating_sub(b) {
                 let th = region_row[x / REGION_SIZE];
                 let mut bits = (grad_sq(rows[0][x]) > th) as u8;
-                if level_count > 1 && grad_sq(rows[1][(x >> 1).min(rows[1].len() - 1)]) > th * factors[1] {
+                if level_count > 1 && grad_sq(rows[1][(x >> 1).min(rows[1].len() - 1)]) > th * dw1 {
                     bits |= 2;
                 }
-                if level_count > 2 && grad_sq(rows[2][(x >> 2).min(rows[2].len() - 1)]) > th * factors[2] {
+                if level_count > 2 && grad_sq(rows[2][(x >> 2).min(rows[2].len() - 1)]) > th * dw2 {
                     bits |= 4;
                 }
                 out[x] = bits;
@@ -174,86 +174,85 @@ impl<'a> PixelSelector<'a> {
     /// results are deterministic for a given seed.
     pub fn select_with_block(&self, d: usize) -> Vec<SelectedPixel> {
         let d = d.max(1);
-        let l0 = self.levels[0];
-        let (w, h) = (l0.width, l0.height);
         // Each band of 4d-blocks is independent; the bands' pixels are joined in row order, so
         // the result is the same with any number of threads.
-        let bands: Vec<usize> = (0..h).step_by(4 * d).collect();
-        let per_band: Vec<Vec<SelectedPixel>> = bands
-            .par_iter()
-            .map(|&y4| {
-                let mut out = Vec::new();
-                for x4 in (0..w).step_by(4 * d) {
-                    let dir4 = direction(block_hash(self.seed, 4, x4, y4));
-                    let mut best4: Option<(usize, usize, f32)> = None;
-                    let mut found_in_4 = false;
-                    for y2 in (y4..(y4 + 4 * d).min(h)).step_by(2 * d) {
-                        for x2 in (x4..(x4 + 4 * d).min(w)).step_by(2 * d) {
-                            let dir2 = direction(block_hash(self.seed, 2, x2, y2));
-                            let mut best2: Option<(usize, usize, f32)> = None;
-                            let mut found_in_2 = false;
-                            for y1 in (y2..(y2 + 2 * d).min(h)).step_by(d) {
-                                for x1 in (x2..(x2 + 2 * d).min(w)).step_by(d) {
-                                    let dir1 = direction(block_hash(self.seed, 1, x1, y1));
-                                    let mut best1: Option<(usize, usize, f32)> = None;
-                                    for y in y1..(y1 + d).min(h) {
-                                        let row = &self.passes[y * w..(y + 1) * w];
-                                        for x in x1..(x1 + d).min(w) {
-                                            let bits = row[x];
-                                            if bits == 0 {
-                                                continue;
-                                            }
-                                            if bits & 1 != 0 {
-                                                let v = self.directional(0, x, y, dir1);
-                                                if best1.is_none_or(|(_, _, bv)| v > bv) {
-                                                    best1 = Some((x, y, v));
-                                                }
-                                            }
-                                            if found_in_2 || best1.is_some() {
-                                                continue;
-                                            }
-                                            if bits & 2 != 0 {
-                                                let v = self.directional(1, x, y, dir2);
-                                                if best2.is_none_or(|(_, _, bv)| v > bv) {
-                                                    best2 = Some((x, y, v));
-                                                }
-                                            }
-                                            if found_in_4 {
-                                                continue;
-                                            }
-                                            if bits & 4 != 0 {
-                                                let v = self.directional(2, x, y, dir4);
-                                                if best4.is_none_or(|(_, _, bv)| v > bv) {
-                                                    best4 = Some((x, y, v));
-                                                }
-                                            }
+        let bands: Vec<usize> = (0..self.levels[0].height).step_by(4 * d).collect();
+        let per_band: Vec<Vec<SelectedPixel>> = bands.par_iter().map(|&y4| self.select_band(y4, d)).collect();
+        per_band.concat()
+    }
+
+    /// The pixels of the row of 4d-blocks starting at level-0 row `y4`, left to right.
+    fn select_band(&self, y4: usize, d: usize) -> Vec<SelectedPixel> {
+        let (w, h) = (self.levels[0].width, self.levels[0].height);
+        let mut out = Vec::new();
+        for x4 in (0..w).step_by(4 * d) {
+            let dir4 = direction(block_hash(self.seed, 4, x4, y4));
+            let mut best4: Option<(usize, usize, f32)> = None;
+            let mut found_in_4 = false;
+            for y2 in (y4..(y4 + 4 * d).min(h)).step_by(2 * d) {
+                for x2 in (x4..(x4 + 4 * d).min(w)).step_by(2 * d) {
+                    let dir2 = direction(block_hash(self.seed, 2, x2, y2));
+                    let mut best2: Option<(usize, usize, f32)> = None;
+                    let mut found_in_2 = false;
+                    for y1 in (y2..(y2 + 2 * d).min(h)).step_by(d) {
+                        for x1 in (x2..(x2 + 2 * d).min(w)).step_by(d) {
+                            let dir1 = direction(block_hash(self.seed, 1, x1, y1));
+                            let mut best1: Option<(usize, usize, f32)> = None;
+                            for y in y1..(y1 + d).min(h) {
+                                let row = &self.passes[y * w..(y + 1) * w];
+                                for x in x1..(x1 + d).min(w) {
+                                    let bits = row[x];
+                                    if bits == 0 {
+                                        continue;
+                                    }
+                                    if bits & 1 != 0 {
+                                        let v = self.directional(0, x, y, dir1);
+                                        if best1.is_none_or(|(_, _, bv)| v > bv) {
+                                            best1 = Some((x, y, v));
                                         }
                                     }
-                                    if let Some((x, y, _)) = best1 {
-                                        out.push(SelectedPixel { x, y, kind: 1 });
-                                        found_in_2 = true;
-                                        found_in_4 = true;
+                                    if found_in_2 || best1.is_some() {
+                                        continue;
+                                    }
+                                    if bits & 2 != 0 {
+                                        let v = self.directional(1, x, y, dir2);
+                                        if best2.is_none_or(|(_, _, bv)| v > bv) {
+                                            best2 = Some((x, y, v));
+                                        }
+                                    }
+                                    if found_in_4 {
+                                        continue;
+                                    }
+                                    if bits & 4 != 0 {
+                                        let v = self.directional(2, x, y, dir4);
+                                        if best4.is_none_or(|(_, _, bv)| v > bv) {
+                                            best4 = Some((x, y, v));
+                                        }
                                     }
                                 }
                             }
-                            if !found_in_2 {
-                                if let Some((x, y, _)) = best2 {
-                                    out.push(SelectedPixel { x, y, kind: 2 });
-                                    found_in_4 = true;
-                                }
+                            if let Some((x, y, _)) = best1 {
+                                out.push(SelectedPixel { x, y, kind: 1 });
+                                found_in_2 = true;
+                                found_in_4 = true;
                             }
                         }
                     }
-                    if !found_in_4 {
-                        if let Some((x, y, _)) = best4 {
-                            out.push(SelectedPixel { x, y, kind: 4 });
+                    if !found_in_2 {
+                        if let Some((x, y, _)) = best2 {
+                            out.push(SelectedPixel { x, y, kind: 2 });
+                            found_in_4 = true;
                         }
                     }
                 }
-                out
-            })
-            .collect();
-        per_band.concat()
+            }
+            if !found_in_4 {
+                if let Some((x, y, _)) = best4 {
+                    out.push(SelectedPixel { x, y, kind: 4 });
+                }
+            }
+        }
+        out
     }
 
     /// About `wanted` pixels: the largest block size whose selection still reaches `wanted`,
