@@ -63,18 +63,58 @@ fn corridor() -> Vec<Plane> {
 
 /// Ray-trace the corridor seen from a camera with world-to-camera pose `t_cw`, 3×3
 /// supersampled. Returns the image (scaled by `gain`, clamped to 0..255) and the z-depth map.
+///
+/// Most odometry tests replay the same corridor frames, and the ray tracing (about ten sines per
+/// ray) was nine tenths of the Rust test time: frames are remembered per process, keyed by the
+/// exact camera, pose and gain, so each is traced once. A remembered frame is bit-identical to a
+/// fresh one.
 pub fn render_corridor(cam: &PinholeCamera, t_cw: &Se3, gain: f64) -> (Image, Vec<f64>) {
+    let frame = remembered_frame(cam, t_cw, gain);
+    (frame.0.clone(), frame.1.clone())
+}
+
+type CorridorFrame = Arc<(Image, Vec<f64>)>;
+type FrameSlot = Arc<std::sync::OnceLock<CorridorFrame>>;
+
+/// At most this many frames are remembered (≈ 1.6 MB each at the tests' 416×320); later ones
+/// are traced every time.
+const REMEMBERED_FRAMES: usize = 256;
+
+fn remembered_frame(cam: &PinholeCamera, t_cw: &Se3, gain: f64) -> CorridorFrame {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static FRAMES: OnceLock<Mutex<HashMap<Vec<u64>, FrameSlot>>> = OnceLock::new();
+    let m = t_cw.matrix();
+    let key: Vec<u64> = [cam.fx, cam.fy, cam.cx, cam.cy, cam.width as f64, cam.height as f64, gain]
+        .into_iter()
+        .chain(m.iter().copied())
+        .map(f64::to_bits)
+        .collect();
+    let slot = {
+        let mut frames = FRAMES.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
+        match frames.get(&key) {
+            Some(slot) => slot.clone(),
+            None if frames.len() < REMEMBERED_FRAMES => frames.entry(key).or_default().clone(),
+            None => return Arc::new(trace_corridor(cam, t_cw, gain)),
+        }
+    };
+    // Traced outside the lock: another thread asking for the same frame waits for this one.
+    slot.get_or_init(|| Arc::new(trace_corridor(cam, t_cw, gain))).clone()
+}
+
+fn trace_corridor(cam: &PinholeCamera, t_cw: &Se3, gain: f64) -> (Image, Vec<f64>) {
+    use rayon::prelude::*;
     let planes = corridor();
     let t_wc = t_cw.inverse();
     let r = t_wc.rotation.matrix();
     let o = t_wc.translation;
     let (w, h) = (cam.width, cam.height);
-    let mut data = vec![0.0f32; w * h];
-    let mut depth = vec![0.0f64; w * h];
+    // Depth of the nearest plane along the ray through (u, v) and its texture: only the nearest
+    // plane's texture is evaluated (it is the costly part).
     let trace = |u: f64, v: f64| -> (f64, f64) {
         let ray_c = cam.ray(u, v);
         let dir = r * ray_c;
-        let mut best = (f64::INFINITY, 0.0);
+        let mut best: (f64, Option<&Plane>) = (f64::INFINITY, None);
         for p in &planes {
             let denom = p.normal.dot(&dir);
             if denom.abs() < 1e-12 {
@@ -82,24 +122,32 @@ pub fn render_corridor(cam: &PinholeCamera, t_cw: &Se3, gain: f64) -> (Image, Ve
             }
             let lambda = (p.d - p.normal.dot(&o)) / denom;
             if lambda > 1e-6 && lambda < best.0 {
-                let x = o + dir * lambda;
-                best = (lambda, texture(p.axis_s.dot(&x), p.axis_t.dot(&x), p.phase));
+                best = (lambda, Some(p));
             }
         }
-        best
+        let value = best.1.map_or(0.0, |p| {
+            let x = o + dir * best.0;
+            texture(p.axis_s.dot(&x), p.axis_t.dot(&x), p.phase)
+        });
+        (best.0, value)
     };
-    for y in 0..h {
+    let mut data = vec![0.0f32; w * h];
+    let mut depth = vec![0.0f64; w * h];
+    data.par_chunks_mut(w).zip(depth.par_chunks_mut(w)).enumerate().for_each(|(y, (row, depth_row))| {
         for x in 0..w {
             let mut acc = 0.0;
             for sy in [-1.0 / 3.0, 0.0, 1.0 / 3.0] {
                 for sx in [-1.0 / 3.0, 0.0, 1.0 / 3.0] {
-                    acc += trace(x as f64 + sx, y as f64 + sy).1;
+                    let (lambda, value) = trace(x as f64 + sx, y as f64 + sy);
+                    acc += value;
+                    if sx == 0.0 && sy == 0.0 {
+                        depth_row[x] = lambda; // ray has z = 1: λ is the z-depth
+                    }
                 }
             }
-            data[y * w + x] = ((acc / 9.0) * gain).clamp(0.0, 255.0) as f32;
-            depth[y * w + x] = trace(x as f64, y as f64).0; // ray has z = 1: λ is the z-depth
+            row[x] = ((acc / 9.0) * gain).clamp(0.0, 255.0) as f32;
         }
-    }
+    });
     (Image { width: w, height: h, data }, depth)
 }
 
