@@ -12,7 +12,7 @@ import pytest
 from ddso import InvalidInput, Settings, Tracker
 from ddso.evaluation import ape
 
-from .conftest import rendered, shared_sequence
+from .conftest import first_frames, rendered, shared_sequence
 
 #: A room the camera circles 1.7 times (a lap is about 150 frames), reserved for this test.
 ORBIT = dict(kind="room", n_frames=260, seed=951, orbit=True, width=320, height=240, speed=0.6)
@@ -104,7 +104,7 @@ def test_no_false_loop_on_the_shared_real_sequences() -> None:
 
 
 def test_loop_options_are_checked() -> None:
-    seq = rendered(kind="driving", n_frames=2, seed=952, width=480, height=160)
+    seq = first_frames(rendered(kind="driving", n_frames=120, seed=952, width=480, height=160), 2)
     with pytest.raises(InvalidInput, match="loop_closure"):
         Tracker(seq.camera, loop_closure="yes")  # type: ignore[arg-type]
     with pytest.raises(InvalidInput, match="loop_min_inliers"):
@@ -116,7 +116,7 @@ def test_loop_options_are_checked() -> None:
 def test_ddso_run_loops_writes_the_loops(tmp_path) -> None:
     from ddso.cli import main
 
-    seq = rendered(kind="driving", n_frames=40, seed=952, width=480, height=160)
+    seq = first_frames(rendered(kind="driving", n_frames=120, seed=952, width=480, height=160), 40)
     path = seq.write_kitti(tmp_path / "seq")
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--loops", "--no-progress", "--mapping", "sequential"]) == 0
     run = json.loads((tmp_path / "out" / "run.json").read_text())

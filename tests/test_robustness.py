@@ -28,7 +28,7 @@ from hypothesis.extra import numpy as hnp
 import ddso
 import ddso._core as core
 from ddso.errors import CalibrationError, DatasetError, DdsoError, InternalError, InvalidInput, TrackerStateError
-from tests.conftest import rendered
+from tests.conftest import first_frames, rendered
 
 PROPERTY = settings(max_examples=200, deadline=5000, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
@@ -443,7 +443,8 @@ def test_noise_frozen_and_dropped_frames_do_not_break_tracking() -> None:
 
 
 def test_killed_run_leaves_a_parseable_trajectory(tmp_path) -> None:
-    seq = rendered("driving", 120, 222, ramp_frames=20)
+    # The blackout test's drive (rendered once per test process), cut to 120 frames.
+    seq = first_frames(rendered("driving", 160, 220, ramp_frames=20), 120)
     data = tmp_path / "seq"
     seq.write_kitti(data)
     out = tmp_path / "out"

@@ -10,7 +10,17 @@ import pytest
 
 import ddso
 from ddso.evaluation import evaluate
-from tests.conftest import rendered, shared_sequence
+from tests.conftest import first_frames, rendered, shared_sequence
+
+
+# Rendering is most of this file's cost: the shorter tests run on the first frames of the long
+# drives and room (one rendering each per test process) instead of rendering their own.
+def drive_frames(seed: int, n_frames: int = 200):
+    return first_frames(rendered("driving", 200, seed, ramp_frames=30), n_frames)
+
+
+def room_frames(n_frames: int = 200):
+    return first_frames(rendered("room", 200, 204), n_frames)
 
 
 def track_all(seq, **kwargs) -> ddso.Tracker:
@@ -41,19 +51,19 @@ def check_accuracy(seq, tracker: ddso.Tracker, ape_percent_bound: float = 1.0) -
 def test_plain_dso_on_synthetic_driving(seed: int) -> None:
     # 200 frames (about 140 keyframes, every one marginalized in turn); rendering is most of the
     # cost. The drives measure 0.005-0.019 % APE at this length (76b7a41): 0.2 % leaves 10x room.
-    seq = rendered("driving", 200, seed, ramp_frames=30)
+    seq = drive_frames(seed)
     tracker = track_all(seq)
     check_accuracy(seq, tracker, ape_percent_bound=0.2)
 
 
 def test_plain_dso_on_synthetic_room() -> None:
-    seq = rendered("room", 200, 204)  # 0.38 % APE, t_err 1.4 % at 76b7a41
+    seq = room_frames()  # 0.38 % APE, t_err 1.4 % at 76b7a41
     tracker = track_all(seq)
     check_accuracy(seq, tracker)
 
 
 def test_same_input_gives_identical_trajectory_files(tmp_path) -> None:
-    seq = rendered("driving", 60, 205, ramp_frames=20)
+    seq = drive_frames(202, 60)
     paths = []
     for run in range(2):
         tracker = track_all(seq)
@@ -79,7 +89,7 @@ def test_real_kitti_frames_track_to_the_end() -> None:
 
 
 def test_tracker_results_and_point_cloud(tmp_path) -> None:
-    seq = rendered("room", 40, 206)
+    seq = room_frames(40)
     tracker = track_all(seq)
     results = tracker.results()
     assert [r.index for r in results] == list(range(40))
@@ -145,7 +155,7 @@ def test_exposure_units_do_not_change_the_keyframes() -> None:
 def test_concurrent_calls_are_serialized_not_refused() -> None:
     import threading
 
-    seq = rendered("room", 40, 209)
+    seq = room_frames(40)
     reference = track_all(seq).trajectory().poses
     tracker = ddso.Tracker(seq.camera)
     errors: list[BaseException] = []
@@ -316,9 +326,9 @@ def test_absurd_camera_sizes_are_calibration_errors() -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kind,seed", [("driving", 215), ("room", 218)])
-def test_concurrent_mapping_is_as_accurate_as_sequential(kind, seed) -> None:
-    seq = rendered(kind, 120, seed, **({"ramp_frames": 20} if kind == "driving" else {}))
+@pytest.mark.parametrize("kind", ["driving", "room"])
+def test_concurrent_mapping_is_as_accurate_as_sequential(kind) -> None:
+    seq = drive_frames(203, 120) if kind == "driving" else room_frames(120)
     runs = {}
     for mode in ("sequential", "concurrent"):
         tracker = ddso.Tracker(seq.camera, mapping=mode)
