@@ -13,15 +13,18 @@ import pytest
 
 import ddso
 from ddso.evaluation import evaluate
-from tests.conftest import rendered, shared_sequence
+from tests.conftest import first_frames, rendered, shared_sequence
 
 
-def hard_start(seed: int, frames: int = 80):
-    """A winding road right away, fast driving, camera shake and an exposure jump at frame 4."""
-    return rendered(
-        "driving", frames, seed, winding=True, turn_angle_deg=100.0, speed=14.0, jitter_deg=1.0,
+def hard_start(frames: int = 80):
+    """A winding road right away, fast driving, camera shake and an exposure jump at frame 4.
+    One rendering (of 80 frames, once per test process) serves every test: rendering costs more
+    than tracking."""
+    seq = rendered(
+        "driving", 80, 210, winding=True, turn_angle_deg=100.0, speed=14.0, jitter_deg=1.0,
         exposure_jumps=((4, 1.6),), width=512, height=160,
     )
+    return first_frames(seq, frames)
 
 
 class OraclePrior:
@@ -60,7 +63,7 @@ def run(seq, prior=None) -> ddso.Tracker:
 
 
 def test_prior_speeds_up_initialization_and_keeps_accuracy() -> None:
-    seq = hard_start(210)
+    seq = hard_start()
     dso = run(seq)
     oracle = OraclePrior(seq.poses)
     ddso_ = run(seq, oracle)
@@ -83,7 +86,7 @@ def test_prior_speeds_up_initialization_and_keeps_accuracy() -> None:
 
 @pytest.mark.parametrize("unit", [0.02, 40.0])
 def test_scale_bridging_makes_the_prior_unit_irrelevant(unit: float) -> None:
-    seq = hard_start(211, frames=60)
+    seq = hard_start(60)
     tracker = run(seq, OraclePrior(seq.poses, unit=unit))
     assert tracker.lost_events == 0 and tracker.initialized_at_frame is not None
     res = evaluate(tracker.trajectory(), seq.groundtruth, align="sim3")
@@ -91,7 +94,7 @@ def test_scale_bridging_makes_the_prior_unit_irrelevant(unit: float) -> None:
 
 
 def test_noisy_prior_is_refined_by_tracking() -> None:
-    seq = hard_start(212, frames=60)
+    seq = hard_start(60)
     tracker = run(seq, OraclePrior(seq.poses, rotation_noise=0.3, seed=1))
     assert tracker.lost_events == 0
     res = evaluate(tracker.trajectory(), seq.groundtruth, align="sim3")
@@ -119,7 +122,7 @@ class WrongPrior:
 def test_a_wrong_prior_does_no_harm() -> None:
     # The initializer and the tracker also try DSO's own starts and keep the better result, so a
     # wrong prior costs time, not the trajectory.
-    seq = hard_start(215, frames=60)
+    seq = hard_start(60)
     dso = run(seq)
     wrong = run(seq, WrongPrior(seed=3))
     assert wrong.lost_events == 0 and wrong.initialized_at_frame is not None
