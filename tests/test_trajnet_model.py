@@ -14,7 +14,7 @@ from __future__ import annotations
 import pytest
 
 from ddso.priors import BUNDLED_MODEL
-from tests.conftest import rendered
+from tests.conftest import first_frames, rendered
 
 pytestmark = pytest.mark.skipif(not BUNDLED_MODEL.is_file(), reason="no bundled TrajNet model")
 
@@ -47,7 +47,7 @@ def test_prior_runs_one_warp_and_one_inference_per_frame(monkeypatch) -> None:
     import ddso
     from ddso.priors import TrajNetPrior
 
-    seq = rendered("driving", 12, 242)
+    seq = first_frames(rendered("driving", 150, 240, ramp_frames=20), 12)  # the direction test's drive
     prior = TrajNetPrior(camera=seq.camera)
     warps, runs = [], []
     bound = {}
