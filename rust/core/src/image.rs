@@ -29,7 +29,12 @@ impl Image {
                 width * height
             )));
         }
-        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+        // NaN and ±inf are the values whose exponent bits are all set. Or-ing that test over
+        // the pixels vectorizes (every frame pays for this check; a search for the first one
+        // does not); the position is looked up only when there is one.
+        const EXPONENT: u32 = 0x7f80_0000;
+        if data.iter().fold(false, |any, v| any | (v.to_bits() & EXPONENT == EXPONENT)) {
+            let i = data.iter().position(|v| !v.is_finite()).unwrap_or(0);
             return Err(Error::input(format!(
                 "image contains NaN or infinity (first at row {}, column {})",
                 i / width,

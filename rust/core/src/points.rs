@@ -264,13 +264,13 @@ impl ImmaturePoint {
                 // Every pattern pixel is inside: no per-pixel checks, the intensity alone.
                 for i in 0..8 {
                     let v = target.intensity_unchecked(x + offsets[i][0], y + offsets[i][1]) as f64;
-                    e += cost.evaluate(v - predicted[i], self.patch.weight[i]).0;
+                    e += cost.energy(v - predicted[i], self.patch.weight[i]);
                 }
                 return e;
             }
             for i in 0..8 {
                 match target.sample(x + offsets[i][0], y + offsets[i][1]) {
-                    Some(v) => e += cost.evaluate(v[0] - predicted[i], self.patch.weight[i]).0,
+                    Some(v) => e += cost.energy(v[0] - predicted[i], self.patch.weight[i]),
                     None => return 1e10,
                 }
             }

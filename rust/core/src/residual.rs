@@ -119,6 +119,16 @@ impl RobustCost {
         let hw = (self.huber / r.abs()).min(1.0);
         (w * hw * r * r * (2.0 - hw), w * hw)
     }
+
+    /// The energy of [`Self::evaluate`] alone, without its division: `w·r²` inside the Huber
+    /// threshold γ, `w·γ(2|r| − γ)` outside, as `w·c(2|r| − c)` with `c = min(|r|, γ)`. For
+    /// energy-only sweeps (the epipolar search evaluates 8 pixels at every step of the line).
+    #[inline]
+    pub fn energy(&self, r: f64, w: f64) -> f64 {
+        let a = r.abs();
+        let c = a.min(self.huber);
+        w * c * (2.0 * a - c)
+    }
 }
 
 /// The host side of a point: the pattern's pixel offsets, host intensities and gradient
@@ -659,6 +669,16 @@ pub(crate) mod tests {
         assert!((w - 0.25).abs() < 1e-12);
         assert!((c.gradient_weight(0.0) - 1.0).abs() < 1e-12);
         assert!((c.gradient_weight(2500.0) - 0.5).abs() < 1e-12);
+        // The energy-only form agrees with evaluate's energy, on both sides of the threshold,
+        // at it and at zero, and without a threshold.
+        let plain = RobustCost { huber: f64::INFINITY, ..c };
+        for r in [0.0, 1e-9, 3.0, -8.999, 9.0, -9.0, 9.001, 18.0, -1e6] {
+            for cost in [c, plain] {
+                let (e, _) = cost.evaluate(r, 0.7);
+                assert!((cost.energy(r, 0.7) - e).abs() <= 1e-12 * e.max(1.0), "r {r}: {} vs {e}", cost.energy(r, 0.7));
+            }
+        }
+        assert!(c.energy(f64::NAN, 1.0).is_nan());
     }
 
     #[test]

@@ -32,10 +32,18 @@ pub fn image_from_py(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Image> {
         )));
     }
     let (h, w) = (shape[0], shape[1]);
+    // Contiguous arrays (the usual case) convert as flat slices, which vectorizes; others go
+    // through ndarray's row-major iterator.
     let data: Vec<f32> = if let Ok(a) = obj.extract::<PyReadonlyArray2<u8>>() {
-        a.as_array().iter().map(|&v| v as f32).collect()
+        match a.as_slice() {
+            Ok(s) => s.iter().map(|&v| v as f32).collect(),
+            Err(_) => a.as_array().iter().map(|&v| v as f32).collect(),
+        }
     } else if let Ok(a) = obj.extract::<PyReadonlyArray2<f32>>() {
-        a.as_array().iter().copied().collect()
+        match a.as_slice() {
+            Ok(s) => s.to_vec(),
+            Err(_) => a.as_array().iter().copied().collect(),
+        }
     } else if let Ok(a) = obj.extract::<PyReadonlyArray2<f64>>() {
         let a = a.as_array();
         if a.iter().any(|v| v.is_finite() && v.abs() > f32::MAX as f64) {
