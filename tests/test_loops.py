@@ -18,6 +18,11 @@ from .conftest import first_frames, rendered, shared_sequence
 ORBIT = dict(kind="room", n_frames=260, seed=951, orbit=True, width=320, height=240, speed=0.6)
 
 
+def _street(n_frames: int = 120):
+    """A street without a revisit (its first frames for the short tests: one rendering each)."""
+    return first_frames(rendered(kind="driving", n_frames=120, seed=952, width=480, height=160), n_frames)
+
+
 def _orbit():
     return rendered(**ORBIT)
 
@@ -84,7 +89,7 @@ def _map_error(tracker: Tracker, seq) -> float:
 
 
 def test_no_loop_is_found_on_a_sequence_without_a_revisit() -> None:
-    seq = rendered(kind="driving", n_frames=120, seed=952, width=480, height=160)
+    seq = _street()
     tracker = _track(seq, True)
     assert tracker.loops() == []
     assert tracker.stats()["seconds"]["loop_closure"] > 0.0
@@ -104,7 +109,7 @@ def test_no_false_loop_on_the_shared_real_sequences() -> None:
 
 
 def test_loop_options_are_checked() -> None:
-    seq = first_frames(rendered(kind="driving", n_frames=120, seed=952, width=480, height=160), 2)
+    seq = _street(2)
     with pytest.raises(InvalidInput, match="loop_closure"):
         Tracker(seq.camera, loop_closure="yes")  # type: ignore[arg-type]
     with pytest.raises(InvalidInput, match="loop_min_inliers"):
@@ -116,7 +121,7 @@ def test_loop_options_are_checked() -> None:
 def test_ddso_run_loops_writes_the_loops(tmp_path) -> None:
     from ddso.cli import main
 
-    seq = first_frames(rendered(kind="driving", n_frames=120, seed=952, width=480, height=160), 40)
+    seq = _street(40)
     path = seq.write_kitti(tmp_path / "seq")
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--loops", "--no-progress", "--mapping", "sequential"]) == 0
     run = json.loads((tmp_path / "out" / "run.json").read_text())

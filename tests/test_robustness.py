@@ -385,8 +385,13 @@ def test_corrupt_or_missing_model_is_a_model_error(tmp_path) -> None:
         TrajNetPrior(model_path=bad)
 
 
+def _drive(n_frames: int = 160):
+    """The drive of the blackout and killed-run tests (one rendering per test process)."""
+    return first_frames(rendered("driving", 160, 220, ramp_frames=20), n_frames)
+
+
 def test_blackouts_are_recovered_and_earlier_poses_kept() -> None:
-    seq = rendered("driving", 160, 220, ramp_frames=20)
+    seq = _drive()
     tracker = ddso.Tracker(seq.camera)
     black = np.zeros_like(seq.images[0])
     blackouts = [(40, 45), (80, 85), (120, 125)]
@@ -443,8 +448,7 @@ def test_noise_frozen_and_dropped_frames_do_not_break_tracking() -> None:
 
 
 def test_killed_run_leaves_a_parseable_trajectory(tmp_path) -> None:
-    # The blackout test's drive (rendered once per test process), cut to 120 frames.
-    seq = first_frames(rendered("driving", 160, 220, ramp_frames=20), 120)
+    seq = _drive(120)
     data = tmp_path / "seq"
     seq.write_kitti(data)
     out = tmp_path / "out"

@@ -65,7 +65,7 @@ fn corridor() -> Vec<Plane> {
 /// supersampled. Returns the image (scaled by `gain`, clamped to 0..255) and the z-depth map.
 ///
 /// Most odometry tests replay the same corridor frames, and the ray tracing (about ten sines per
-/// ray) was nine tenths of the Rust test time: frames are remembered per process, keyed by the
+/// ray) was nine tenths of the slowest tests' time: frames are remembered per process, keyed by the
 /// exact camera, pose and gain, so each is traced once. A remembered frame is bit-identical to a
 /// fresh one.
 pub fn render_corridor(cam: &PinholeCamera, t_cw: &Se3, gain: f64) -> (Image, Vec<f64>) {
