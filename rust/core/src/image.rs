@@ -207,20 +207,47 @@ impl ImageLevel {
     #[inline]
     pub fn sample_unchecked(&self, u: f64, v: f64) -> [f64; 3] {
         let (i, fx, fy) = self.clamped_cell(u, v);
-        let w = self.width;
-        // SAFETY: `clamped_cell` keeps i + w + 1 < data.len().
-        let (a, b, c, d) = unsafe {
-            (*self.data.get_unchecked(i), *self.data.get_unchecked(i + 1), *self.data.get_unchecked(i + w), *self.data.get_unchecked(i + w + 1))
-        };
         let w11 = fx * fy;
         let w10 = fx - w11;
         let w01 = fy - w11;
         let w00 = 1.0 - fx - fy + w11;
-        let mut out = [0.0; 3];
-        for k in 0..3 {
-            out[k] = (w00 * a[k] + w10 * b[k] + w01 * c[k] + w11 * d[k]) as f64;
+        #[cfg(target_arch = "x86_64")]
+        {
+            // The three channels of the four neighbours in SSE lanes (SSE2 is part of x86-64):
+            // the same products and sums, in the same order, as the scalar form below.
+            use std::arch::x86_64::*;
+            let p = self.data.as_ptr() as *const f32;
+            let w = self.width;
+            // SAFETY: `clamped_cell` keeps i + w + 1 < data.len(). A 16-byte load at a pixel
+            // reads its 3 floats and the next pixel's first, which exists for i and i + w; the
+            // right-hand neighbours are loaded from one float before them (the left pixel's
+            // last) and rotated into place, so no load passes the end of the level.
+            unsafe {
+                let left = |k: usize| _mm_loadu_ps(p.add(3 * k));
+                let right = |k: usize| {
+                    let x = _mm_loadu_ps(p.add(3 * k - 1));
+                    _mm_shuffle_ps::<0b00_11_10_01>(x, x)
+                };
+                let top = _mm_add_ps(_mm_mul_ps(_mm_set1_ps(w00), left(i)), _mm_mul_ps(_mm_set1_ps(w10), right(i + 1)));
+                let all = _mm_add_ps(_mm_add_ps(top, _mm_mul_ps(_mm_set1_ps(w01), left(i + w))), _mm_mul_ps(_mm_set1_ps(w11), right(i + w + 1)));
+                let mut lo = [0.0f64; 2];
+                _mm_storeu_pd(lo.as_mut_ptr(), _mm_cvtps_pd(all));
+                [lo[0], lo[1], _mm_cvtss_f32(_mm_movehl_ps(all, all)) as f64]
+            }
         }
-        out
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let w = self.width;
+            // SAFETY: `clamped_cell` keeps i + w + 1 < data.len().
+            let (a, b, c, d) = unsafe {
+                (*self.data.get_unchecked(i), *self.data.get_unchecked(i + 1), *self.data.get_unchecked(i + w), *self.data.get_unchecked(i + w + 1))
+            };
+            let mut out = [0.0; 3];
+            for k in 0..3 {
+                out[k] = (w00 * a[k] + w10 * b[k] + w01 * c[k] + w11 * d[k]) as f64;
+            }
+            out
+        }
     }
 
     /// Bilinear interpolation of the intensity alone, without the bounds check (as

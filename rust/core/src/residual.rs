@@ -465,22 +465,38 @@ pub fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &ImageLevel
     let x = pair.krki * Vector3::new(patch.u, patch.v, 1.0) + pair.kt * idepth;
     let (c0, c1) = (pair.krki.column(0), pair.krki.column(1));
     let tr = &pair.transfer;
-    let mut m = PatchMoments { scale: tr.scale, ..PatchMoments::default() };
-    for k in 0..patch.len {
+    let n = patch.len;
+    // Lane by lane over the whole pattern, so that each stage is a fixed-length loop the
+    // compiler vectorizes: project every pixel, check them all, gather the samples, then the
+    // residuals and moments. Lanes past `len` have zero offsets and weights and add nothing.
+    let (mut us, mut vs) = ([0.0f64; MAX_PATTERN], [0.0f64; MAX_PATTERN]);
+    let (mut behind, mut outside) = (false, false);
+    for k in 0..MAX_PATTERN {
         let (du, dv) = (patch.offsets[k][0], patch.offsets[k][1]);
         let z = x.z + c0.z * du + c1.z * dv;
-        if z <= 1e-9 {
-            return Err(ProjectionFailure::BehindCamera);
-        }
         let iz = 1.0 / z;
         let u = (x.x + c0.x * du + c1.x * dv) * iz;
         let v = (x.y + c0.y * du + c1.y * dv) * iz;
-        if !(u >= pair.lo && v >= pair.lo && u <= pair.hi_u && v <= pair.hi_v) {
-            return Err(ProjectionFailure::OutOfImage);
-        }
-        let s = target.sample_unchecked(u, v);
-        let host_centered = patch.intensity[k] - tr.host_b;
-        let sh = tr.scale * host_centered;
+        us[k] = u;
+        vs[k] = v;
+        let live = k < n;
+        behind |= live & (z <= 1e-9);
+        outside |= live & !(u >= pair.lo && v >= pair.lo && u <= pair.hi_u && v <= pair.hi_v);
+    }
+    if behind {
+        return Err(ProjectionFailure::BehindCamera);
+    }
+    if outside {
+        return Err(ProjectionFailure::OutOfImage);
+    }
+    let mut samples = [[0.0f64; 3]; MAX_PATTERN];
+    for k in 0..n {
+        samples[k] = target.sample_unchecked(us[k], vs[k]);
+    }
+    let mut m = PatchMoments { scale: tr.scale, ..PatchMoments::default() };
+    for k in 0..MAX_PATTERN {
+        let s = samples[k];
+        let sh = tr.scale * (patch.intensity[k] - tr.host_b);
         let r = s[0] - sh - tr.target_b;
         let (e, w) = cost.evaluate(r, patch.weight[k]);
         m.energy += e;
