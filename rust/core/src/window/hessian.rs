@@ -288,23 +288,21 @@ fn out_of_view_energy(window: &Window, target: usize, cost: &RobustCost) -> f64 
 /// `Σ w J_z J_ρ`) and to its depth terms.
 #[inline]
 pub(crate) fn add_residual(block: &mut (PairMatrix, PairVector), coupling: &mut PairVector, hpp: &mut f64, gp: &mut f64, m: &PatchMoments, jc: &CenterJacobian, intrinsics: bool) {
+    if intrinsics {
+        add_residual_with::<10>(block, coupling, hpp, gp, m, jc);
+    } else {
+        add_residual_with::<6>(block, coupling, hpp, gp, m, jc);
+    }
+}
+
+/// [`add_residual`] with `N` geometric columns (6 pose, then 4 intrinsics when `N = 10`): a
+/// constant count, so the loops unroll and every matrix index is a constant.
+#[inline(always)]
+fn add_residual_with<const N: usize>(block: &mut (PairMatrix, PairVector), coupling: &mut PairVector, hpp: &mut f64, gp: &mut f64, m: &PatchMoments, jc: &CenterJacobian) {
     // Geometric columns of the z-space: the relative pose (0..6) and the intrinsics (10..14),
     // each a 2-vector d(u', v')/dθ.
-    let mut cols = [[0.0f64; 2]; 10];
-    let mut zi = [0usize; 10];
-    for i in 0..6 {
-        cols[i] = [jc.pose[0][i], jc.pose[1][i]];
-        zi[i] = i;
-    }
-    let n = if intrinsics {
-        for j in 0..4 {
-            cols[6 + j] = [jc.intrinsics[0][j], jc.intrinsics[1][j]];
-            zi[6 + j] = 10 + j;
-        }
-        10
-    } else {
-        6
-    };
+    let zi = |a: usize| if a < 6 { a } else { a + 4 };
+    let cols: [[f64; 2]; N] = std::array::from_fn(|a| if a < 6 { [jc.pose[0][a], jc.pose[1][a]] } else { [jc.intrinsics[0][a - 6], jc.intrinsics[1][a - 6]] });
     let (h, g) = (&mut block.0, &mut block.1);
     let mm = |d: &[f64; 2]| [m.gg[0] * d[0] + m.gg[1] * d[1], m.gg[1] * d[0] + m.gg[2] * d[1]];
     let dot = |a: &[f64; 2], b: &[f64; 2]| a[0] * b[0] + a[1] * b[1];
@@ -312,17 +310,17 @@ pub(crate) fn add_residual(block: &mut (PairMatrix, PairVector), coupling: &mut 
     let s = m.scale;
     let aff = [m.g_sh, [s * m.g[0], s * m.g[1]], [-m.g_sh[0], -m.g_sh[1]], [-m.g[0], -m.g[1]]];
     let m_rho = mm(&jc.idepth);
-    for a in 0..n {
+    for a in 0..N {
         let md = mm(&cols[a]);
-        for b in a..n {
-            h[(zi[a], zi[b])] += dot(&cols[b], &md);
+        for b in a..N {
+            h[(zi(a), zi(b))] += dot(&cols[b], &md);
         }
         for (k, c) in aff.iter().enumerate() {
-            let (r, col) = if zi[a] < 6 { (zi[a], 6 + k) } else { (6 + k, zi[a]) };
+            let (r, col) = if a < 6 { (a, 6 + k) } else { (6 + k, zi(a)) };
             h[(r, col)] += dot(&cols[a], c);
         }
-        g[zi[a]] += dot(&cols[a], &m.gr);
-        coupling[zi[a]] += dot(&cols[a], &m_rho);
+        g[zi(a)] += dot(&cols[a], &m.gr);
+        coupling[zi(a)] += dot(&cols[a], &m_rho);
     }
     let haa = [[m.sh_sh, s * m.sh, -m.sh_sh, -m.sh], [0.0, s * s * m.w, -s * m.sh, -s * m.w], [0.0, 0.0, m.sh_sh, m.sh], [0.0, 0.0, 0.0, m.w]];
     for a in 0..4 {
