@@ -72,10 +72,13 @@ impl FrameSystem {
         let (r, c, t) = if i <= j { (i, j, false) } else { (j, i, true) };
         let m = self.blocks[r * self.frames + c].get_or_insert_with(|| Box::new(Matrix8::zeros()));
         let (a, b) = if t { (b, a) } else { (a, b) };
+        // Column by column over plain arrays (the matrix is column-major), which vectorizes;
+        // nalgebra's indexed form did not.
+        let (a, b): ([f64; FRAME_DIM], [f64; FRAME_DIM]) = ((*a).into(), (*b).into());
+        let cells: &mut [f64; FRAME_DIM * FRAME_DIM] = m.as_mut_slice().try_into().expect("an 8x8 block");
         for col in 0..FRAME_DIM {
-            let bc = b[col];
             for row in 0..FRAME_DIM {
-                m[(row, col)] += a[row] * bc;
+                cells[col * FRAME_DIM + row] += a[row] * b[col];
             }
         }
     }
