@@ -22,7 +22,7 @@ use crate::residual::{AffineBrightness, BrightnessTransfer, PairGeometry, PairPr
 use crate::select::{PixelSelector, SelectionSettings};
 use crate::settings::Settings;
 use crate::track::{DepthSample, TrackingReference};
-use crate::window::hessian::residual_energies;
+use crate::window::hessian::{residual_energies, residual_energies_to};
 use crate::window::marginalize::{marginalize_keyframe, marginalize_points, remove_points};
 use crate::window::solve::{ConditioningScales, ReducedSolver, SolverChoice};
 use crate::window::{optimize, Keyframe, PointResidual, ResidualState, Window, WindowOptions, WindowPoint};
@@ -258,6 +258,7 @@ impl Mapper {
             convergence_depths: 1e-3,
             convergence_energy: s.window_convergence_energy,
             parallel: s.threads != 1,
+            classify_residuals: false,
         }
     }
 
@@ -316,9 +317,14 @@ impl Mapper {
         let activated = self.window.points.len() - before;
         self.timings.activation += t2.elapsed().as_secs_f64();
         let t3 = Instant::now();
-        let options = self.window_options();
-        let energies = residual_energies(&self.window, &options);
-        self.update_residual_states(&energies, true);
+        let mut options = self.window_options();
+        // The new keyframe's outlier threshold from its own residuals; every residual is then
+        // classified by the thresholds in the optimizer's first linearization, which computes
+        // all the energies anyway.
+        let newest = self.window.keyframes.last().map(|k| k.id);
+        let energies = residual_energies_to(&self.window, &options, newest);
+        self.set_newest_threshold(&energies);
+        options.classify_residuals = true;
         let report = match optimize(&mut self.window, &options, &mut self.solver) {
             Ok(r) => r,
             Err(_) => {
@@ -467,51 +473,37 @@ impl Mapper {
     /// `set_thresholds`, the newest keyframe's threshold is first set from its residuals (DSO: a
     /// quantile of the energies, mixed with a constant).
     fn update_residual_states(&mut self, energies: &[Option<f64>], set_thresholds: bool) {
-        let k = self.window.keyframes.len();
-        let index_of = self.window.index_by_id();
-        let lookup = |id: usize| index_of.get(id).copied().flatten();
         if set_thresholds {
-            let newest = self.window.keyframes[k - 1].id;
-            let mut rms: Vec<f64> = Vec::new();
-            let mut e = energies.iter();
-            for p in &self.window.points {
-                for r in &p.residuals {
-                    if let Some(Some(energy)) = e.next() {
-                        if r.target == newest {
-                            rms.push(energy.sqrt());
-                        }
-                    }
-                }
-            }
-            let th = if rms.is_empty() {
-                f64::INFINITY
-            } else {
-                rms.sort_by(|a, b| a.total_cmp(b));
-                let q = rms[((rms.len() - 1) as f64 * self.settings.outlier_quantile) as usize];
-                let mixed = 0.5 * self.settings.outlier_constant + 0.5 * self.settings.outlier_factor * q;
-                mixed * mixed
-            };
-            self.window.keyframes[k - 1].energy_threshold = th;
+            self.set_newest_threshold(energies);
         }
-        let thresholds: Vec<f64> = self.window.keyframes.iter().map(|k| k.energy_threshold).collect();
+        self.window.apply_residual_energies(energies);
+    }
+
+    /// The newest keyframe's outlier threshold, from the energies (in window order) of the
+    /// residuals that target it: DSO's quantile rule, mixed with a constant.
+    fn set_newest_threshold(&mut self, energies: &[Option<f64>]) {
+        let k = self.window.keyframes.len();
+        let newest = self.window.keyframes[k - 1].id;
+        let mut rms: Vec<f64> = Vec::new();
         let mut e = energies.iter();
-        for p in self.window.points.iter_mut() {
-            let hi = lookup(p.host);
-            for r in p.residuals.iter_mut() {
-                let energy = e.next().copied().flatten();
-                match (energy, hi, lookup(r.target)) {
-                    (Some(energy), Some(hi), Some(ti)) => {
-                        r.energy = energy;
-                        // The larger of the two frames' thresholds; a frame without one yet
-                        // does not constrain.
-                        let known = |t: f64| if t.is_finite() { t } else { 0.0 };
-                        let th = known(thresholds[hi]).max(known(thresholds[ti]));
-                        r.state = if th > 0.0 && energy > th { ResidualState::Outlier } else { ResidualState::Inlier };
+        for p in &self.window.points {
+            for r in &p.residuals {
+                if let Some(Some(energy)) = e.next() {
+                    if r.target == newest {
+                        rms.push(energy.sqrt());
                     }
-                    _ => r.state = ResidualState::OutOfBounds,
                 }
             }
         }
+        let th = if rms.is_empty() {
+            f64::INFINITY
+        } else {
+            rms.sort_by(|a, b| a.total_cmp(b));
+            let q = rms[((rms.len() - 1) as f64 * self.settings.outlier_quantile) as usize];
+            let mixed = 0.5 * self.settings.outlier_constant + 0.5 * self.settings.outlier_factor * q;
+            mixed * mixed
+        };
+        self.window.keyframes[k - 1].energy_threshold = th;
     }
 
     /// Drop outlier residuals and points left without observations.

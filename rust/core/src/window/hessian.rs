@@ -357,7 +357,16 @@ fn prefetch_residuals(window: &Window, pairs: &PairTable, lookup: &impl Fn(usize
 /// Linearize every inlier residual of the window at its current state, with First-Estimate
 /// Jacobians.
 pub fn linearize(window: &Window, options: &WindowOptions) -> Linearization {
-    linearize_points(window, &window.points, options)
+    linearize_points_with(window, &window.points, options, false)
+}
+
+/// [`linearize`], with every residual first classified by its energy at the current state
+/// ([`Window::within_outlier_threshold`]) instead of by its stored state: the inliers by that
+/// rule are linearized, and residuals that do not project count as out of bounds (no energy).
+/// [`Linearization::residual_energies`] then gives, through
+/// [`Window::apply_residual_energies`], exactly the states this linearization used.
+pub fn linearize_classifying(window: &Window, options: &WindowOptions) -> Linearization {
+    linearize_points_with(window, &window.points, options, true)
 }
 
 /// Linearize the inlier residuals of `points` (hosted in the window's keyframes), and evaluate
@@ -368,6 +377,10 @@ pub fn linearize(window: &Window, options: &WindowOptions) -> Linearization {
 /// First-Estimate point ([`center_jacobian`]), as in DSO, which makes the products per residual
 /// instead of per pixel.
 pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &WindowOptions) -> Linearization {
+    linearize_points_with(window, points, options, false)
+}
+
+fn linearize_points_with(window: &Window, points: &[WindowPoint], options: &WindowOptions, classify: bool) -> Linearization {
     let k = window.keyframes.len();
     let pairs = window.pair_geometry(WINDOW_MARGIN);
     let cost = robust_cost(options);
@@ -408,15 +421,21 @@ pub fn linearize_points(window: &Window, points: &[WindowPoint], options: &Windo
                 };
                 let pair: &PairState = &pairs[hi * k + ti];
                 let target = window.keyframes[ti].pyramid.level(0);
-                if res.state != ResidualState::Inlier {
+                if !classify && res.state != ResidualState::Inlier {
                     acc.residual_energies.push(patch_moments::<false>(&pair.projection, target, &p.patch, p.idepth, &cost).ok().map(|m| m.energy));
                     continue;
                 }
                 let Ok(m) = patch_moments::<true>(&pair.projection, target, &p.patch, p.idepth, &cost) else {
                     acc.residual_energies.push(None);
-                    acc.energy += out_of_view_energy(window, ti, &cost);
+                    if !classify {
+                        acc.energy += out_of_view_energy(window, ti, &cost);
+                    }
                     continue;
                 };
+                if classify && !window.within_outlier_threshold(hi, ti, m.energy) {
+                    acc.residual_energies.push(Some(m.energy));
+                    continue;
+                }
                 acc.residual_energies.push(Some(m.energy));
                 acc.energy += m.energy;
                 acc.pixels += p.patch.len;
@@ -558,6 +577,12 @@ pub fn photometric_energy_of(window: &Window, points: &[WindowPoint], options: &
 /// too), `None` where it does not project: [`Linearization::residual_energies`] without the
 /// linearization.
 pub fn residual_energies(window: &Window, options: &WindowOptions) -> Vec<Option<f64>> {
+    residual_energies_to(window, options, None)
+}
+
+/// [`residual_energies`] of the residuals that target keyframe id `target` (all with `None`);
+/// the others' entries are `None`.
+pub fn residual_energies_to(window: &Window, options: &WindowOptions, target: Option<usize>) -> Vec<Option<f64>> {
     let k = window.keyframes.len();
     let pairs = window.pair_geometry(WINDOW_MARGIN);
     let cost = robust_cost(options);
@@ -573,7 +598,7 @@ pub fn residual_energies(window: &Window, options: &WindowOptions) -> Vec<Option
             let hi = lookup(p.host);
             for res in &p.residuals {
                 let e = match (hi, lookup(res.target)) {
-                    (Some(hi), Some(ti)) if hi != ti => {
+                    (Some(hi), Some(ti)) if hi != ti && target.is_none_or(|t| t == res.target) => {
                         let target = window.keyframes[ti].pyramid.level(0);
                         patch_moments::<false>(&pairs[hi * k + ti].projection, target, &p.patch, p.idepth, &cost).ok().map(|m| m.energy)
                     }

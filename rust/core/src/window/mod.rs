@@ -193,6 +193,38 @@ impl Window {
         v
     }
 
+    /// Whether a residual of this energy between window keyframes `host` and `target` (window
+    /// indices) is an inlier: at most the larger of the two keyframes' outlier thresholds, a
+    /// keyframe without a threshold yet not constraining.
+    #[inline]
+    pub fn within_outlier_threshold(&self, host: usize, target: usize, energy: f64) -> bool {
+        let known = |t: f64| if t.is_finite() { t } else { 0.0 };
+        let th = known(self.keyframes[host].energy_threshold).max(known(self.keyframes[target].energy_threshold));
+        !(th > 0.0 && energy > th)
+    }
+
+    /// Give every residual its energy, in window order, and the state that follows from it:
+    /// out of bounds without one, else inlier or outlier by [`Self::within_outlier_threshold`].
+    pub fn apply_residual_energies(&mut self, energies: &[Option<f64>]) {
+        let index_of = self.index_by_id();
+        let lookup = |id: usize| index_of.get(id).copied().flatten();
+        let mut e = energies.iter();
+        let mut points = std::mem::take(&mut self.points);
+        for p in points.iter_mut() {
+            let hi = lookup(p.host);
+            for r in p.residuals.iter_mut() {
+                match (e.next().copied().flatten(), hi, lookup(r.target)) {
+                    (Some(energy), Some(hi), Some(ti)) => {
+                        r.energy = energy;
+                        r.state = if self.within_outlier_threshold(hi, ti, energy) { ResidualState::Inlier } else { ResidualState::Outlier };
+                    }
+                    _ => r.state = ResidualState::OutOfBounds,
+                }
+            }
+        }
+        self.points = points;
+    }
+
     /// Number of variables of the reduced (frame) system.
     pub fn frame_system_dim(&self) -> usize {
         self.keyframes.len() * FRAME_DIM + if self.optimize_intrinsics { INTRINSICS_DIM } else { 0 }

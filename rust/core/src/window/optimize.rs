@@ -3,7 +3,7 @@
 
 use nalgebra::{DVector, Vector6};
 
-use super::hessian::{linearize, photometric_energy, FrameSystem};
+use super::hessian::{linearize, linearize_classifying, photometric_energy, FrameSystem};
 use super::schur::{back_substitute, reduce};
 use super::solve::{gauge_basis, project_out_gauge, ConditioningScales, ReducedSolver, SolverChoice};
 use super::{Window, FRAME_DIM};
@@ -42,6 +42,10 @@ pub struct WindowOptions {
     pub convergence_energy: f64,
     /// Accumulate in parallel (results do not depend on it).
     pub parallel: bool,
+    /// Before optimizing, classify every residual as inlier, outlier or out of bounds by its
+    /// energy at the current state and the keyframes' thresholds (in the first linearization,
+    /// see [`super::hessian::linearize_classifying`]), and store those states in the window.
+    pub classify_residuals: bool,
 }
 
 impl Default for WindowOptions {
@@ -62,6 +66,7 @@ impl Default for WindowOptions {
             convergence_depths: 1e-3,
             convergence_energy: 1e-3,
             parallel: true,
+            classify_residuals: false,
         }
     }
 }
@@ -194,7 +199,13 @@ pub fn optimize(window: &mut Window, options: &WindowOptions, solver: &mut Reduc
     solver.sparse_min_frames = options.sparse_min_frames;
     let scales = options.scales.diagonal(window.keyframes.len(), window.optimize_intrinsics);
     let basis = gauge_basis(window);
-    let mut lin = linearize(window, options);
+    let mut lin = if options.classify_residuals {
+        let lin = linearize_classifying(window, options);
+        window.apply_residual_energies(&lin.residual_energies);
+        lin
+    } else {
+        linearize(window, options)
+    };
     let non_photometric = |w: &Window| frame_prior_energy(w, options) + w.prior.energy(w);
     let mut energy = lin.energy + non_photometric(window);
     report.initial_energy = energy;

@@ -443,3 +443,47 @@ fn residual_moments_give_the_normal_equations_of_the_shared_jacobian() {
         assert!((hpp - hpp_ref).abs() < 1e-9 * hpp_ref.max(1.0) && (gp - gp_ref).abs() < 1e-9 * gp_ref.abs().max(1.0));
     }
 }
+
+/// The classifying linearization (the optimizer's first, at a new keyframe) equals classifying
+/// every residual from an energy pass and then linearizing: the same states, bit for bit the
+/// same system and energy. The window starts with stale states (some inliers marked outlier or
+/// out of bounds) and thresholds tight enough that a few residuals are outliers.
+#[test]
+fn classifying_linearization_equals_energy_pass_then_linearization() {
+    use super::hessian::{linearize_classifying, residual_energies};
+    let mut scene = corridor_window(5, 150, 0.05, 0.3, 0.02, 3);
+    let opts = options();
+    let energies = residual_energies(&scene.window, &opts);
+    let mut sorted: Vec<f64> = energies.iter().flatten().copied().collect();
+    sorted.sort_by(|a, b| a.total_cmp(b));
+    let tight = sorted[sorted.len() * 9 / 10];
+    for (i, kf) in scene.window.keyframes.iter_mut().enumerate() {
+        kf.energy_threshold = if i == 2 { f64::INFINITY } else { tight };
+    }
+    let mut rng = TestRng::new(5);
+    for p in &mut scene.window.points {
+        for r in &mut p.residuals {
+            r.state = match (rng.range(0.0, 1.0) * 3.0) as usize {
+                0 => ResidualState::Outlier,
+                1 => ResidualState::OutOfBounds,
+                _ => ResidualState::Inlier,
+            };
+        }
+    }
+    let mut reference = scene.window.clone();
+    reference.apply_residual_energies(&residual_energies(&reference, &opts));
+    let expected = linearize(&reference, &opts);
+    let outliers = reference.points.iter().flat_map(|p| &p.residuals).filter(|r| r.state == ResidualState::Outlier).count();
+    assert!(outliers > 20, "the thresholds should make outliers ({outliers})");
+    let got = linearize_classifying(&scene.window, &opts);
+    let mut classified = scene.window.clone();
+    classified.apply_residual_energies(&got.residual_energies);
+    for (a, b) in classified.points.iter().zip(&reference.points) {
+        assert_eq!(a.residuals, b.residuals);
+    }
+    assert_eq!(got.energy.to_bits(), expected.energy.to_bits());
+    assert_eq!(got.pixels, expected.pixels);
+    let ((ha, ga), (hb, gb)) = (got.frames.to_dense(), expected.frames.to_dense());
+    assert_eq!(ha, hb);
+    assert_eq!(ga, gb);
+}
