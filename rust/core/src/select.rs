@@ -51,12 +51,13 @@ pub fn region_thresholds(level: &ImageLevel, add: f32) -> (Vec<f32>, usize, usiz
     // One row of regions per task (the medians are independent).
     raw.par_chunks_mut(rw).enumerate().for_each(|(ry, row)| {
         let mut buf = Vec::with_capacity(REGION_SIZE * REGION_SIZE);
+        let (y0, y1) = (ry * REGION_SIZE, ((ry + 1) * REGION_SIZE).min(level.height));
         for (rx, out) in row.iter_mut().enumerate() {
+            let (x0, x1) = (rx * REGION_SIZE, ((rx + 1) * REGION_SIZE).min(level.width));
             buf.clear();
-            for y in ry * REGION_SIZE..((ry + 1) * REGION_SIZE).min(level.height) {
-                for x in rx * REGION_SIZE..((rx + 1) * REGION_SIZE).min(level.width) {
-                    buf.push(level.gradient_sq(x, y).to_bits());
-                }
+            for y in y0..y1 {
+                let pixels = &level.data[y * level.width + x0..y * level.width + x1];
+                buf.extend(pixels.iter().map(|d| (d[1] * d[1] + d[2] * d[2]).to_bits()));
             }
             // The square root is monotone: the median magnitude is the root of the median
             // squared magnitude (the same element), one root per region instead of 1024. Squares
@@ -146,16 +147,26 @@ impl<'a> PixelSelector<'a> {
                 &lvl.data[cy * lvl.width..(cy + 1) * lvl.width]
             });
             let grad_sq = |d: [f32; 3]| d[1] * d[1] + d[2] * d[2];
-            for x in b..w.saturating_sub(b) {
-                let th = region_row[x / REGION_SIZE];
-                let mut bits = (grad_sq(rows[0][x]) > th) as u8;
-                if level_count > 1 && grad_sq(rows[1][(x >> 1).min(rows[1].len() - 1)]) > th * dw1 {
-                    bits |= 2;
+            // Region by region, so each threshold is a constant of its inner loops, and level
+            // by level, each loop over plain slices (no per-pixel level test). A coarse pixel
+            // covers 2 or 4 level-0 pixels; the clamp repeats a coarse row's last pixel where
+            // an odd level-0 width leaves it short.
+            let (x_lo, x_hi) = (b, w.saturating_sub(b));
+            for (rx, &th) in region_row.iter().enumerate() {
+                let (lo, hi) = ((rx * REGION_SIZE).max(x_lo), ((rx + 1) * REGION_SIZE).min(x_hi));
+                if lo >= hi {
+                    continue;
                 }
-                if level_count > 2 && grad_sq(rows[2][(x >> 2).min(rows[2].len() - 1)]) > th * dw2 {
-                    bits |= 4;
+                for (o, d) in out[lo..hi].iter_mut().zip(&rows[0][lo..hi]) {
+                    *o = (grad_sq(*d) > th) as u8;
                 }
-                out[x] = bits;
+                for (l, t) in [(1usize, th * dw1), (2, th * dw2)].into_iter().take(level_count - 1) {
+                    let row = rows[l];
+                    let last = row.len() - 1;
+                    for (x, o) in (lo..hi).zip(out[lo..hi].iter_mut()) {
+                        *o |= ((grad_sq(row[(x >> l).min(last)]) > t) as u8) << l;
+                    }
+                }
             }
         });
         PixelSelector { levels, passes, seed }
