@@ -335,9 +335,9 @@ impl Mapper {
         };
         if report.residual_energies.is_empty() {
             let energies = residual_energies(&self.window, &options);
-            self.update_residual_states(&energies, false);
+            self.window.apply_residual_energies(&energies);
         } else {
-            self.update_residual_states(&report.residual_energies, false);
+            self.window.apply_residual_energies(&report.residual_energies);
         }
         self.timings.optimization += t3.elapsed().as_secs_f64();
         // A young map whose window RMSE is too high is a failed initialization: start again.
@@ -465,18 +465,6 @@ impl Mapper {
             }
         }
         flagged
-    }
-
-    /// Mark every residual from its energy at the current state (`energies`: one per residual
-    /// of every window point, in order, `None` where it does not project): out-of-bounds, and
-    /// outliers when the energy is above the larger of host's and target's thresholds. With
-    /// `set_thresholds`, the newest keyframe's threshold is first set from its residuals (DSO: a
-    /// quantile of the energies, mixed with a constant).
-    fn update_residual_states(&mut self, energies: &[Option<f64>], set_thresholds: bool) {
-        if set_thresholds {
-            self.set_newest_threshold(energies);
-        }
-        self.window.apply_residual_energies(energies);
     }
 
     /// The newest keyframe's outlier threshold, from the energies (in window order) of the

@@ -432,11 +432,10 @@ fn linearize_points_with(window: &Window, points: &[WindowPoint], options: &Wind
                     }
                     continue;
                 };
+                acc.residual_energies.push(Some(m.energy));
                 if classify && !window.within_outlier_threshold(hi, ti, m.energy) {
-                    acc.residual_energies.push(Some(m.energy));
                     continue;
                 }
-                acc.residual_energies.push(Some(m.energy));
                 acc.energy += m.energy;
                 acc.pixels += p.patch.len;
                 lin.pixels += p.patch.len;
@@ -580,8 +579,8 @@ pub fn residual_energies(window: &Window, options: &WindowOptions) -> Vec<Option
     residual_energies_to(window, options, None)
 }
 
-/// [`residual_energies`] of the residuals that target keyframe id `target` (all with `None`);
-/// the others' entries are `None`.
+/// [`residual_energies`] of only the residuals that target keyframe id `target` (every
+/// residual when `target` is `None`); the other residuals' entries are `None`.
 pub fn residual_energies_to(window: &Window, options: &WindowOptions, target: Option<usize>) -> Vec<Option<f64>> {
     let k = window.keyframes.len();
     let pairs = window.pair_geometry(WINDOW_MARGIN);
