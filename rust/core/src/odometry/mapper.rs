@@ -396,34 +396,59 @@ impl Mapper {
             }
         }
         self.remove_outlier_points();
-        let Some(reference) = self.tracking_reference() else {
+        let Some(reference_input) = self.reference_input() else {
             // Later frames could not be tracked against this map: end it now and say so.
             self.timings.marginalization += t4.elapsed().as_secs_f64();
             return Outcome::Lost { index };
         };
         let newest = self.window.keyframes.last().expect("the keyframe was just added");
-        let update = ReferenceUpdate {
-            reference,
-            keyframe: newest.id,
-            frame_index: index,
-            pose: newest.pose,
-            affine: newest.affine,
-            young: self.segment_keyframes <= 4,
-            active_points: 0,
-            keyframes_in_window: 0,
-        };
-        self.marginalize_points();
-        for kf_id in to_marginalize {
-            self.marginalize_keyframe(kf_id);
-        }
+        let (newest_pose, newest_affine) = (newest.pose, newest.affine);
+        let candidate_input = self.candidate_input(id);
         self.timings.marginalization += t4.elapsed().as_secs_f64();
+        // Three independent pieces of work, overlapped on the worker threads: the tracking
+        // reference (from the window as the optimizer left it), the new keyframe's candidates
+        // (from its image alone) and the marginalization (which changes the window). Each
+        // reads only what it owns or what the others leave alone, so the results are those of
+        // doing them one after the other.
+        let timed = |f: &mut dyn FnMut()| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        };
+        let (mut reference, mut fresh) = (None, None);
+        let (marginalization_s, (reference_s, candidates_s)) = rayon::join(
+            || {
+                timed(&mut || {
+                    self.marginalize_points();
+                    for &kf_id in &to_marginalize {
+                        self.marginalize_keyframe(kf_id);
+                    }
+                })
+            },
+            || rayon::join(|| timed(&mut || reference = reference_input.build()), || timed(&mut || fresh = candidate_input.as_ref().map(|c| c.select()))),
+        );
+        self.timings.marginalization += marginalization_s + reference_s;
         let t5 = Instant::now();
-        self.make_candidates(id);
-        self.timings.keyframe_other += t5.elapsed().as_secs_f64();
-        let mut update = update;
-        update.active_points = self.window.points.len();
-        update.keyframes_in_window = self.window.keyframes.len();
-        Outcome::Reference(update)
+        let Some(reference) = reference else {
+            self.timings.keyframe_other += candidates_s;
+            return Outcome::Lost { index };
+        };
+        if let Some((candidates, block)) = fresh {
+            self.selection_block = Some(block);
+            self.keyframe_stats[id].points_created += candidates.len();
+            self.candidates.extend(candidates);
+        }
+        self.timings.keyframe_other += candidates_s + t5.elapsed().as_secs_f64();
+        Outcome::Reference(ReferenceUpdate {
+            reference,
+            keyframe: id,
+            frame_index: index,
+            pose: newest_pose,
+            affine: newest_affine,
+            young: self.segment_keyframes <= 4,
+            active_points: self.window.points.len(),
+            keyframes_in_window: self.window.keyframes.len(),
+        })
     }
 
     /// DSO's `flagFramesForMarginalization`: keyframes with few points left or a large
@@ -506,9 +531,9 @@ impl Mapper {
         remove_points(&mut self.window, &dead);
     }
 
-    /// The newest keyframe as a tracking reference, with every active point projected into it;
-    /// `None` when it cannot be built.
-    fn tracking_reference(&mut self) -> Option<TrackingReference> {
+    /// What the newest keyframe's tracking reference is built from: every active point projected
+    /// into it. `None` when it cannot be built (checked here, before anything else changes).
+    fn reference_input(&mut self) -> Option<ReferenceInput> {
         let newest = self.window.keyframes.last()?;
         let mut samples = Vec::with_capacity(self.window.points.len());
         for p in &self.window.points {
@@ -521,10 +546,13 @@ impl Mapper {
                 }
             }
         }
-        let built = TrackingReference::new(&newest.pyramid, &self.camera, &samples, newest.affine, newest.exposure, &self.cost);
+        let l0 = newest.pyramid.level(0);
+        self.camera.check_image_size(l0.width, l0.height).ok()?;
         #[cfg(test)]
-        let built = if std::mem::take(&mut self.fail_next_reference) { Err(Error::numerical("injected")) } else { built };
-        built.ok()
+        if std::mem::take(&mut self.fail_next_reference) {
+            return None;
+        }
+        Some(ReferenceInput { pyramid: newest.pyramid.clone(), camera: self.camera, samples, affine: newest.affine, exposure: newest.exposure, cost: self.cost })
     }
 
     /// Points that left the newest keyframe's view, or whose host is about to go, are
@@ -635,28 +663,22 @@ impl Mapper {
         store.current_correction = at_query;
     }
 
-    /// New candidates on a keyframe (DSO's `makeNewTraces`).
-    fn make_candidates(&mut self, id: usize) {
-        let Some(kf) = self.window.keyframe(id) else { return };
-        let sel_settings = SelectionSettings {
-            gradient_threshold_add: self.settings.selection_gradient_add as f32,
-            coarse_level_downweight: self.settings.selection_level_downweight as f32,
-            ..SelectionSettings::default()
-        };
-        let selector = PixelSelector::new(&kf.pyramid, 0, sel_settings, self.settings.seed.wrapping_add(id as u64));
-        let wanted = self.settings.candidates_per_keyframe;
-        let start = self.selection_block.unwrap_or_else(|| selector.initial_block_size(wanted));
-        let (sel, block) = selector.select_near(wanted, start);
-        self.selection_block = Some(block);
-        let host = kf.pyramid.level(0);
-        let mut n = 0;
-        for p in sel {
-            if let Some(c) = ImmaturePoint::new(id, host, p.x as f64, p.y as f64, p.kind, &self.cost) {
-                self.candidates.push(c);
-                n += 1;
-            }
-        }
-        self.keyframe_stats[id].points_created += n;
+    /// What the new candidates of keyframe `id` are selected from (see [`CandidateInput`]).
+    fn candidate_input(&self, id: usize) -> Option<CandidateInput> {
+        let kf = self.window.keyframe(id)?;
+        Some(CandidateInput {
+            host: id,
+            pyramid: kf.pyramid.clone(),
+            settings: SelectionSettings {
+                gradient_threshold_add: self.settings.selection_gradient_add as f32,
+                coarse_level_downweight: self.settings.selection_level_downweight as f32,
+                ..SelectionSettings::default()
+            },
+            seed: self.settings.seed.wrapping_add(id as u64),
+            wanted: self.settings.candidates_per_keyframe,
+            start_block: self.selection_block,
+            cost: self.cost,
+        })
     }
 
     /// DSO's `activatePointsMT`: candidates ready for activation and far enough from existing
@@ -859,4 +881,45 @@ pub(crate) const MAX_TRANSLATION: f64 = 1e9;
 pub(crate) fn plausible_pose(pose: &Se3) -> bool {
     // `<` is false for NaN and infinity too.
     pose.translation.norm() < MAX_TRANSLATION && pose.rotation.matrix().iter().all(|v| v.is_finite())
+}
+
+/// The inputs of a keyframe's tracking reference, taken from the window so that the reference
+/// can be built while the window changes.
+struct ReferenceInput {
+    pyramid: Arc<Pyramid>,
+    camera: PinholeCamera,
+    samples: Vec<DepthSample>,
+    affine: AffineBrightness,
+    exposure: f64,
+    cost: RobustCost,
+}
+
+impl ReferenceInput {
+    fn build(&self) -> Option<TrackingReference> {
+        TrackingReference::new(&self.pyramid, &self.camera, &self.samples, self.affine, self.exposure, &self.cost).ok()
+    }
+}
+
+/// The inputs of a keyframe's new candidates (DSO's `makeNewTraces`): its image, the selection
+/// settings and seed, and the block size the previous keyframe's selection ended at.
+struct CandidateInput {
+    host: usize,
+    pyramid: Arc<Pyramid>,
+    settings: SelectionSettings,
+    seed: u64,
+    wanted: usize,
+    start_block: Option<usize>,
+    cost: RobustCost,
+}
+
+impl CandidateInput {
+    /// The candidates, and the block size the selection ended at.
+    fn select(&self) -> (Vec<ImmaturePoint>, usize) {
+        let selector = PixelSelector::new(&self.pyramid, 0, self.settings, self.seed);
+        let start = self.start_block.unwrap_or_else(|| selector.initial_block_size(self.wanted));
+        let (sel, block) = selector.select_near(self.wanted, start);
+        let host = self.pyramid.level(0);
+        let candidates = sel.into_iter().filter_map(|p| ImmaturePoint::new(self.host, host, p.x as f64, p.y as f64, p.kind, &self.cost)).collect();
+        (candidates, block)
+    }
 }
