@@ -381,6 +381,7 @@ impl FrameTracker {
                 }
             }
         };
+        let mut finest_saturation = None;
         for level in (0..levels).rev() {
             let mut cutoff = s.tracker_cutoff;
             let mut ne = self.accumulate(frame, level, &pose, aff, exposure, cutoff);
@@ -423,6 +424,11 @@ impl FrameTracker {
             }
             out.rmse[level] = ne.mean_energy().sqrt();
             out.points[level] = ne.terms;
+            if level == 0 && cutoff == s.tracker_cutoff {
+                // The finest level's last system is at the final pose, with the base cutoff:
+                // its saturation count is the one wanted below.
+                finest_saturation = Some((ne.saturated, ne.terms));
+            }
             if ne.terms < 3 || !out.rmse[level].is_finite() || out.rmse[level] > abort_rmse[level] {
                 out.aborted = true;
                 out.pose = pose;
@@ -430,8 +436,11 @@ impl FrameTracker {
                 return out;
             }
         }
-        let base = self.accumulate(frame, 0, &pose, aff, exposure, s.tracker_cutoff);
-        out.saturated_fraction = if base.terms > 0 { base.saturated as f64 / base.terms as f64 } else { 1.0 };
+        let (saturated, terms) = finest_saturation.unwrap_or_else(|| {
+            let base = self.accumulate(frame, 0, &pose, aff, exposure, s.tracker_cutoff);
+            (base.saturated, base.terms)
+        });
+        out.saturated_fraction = if terms > 0 { saturated as f64 / terms as f64 } else { 1.0 };
         out.pose = pose;
         out.affine = aff;
         out.flow = self.flow(&pose);
