@@ -69,6 +69,51 @@ impl<const N: usize> NormalEquations<N> {
     }
 }
 
+impl NormalEquations<8> {
+    /// [`NormalEquations::add`] for the tracker's 8 parameters: the same products and sums in
+    /// the same order (bit-identical results), four entries at a time where the CPU has AVX.
+    #[inline]
+    pub fn add_row(&mut self, j: &[f64; 8], r: f64, w: f64) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU supports AVX (checked just above).
+            unsafe { self.add_row_avx(j, r, w) };
+            return;
+        }
+        self.add(j, r, w);
+    }
+
+    /// Column `b` of the upper triangle gets `(w j_a) j_b` for the rows `a ≤ b`, in lanes of
+    /// four rows; a lane group that straddles the diagonal also fills entries below it, which
+    /// [`NormalEquations::symmetrize`] overwrites. Separate multiplies and adds (no FMA), as
+    /// in the scalar form.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    unsafe fn add_row_avx(&mut self, j: &[f64; 8], r: f64, w: f64) {
+        use std::arch::x86_64::*;
+        let h = self.hessian.as_mut_slice().as_mut_ptr();
+        let g = self.gradient.as_mut_slice().as_mut_ptr();
+        // SAFETY (for the pointer arithmetic below): the hessian is 64 contiguous f64
+        // (column-major 8×8), the gradient 8; the largest index touched is 63, resp. 7.
+        unsafe {
+            let wv = _mm256_set1_pd(w);
+            let wj = [_mm256_mul_pd(wv, _mm256_loadu_pd(j.as_ptr())), _mm256_mul_pd(wv, _mm256_loadu_pd(j.as_ptr().add(4)))];
+            let rv = _mm256_set1_pd(r);
+            for (q, wjq) in wj.iter().enumerate() {
+                let gq = g.add(4 * q);
+                _mm256_storeu_pd(gq, _mm256_add_pd(_mm256_loadu_pd(gq), _mm256_mul_pd(*wjq, rv)));
+            }
+            for b in 0..8 {
+                let jb = _mm256_set1_pd(j[b]);
+                for (q, wjq) in wj.iter().enumerate().take(b / 4 + 1) {
+                    let hq = h.add(8 * b + 4 * q);
+                    _mm256_storeu_pd(hq, _mm256_add_pd(_mm256_loadu_pd(hq), _mm256_mul_pd(*wjq, jb)));
+                }
+            }
+        }
+    }
+}
+
 /// Items per chunk of the deterministic reduction.
 pub const CHUNK: usize = 512;
 
@@ -115,6 +160,26 @@ mod tests {
         ne.symmetrize();
         assert!((ne.hessian - h).abs().max() < 1e-12);
         assert!((ne.gradient - g).abs().max() < 1e-12);
+    }
+
+    #[test]
+    fn add_row_equals_add_bit_for_bit() {
+        let (mut a, mut b) = (NormalEquations::<8>::default(), NormalEquations::<8>::default());
+        let mut x = 0.318f64;
+        for i in 0..200 {
+            let mut j = [0.0; 8];
+            for v in &mut j {
+                x = (x * 7.13 + 0.271).fract();
+                *v = (x - 0.5) * 10f64.powi((i % 7) as i32 - 3);
+            }
+            let (r, w) = (x - 0.3, 0.5 + x);
+            a.add(&j, r, w);
+            b.add_row(&j, r, w);
+        }
+        a.symmetrize();
+        b.symmetrize();
+        assert!(a.hessian.iter().zip(b.hessian.iter()).all(|(p, q)| p.to_bits() == q.to_bits()));
+        assert!(a.gradient.iter().zip(b.gradient.iter()).all(|(p, q)| p.to_bits() == q.to_bits()));
     }
 
     #[test]

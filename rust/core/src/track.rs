@@ -309,7 +309,7 @@ impl FrameTracker {
                     -transfer.scale * (p.intensity - transfer.host_b) * scales[6],
                     -scales[7],
                 ];
-                acc.add(&row, residual, w);
+                acc.add_row(&row, residual, w);
             },
             |a, b| a.merge(b),
         );
