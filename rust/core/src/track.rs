@@ -245,6 +245,15 @@ impl FrameTracker {
         FrameTracker { settings: settings.clone(), cost, reference, parallel: settings.threads != 1 }
     }
 
+    /// Accumulate on the calling thread alone (`false`) or on rayon's workers too. Results do
+    /// not depend on it (see [`chunked_reduce`]). A tracker beside a concurrent mapper keeps
+    /// to its own thread: handing chunks to workers busy with the mapper's jobs would make it
+    /// wait for them.
+    pub fn with_parallel(mut self, parallel: bool) -> Self {
+        self.parallel = parallel && self.settings.threads != 1;
+        self
+    }
+
     pub fn reference(&self) -> &TrackingReference {
         &self.reference
     }

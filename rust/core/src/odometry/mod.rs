@@ -536,7 +536,7 @@ impl Odometry {
         {
             let samples: Vec<DepthSample> = res.points.iter().map(|&(u, v, rho, _)| DepthSample { u, v, idepth: rho, weight: 1.0 }).collect();
             if let Ok(reference) = TrackingReference::new(&first.pyramid, &self.camera, &samples, AffineBrightness::default(), first.exposure, &self.cost) {
-                let tracker = FrameTracker::new(&self.settings, reference);
+                let tracker = FrameTracker::new(&self.settings, reference).with_parallel(!self.mapping.is_concurrent());
                 let estimates: std::collections::HashMap<usize, (Se3, AffineBrightness)> =
                     res.frame_poses.iter().map(|(i, t, a)| (*i, (*t, *a))).collect();
                 for (j, pyramid, exposure) in init.kept_frames() {
@@ -743,7 +743,7 @@ impl Odometry {
         self.first_rmse = None;
         self.map_young = update.young;
         self.window_size = (update.active_points, update.keyframes_in_window);
-        self.tracker = Some(FrameTracker::new(&self.settings, update.reference));
+        self.tracker = Some(FrameTracker::new(&self.settings, update.reference).with_parallel(!self.mapping.is_concurrent()));
     }
 
     /// Tracking failed (or the map broke down) at frame `index`: report it, keep every earlier
