@@ -265,6 +265,63 @@ impl ImageLevel {
         top + fy * (bottom - top)
     }
 
+    /// [`Self::intensity_unchecked`] at eight positions (a residual pattern): the same
+    /// arithmetic per position, so the same values, in AVX2 lanes where the CPU has them.
+    #[inline]
+    pub fn intensities8_unchecked(&self, us: &[f64; 8], vs: &[f64; 8]) -> [f32; 8] {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && 3 * (self.data.len() + self.width + 1) < i32::MAX as usize {
+            // SAFETY: the CPU has AVX2 (checked), and every float index fits in an i32.
+            return unsafe { self.intensities8_avx2(us, vs) };
+        }
+        std::array::from_fn(|k| self.intensity_unchecked(us[k], vs[k]))
+    }
+
+    /// The lanes of [`Self::intensities8_unchecked`]. Cells as in `clamped_cell`: the
+    /// coordinate is first clamped to [−1, 2³⁰] (which leaves the clamped cell of every input,
+    /// NaN and infinities included, unchanged) so that truncation to i32 cannot overflow.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn intensities8_avx2(&self, us: &[f64; 8], vs: &[f64; 8]) -> [f32; 8] {
+        use std::arch::x86_64::*;
+        let cells = |c: &[f64; 8], max: i32| -> (__m256i, __m256) {
+            let half = |p: *const f64| {
+                // SAFETY: `p` points at four of the eight coordinates.
+                let x = unsafe { _mm256_loadu_pd(p) };
+                let x0 = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(x, _mm256_set1_pd(-1.0)), _mm256_set1_pd(1073741824.0)));
+                let x0 = _mm_min_epi32(_mm_max_epi32(x0, _mm_setzero_si128()), _mm_set1_epi32(max));
+                (x0, _mm256_cvtpd_ps(_mm256_sub_pd(x, _mm256_cvtepi32_pd(x0))))
+            };
+            let (lo, flo) = half(c.as_ptr());
+            // SAFETY: the second half of the eight.
+            let (hi, fhi) = half(unsafe { c.as_ptr().add(4) });
+            (_mm256_set_m128i(hi, lo), _mm256_set_m128(fhi, flo))
+        };
+        let (w, h) = (self.width as i32, self.height as i32);
+        let (x0, fx) = cells(us, w - 2);
+        let (y0, fy) = cells(vs, h - 2);
+        // Float index of each cell's top-left intensity; x0 ≤ w − 2 and y0 ≤ h − 2 keep every
+        // neighbour inside the level.
+        let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
+        let p = self.data.as_ptr() as *const f32;
+        // SAFETY: the indices are of pixels inside the level (see above).
+        let (a, b, c, d) = unsafe {
+            (
+                _mm256_i32gather_ps::<4>(p, i),
+                _mm256_i32gather_ps::<4>(p, _mm256_add_epi32(i, _mm256_set1_epi32(3))),
+                _mm256_i32gather_ps::<4>(p, _mm256_add_epi32(i, _mm256_set1_epi32(3 * w))),
+                _mm256_i32gather_ps::<4>(p, _mm256_add_epi32(i, _mm256_set1_epi32(3 * w + 3))),
+            )
+        };
+        let top = _mm256_add_ps(a, _mm256_mul_ps(fx, _mm256_sub_ps(b, a)));
+        let bottom = _mm256_add_ps(c, _mm256_mul_ps(fx, _mm256_sub_ps(d, c)));
+        let v = _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)));
+        let mut out = [0.0f32; 8];
+        // SAFETY: eight floats.
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), v) };
+        out
+    }
+
     /// Ask the CPU to fetch the pixels a bilinear lookup within `radius` of (u, v) will read
     /// (a residual pattern's neighbourhood), so that the memory latency of the next lookups
     /// overlaps with current work. A hint only: no effect on results, none off x86-64.
@@ -354,6 +411,28 @@ mod tests {
 
     fn ramp(w: usize, h: usize) -> Image {
         Image::from_fn(w, h, |x, y| (3 * x + 7 * y) as f32 + ((x * y) % 5) as f32)
+    }
+
+    #[test]
+    fn eight_intensities_equal_one_at_a_time_bit_for_bit() {
+        let level = ImageLevel::from_image(&ramp(37, 23));
+        let mut rng = crate::testing::TestRng::new(5);
+        let specials = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -3.5, 1e12, 35.999, 0.0];
+        for round in 0..200 {
+            let mut us = [0.0; 8];
+            let mut vs = [0.0; 8];
+            for k in 0..8 {
+                us[k] = rng.range(-1.0, 37.0);
+                vs[k] = rng.range(-1.0, 23.0);
+            }
+            if round % 10 == 0 {
+                us[round / 10 % 8] = specials[round / 10 % specials.len()];
+            }
+            let eight = level.intensities8_unchecked(&us, &vs);
+            for k in 0..8 {
+                assert_eq!(eight[k].to_bits(), level.intensity_unchecked(us[k], vs[k]).to_bits(), "({}, {})", us[k], vs[k]);
+            }
+        }
     }
 
     #[test]

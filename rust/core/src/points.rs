@@ -262,9 +262,11 @@ impl ImmaturePoint {
             let mut e = 0.0;
             if x >= lo && y >= lo && x < hi_u && y < hi_v {
                 // Every pattern pixel is inside: no per-pixel checks, the intensity alone.
+                let us: [f64; 8] = std::array::from_fn(|i| x + offsets[i][0]);
+                let vs: [f64; 8] = std::array::from_fn(|i| y + offsets[i][1]);
+                let values = target.intensities8_unchecked(&us, &vs);
                 for i in 0..8 {
-                    let v = target.intensity_unchecked(x + offsets[i][0], y + offsets[i][1]) as f64;
-                    e += cost.energy(v - predicted[i], self.patch.weight[i]);
+                    e += cost.energy(values[i] as f64 - predicted[i], self.patch.weight[i]);
                 }
                 return e;
             }

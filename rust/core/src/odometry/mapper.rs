@@ -12,8 +12,6 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::camera::PinholeCamera;
-#[cfg(test)]
-use crate::error::Error;
 use crate::geometry::{Se3, Sim3};
 use crate::image::Pyramid;
 use crate::map::{MapPoint, PointMap};
