@@ -103,7 +103,9 @@ pub struct FrameResult {
     pub keyframes_in_window: usize,
 }
 
-/// Cumulative wall time per stage, in seconds.
+/// Cumulative wall time per stage, in seconds. Stages may overlap: with concurrent mapping the
+/// mapper's stages run beside tracking, and after a keyframe's optimization its marginalization
+/// (with the tracking reference) and its new candidates run side by side, each timed on its own.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimings {
     pub pyramid: f64,
