@@ -5,7 +5,7 @@ mapping mode.
 
     python benchmarks/bench_speed.py [--sequences kitti00 7scenes synthetic] [--modes plain trajnet]
                                      [--mapping sequential concurrent] [--viewer none rrd]
-                                     [--repeat N] [--out DIR]
+                                     [--set KEY=VALUE ...] [--repeat N] [--out DIR]
 
 Images are decoded before the clock starts (as in DSO C++'s numbers, DESIGN.md section 8); the
 clock covers every ``Tracker.track`` call, the prior included, and in concurrent mapping the
@@ -67,7 +67,7 @@ def load_sequences(names: list[str]):
         yield open_sequence(path)
 
 
-def run_once(seq, frames, mode: str, mapping: str, threads: int, viewer: str = "none") -> dict:
+def run_once(seq, frames, mode: str, mapping: str, threads: int, viewer: str = "none", overrides: dict | None = None) -> dict:
     import tempfile
 
     import ddso
@@ -75,7 +75,7 @@ def run_once(seq, frames, mode: str, mapping: str, threads: int, viewer: str = "
     from ddso.priors import TrajNetPrior
 
     prior = TrajNetPrior() if mode == "trajnet" else None
-    tracker = ddso.Tracker(seq.camera, prior=prior, settings={"threads": threads}, mapping=mapping)
+    tracker = ddso.Tracker(seq.camera, prior=prior, settings={"threads": threads, **(overrides or {})}, mapping=mapping)
     view = None
     if viewer == "rrd":
         from ddso.viz import RerunView
@@ -115,6 +115,8 @@ def run_once(seq, frames, mode: str, mapping: str, threads: int, viewer: str = "
         "other_p90": float(np.percentile(other_ms, 90)) if len(other_ms) else float("nan"),
         "stages": {k: 1000 * v / n for k, v in stats["seconds"].items()},
         "mapping_ms_per_keyframe": 1000 * stats.get("mapping_seconds", 0.0) / max(int(is_kf.sum()), 1),
+        # Time the tracking side stood waiting for the mapping thread (concurrent mapping).
+        "wait_ms_per_frame": 1000 * stats.get("mapping_wait_seconds", 0.0) / n,
         "initialized_at_frame": stats["initialized_at_frame"],
         "lost_events": stats["lost_events"],
         "ape_rmse": ape,
@@ -133,17 +135,22 @@ def main() -> None:
     parser.add_argument("--viewer", nargs="+", default=["none"], choices=["none", "rrd"],
                         help="none: no viewer; rrd: also log every frame to a Rerun recording (ddso run --save-rrd)")
     parser.add_argument("--threads", type=int, default=0, help="core worker threads (0 = one per core)")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="a tracker setting for every run (repeatable), e.g. --set mapping_wait_score=2")
     parser.add_argument("--repeat", type=int, default=1, help="runs per configuration; the fastest is kept")
     parser.add_argument("--out", default="bench", help="folder for bench_speed.md / .json (default: bench)")
     args = parser.parse_args()
 
+    from ddso.cli import parse_settings
+
+    overrides = parse_settings(args.set)
     rows = []
     for seq in load_sequences(args.sequences):
         frames = [(f.image, f.timestamp) for f in seq]
         for mode in args.modes:
             for mapping in args.mapping:
                 for viewer in args.viewer:
-                    runs = [run_once(seq, frames, mode, mapping, args.threads, viewer) for _ in range(max(args.repeat, 1))]
+                    runs = [run_once(seq, frames, mode, mapping, args.threads, viewer, overrides) for _ in range(max(args.repeat, 1))]
                     best = max(runs, key=lambda r: r["fps"])
                     label = mapping if viewer == "none" else f"{mapping} + rrd"
                     rows.append({"sequence": seq.name, "frames": len(frames), "mode": mode, "mapping": label, **best})
@@ -162,11 +169,11 @@ def main() -> None:
             f"{dso(2, 3)} | {r['other_mean']:.1f} / {r['other_p90']:.1f} | {dso(4, 5)} | {r['keyframes']} | {r['initialized_at_frame']} | "
             f"{r['lost_events']} | {ape} | {d[6] if d else '-'} | {r['threads']} |"
         )
-    stages_head = "| sequence | mode | mapping | " + " | ".join(f"{s}" for s in STAGES) + " | mapping thread ms per keyframe |"
+    stages_head = "| sequence | mode | mapping | " + " | ".join(f"{s}" for s in STAGES) + " | mapping thread ms per keyframe | tracking waited ms per frame |"
     stage_lines = [stages_head, "|" + "---|" * (stages_head.count("|") - 1)]
     for r in rows:
         stage_lines.append(f"| {r['sequence']} | {r['mode']} | {r['mapping']} | " + " | ".join(f"{r['stages'].get(s, 0.0):.2f}" for s in STAGES)
-                           + f" | {r['mapping_ms_per_keyframe']:.1f} |")
+                           + f" | {r['mapping_ms_per_keyframe']:.1f} | {r['wait_ms_per_frame']:.1f} |")
     text = "\n".join(["## Speed (images preloaded)", "", *lines, "", "## Milliseconds per frame by stage (core timings)", "", *stage_lines])
     print()
     print(text)

@@ -5,6 +5,8 @@ Seeds 201-299 are reserved for these tests and are used nowhere in development o
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -353,3 +355,25 @@ def test_concurrent_mapping_is_as_accurate_as_sequential(kind) -> None:
     assert len(con_t.point_cloud().points) > 100
     with pytest.raises(ddso.InvalidInput, match="mapping"):
         ddso.Tracker(seq.camera, mapping="parallel")
+
+
+def test_queued_keyframe_candidates_keep_tracking_accurate() -> None:
+    """With ``mapping_wait_score`` above 1 the tracking side queues keyframe requests while the
+    mapping thread is busy instead of waiting: every frame still gets a pose, nothing is lost,
+    and the trajectory stays within the accuracy bound of the default concurrent mapping."""
+    seq = drive_frames(203, 120)
+    tracker = ddso.Tracker(seq.camera, mapping="concurrent", settings={"mapping_wait_score": 3.0})
+    t0 = time.perf_counter()
+    for frame in seq:
+        tracker.track(frame.image, frame.timestamp)
+    tracker.flush()
+    wall = time.perf_counter() - t0
+    assert tracker.initialized_at_frame is not None and tracker.lost_events == 0
+    traj = tracker.trajectory()
+    assert np.isfinite(traj.poses[tracker.initialized_at_frame:]).all()
+    res = evaluate(traj, seq.groundtruth, align="sim3")
+    assert res["ape"]["rmse"] <= 0.02 * seq.groundtruth.path_length(), res["ape"]["rmse"]
+    waited = tracker.stats()["mapping_wait_seconds"]
+    assert 0.0 <= waited <= wall
+    with pytest.raises(ddso.InvalidInput, match="mapping_wait_score"):
+        ddso.Tracker(seq.camera, settings={"mapping_wait_score": 0.5})

@@ -291,6 +291,10 @@ class Settings:
     """Worker threads for residual and Hessian accumulation (0 = one per core)."""
     concurrent_mapping: bool
     """Run the window work on a mapping thread while the next frames are tracked (not deterministic)."""
+    mapping_wait_score: float
+    """With concurrent mapping: a frame whose keyframe score (1: a keyframe is due) is at most this
+    while the mapping thread is still on a keyframe is queued as a keyframe candidate, and tracking
+    goes on; above it, tracking waits for the mapper (1: always waits, the default)."""
     seed: int
     """Seed of the pixel selector's random directions."""
     def validate(self) -> None:
@@ -419,7 +423,9 @@ class Odometry:
         """The offline global refinement over every keyframe so far and the map's points (waits
         for the mapping thread); needs ``keep_keyframe_images`` from the start of the run."""
     def stats(self) -> dict[str, Any]:
-        """Counters and cumulative seconds per stage."""
+        """Counters and cumulative seconds per stage; ``mapping_seconds`` and
+        ``mapping_wait_seconds``: the mapping thread's working time and the time the tracking side
+        waited for it (concurrent mapping)."""
 
 class Refinement:
     """A photometric bundle adjustment over every keyframe of a run and its map's points, made

@@ -354,6 +354,16 @@ define_settings! {
     /// on two or more cores, but not deterministic; off, everything runs in order on the
     /// caller's thread and results are bit-identical between runs.
     concurrent_mapping: bool = false,
+    /// With concurrent mapping: while the mapping thread is still making a keyframe, a frame
+    /// whose keyframe score (1: a keyframe is due, see the keyframe weights above) is at most
+    /// this is queued as a keyframe candidate and tracking goes on against the older keyframe;
+    /// the mapper makes the newest candidate it finds if it still needs to be one relative to
+    /// the keyframe just made. Above it, tracking waits for the mapper and asks again. At 1 (the
+    /// default) it always waits, and keyframe decisions are those of sequential mapping. Higher
+    /// values trade repeatability for speed: at 2-4, 7-Scenes ran at 1.2-1.7x the frames per
+    /// second but its APE varied between runs from 0.29 to 0.53 m (0.349 m at 1), and kitti00
+    /// lost track once in three runs at 4.
+    mapping_wait_score: f64 = 1.0,
     /// Seed of the pixel selector's random directions.
     seed: u64 = 0,
 }
@@ -483,6 +493,9 @@ impl Settings {
         }
         if self.trace_max_steps < 2 || self.window_iterations == 0 || self.window_iterations > 1000 {
             return Err(Error::input("settings trace_max_steps must be >= 2 and window_iterations in 1..1000"));
+        }
+        if !(self.mapping_wait_score.is_finite() && self.mapping_wait_score >= 1.0) {
+            return Err(Error::input(format!("setting mapping_wait_score must be a finite number >= 1, got {}", self.mapping_wait_score)));
         }
         if self.threads > 1024 {
             return Err(Error::input(format!("setting threads must be 0..1024, got {}", self.threads)));

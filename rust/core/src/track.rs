@@ -57,6 +57,40 @@ pub struct DepthSample {
 }
 
 impl TrackingReference {
+    /// The optical flow of the reference points under `pose` (`T_frame_ref`).
+    pub fn flow(&self, pose: &Se3) -> FlowIndicators {
+        let cam = self.camera;
+        let r = pose.rotation.matrix();
+        let t = pose.translation;
+        let (mut full, mut trans, mut rot, mut n) = (0.0, 0.0, 0.0, 0usize);
+        for p in &self.levels[0] {
+            let (u, v) = (p.u, p.v);
+            let ray = cam.ray(u, v);
+            let project = |q: nalgebra::Vector3<f64>| -> Option<(f64, f64)> {
+                if q.z <= 1e-9 {
+                    None
+                } else {
+                    Some((cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy))
+                }
+            };
+            let (Some(f), Some(tr), Some(ro)) = (project(r * ray + t * p.idepth), project(ray + t * p.idepth), project(r * ray)) else {
+                continue;
+            };
+            if !cam.contains(f.0, f.1, 0.0) {
+                continue;
+            }
+            full += (f.0 - u).powi(2) + (f.1 - v).powi(2);
+            trans += (tr.0 - u).powi(2) + (tr.1 - v).powi(2);
+            rot += (ro.0 - u).powi(2) + (ro.1 - v).powi(2);
+            n += 1;
+        }
+        if n == 0 {
+            return FlowIndicators::default();
+        }
+        let n = n as f64;
+        FlowIndicators { full: (full / n).sqrt(), translation: (trans / n).sqrt(), rotation: (rot / n).sqrt() }
+    }
+
     /// Build the per-level reference from the keyframe's pyramid and its depth samples.
     ///
     /// Samples are rounded to level-0 pixels (several in one pixel averaged with their
@@ -328,36 +362,7 @@ impl FrameTracker {
 
     /// The optical flow of the reference points under `pose` (`T_frame_ref`).
     pub fn flow(&self, pose: &Se3) -> FlowIndicators {
-        let cam = self.reference.camera;
-        let r = pose.rotation.matrix();
-        let t = pose.translation;
-        let (mut full, mut trans, mut rot, mut n) = (0.0, 0.0, 0.0, 0usize);
-        for p in &self.reference.levels[0] {
-            let (u, v) = (p.u, p.v);
-            let ray = cam.ray(u, v);
-            let project = |q: nalgebra::Vector3<f64>| -> Option<(f64, f64)> {
-                if q.z <= 1e-9 {
-                    None
-                } else {
-                    Some((cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy))
-                }
-            };
-            let (Some(f), Some(tr), Some(ro)) = (project(r * ray + t * p.idepth), project(ray + t * p.idepth), project(r * ray)) else {
-                continue;
-            };
-            if !cam.contains(f.0, f.1, 0.0) {
-                continue;
-            }
-            full += (f.0 - u).powi(2) + (f.1 - v).powi(2);
-            trans += (tr.0 - u).powi(2) + (tr.1 - v).powi(2);
-            rot += (ro.0 - u).powi(2) + (ro.1 - v).powi(2);
-            n += 1;
-        }
-        if n == 0 {
-            return FlowIndicators::default();
-        }
-        let n = n as f64;
-        FlowIndicators { full: (full / n).sqrt(), translation: (trans / n).sqrt(), rotation: (rot / n).sqrt() }
+        self.reference.flow(pose)
     }
 
     /// Align the frame starting from `initial` (`T_frame_ref`) and `affine`. A level whose RMSE

@@ -350,10 +350,10 @@ impl PyOdometry {
     /// Counters and per-stage timings (seconds, cumulative).
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         boundary(|| {
-            let (t, mapping, frames, keyframes, init, lost, active, candidates, map) = self.with(py, |o| {
+            let (t, (mapping, waited), frames, keyframes, init, lost, active, candidates, map) = self.with(py, |o| {
                 Ok((
                     o.timings(),
-                    o.mapping_seconds(),
+                    (o.mapping_seconds(), o.mapping_wait_seconds()),
                     o.frame_count(),
                     o.keyframe_count(),
                     o.initialized_at(),
@@ -372,6 +372,7 @@ impl PyOdometry {
             d.set_item("candidates", candidates)?;
             d.set_item("map_points", map)?;
             d.set_item("mapping_seconds", mapping)?;
+            d.set_item("mapping_wait_seconds", waited)?;
             let s = PyDict::new(py);
             s.set_item("pyramid", t.pyramid)?;
             s.set_item("initialization", t.initialization)?;

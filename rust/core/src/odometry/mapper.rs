@@ -45,6 +45,8 @@ pub(crate) struct KeyframeJob {
     pub pyramid: Arc<Pyramid>,
     pub exposure: f64,
     pub affine: AffineBrightness,
+    /// The keyframe the frame was tracked against (`None`: the initializer's).
+    pub tracked_against: Option<usize>,
 }
 
 /// What the tracking side needs after a keyframe: the new reference to track against.
@@ -100,6 +102,10 @@ pub(crate) struct Mapper {
     /// Keyframes that left the window, for the global refinement (with
     /// `Settings::keep_keyframe_images`).
     pub kept_keyframes: Vec<KeptKeyframe>,
+    /// The newest keyframe's tracking reference, kept with a concurrent mapper that takes
+    /// keyframe requests queued against an older keyframe (`Settings::mapping_wait_score`),
+    /// to ask them again relative to the newest.
+    pub(super) newest_reference: Option<(usize, TrackingReference)>,
     /// Fault injection for the tests: the next tracking-reference build fails.
     #[cfg(test)]
     pub fail_next_reference: bool,
@@ -125,6 +131,7 @@ impl Mapper {
             loops: settings.loop_closure.then(|| LoopCloser::new(settings.loop_min_keyframe_gap, settings.loop_min_inliers)),
             loop_points: HashMap::new(),
             kept_keyframes: Vec::new(),
+            newest_reference: None,
             #[cfg(test)]
             fail_next_reference: false,
         }
@@ -165,6 +172,7 @@ impl Mapper {
     /// The map segment ends (after a loss): the window's keyframes keep their latest estimates,
     /// its well-constrained points go to the map, and the next map starts empty.
     pub fn end_segment(&mut self) {
+        self.newest_reference = None;
         {
             let mut store = self.store_mut();
             for kf in &self.window.keyframes {
@@ -224,6 +232,28 @@ impl Mapper {
     }
 
     /// Trace the candidates in a tracked frame that does not become a keyframe.
+    /// Whether a frame asked to become a keyframe while tracked against an older keyframe than
+    /// the newest still needs to, by the keyframe criterion's flow and brightness relative to
+    /// the newest (its RMSE criterion needs a frame tracked against that keyframe). A frame
+    /// tracked against the newest keyframe, or the initializer's, is not asked again.
+    pub fn keyframe_still_needed(&self, job: &KeyframeJob) -> bool {
+        let (Some(against), Some(newest), Some((reference_id, reference))) = (job.tracked_against, self.window.keyframes.last(), &self.newest_reference) else {
+            return true;
+        };
+        if against == newest.id || *reference_id != newest.id {
+            return true;
+        }
+        let pose = {
+            let store = self.store();
+            match store.pose_of(job.index) {
+                Some(p) => p * store.keyframe_poses[newest.id].inverse(),
+                None => return true,
+            }
+        };
+        let flow = reference.flow(&pose);
+        super::keyframe_score(&self.settings, &self.camera, (reference.affine, reference.exposure), (job.affine, job.exposure), &flow, false) > 1.0
+    }
+
     pub fn trace(&mut self, index: usize, pyramid: &Pyramid, affine: AffineBrightness, exposure: f64) {
         let Some(pose_cw) = self.store().pose_of(index) else { return };
         let t0 = Instant::now();
@@ -288,7 +318,7 @@ impl Mapper {
 
     /// Make the frame a keyframe (DSO's `makeKeyFrame`).
     pub fn make_keyframe(&mut self, job: &KeyframeJob) -> Outcome {
-        let KeyframeJob { index, timestamp, ref pyramid, exposure, affine } = *job;
+        let KeyframeJob { index, timestamp, ref pyramid, exposure, affine, .. } = *job;
         let Some(pose_cw) = self.store().pose_of(index) else { return Outcome::Lost { index } };
         self.timings.keyframes += 1;
         let t0 = Instant::now();
@@ -436,6 +466,9 @@ impl Mapper {
             self.keyframe_stats[id].points_created += candidates.len();
             self.candidates.extend(candidates);
         }
+        if self.settings.concurrent_mapping && self.settings.mapping_wait_score > 1.0 {
+            self.newest_reference = Some((id, reference.clone()));
+        }
         self.timings.keyframe_other += candidates_s + t5.elapsed().as_secs_f64();
         Outcome::Reference(ReferenceUpdate {
             reference,
@@ -531,7 +564,7 @@ impl Mapper {
 
     /// What the newest keyframe's tracking reference is built from: every active point projected
     /// into it. `None` when it cannot be built (checked here, before anything else changes).
-    fn reference_input(&mut self) -> Option<ReferenceInput> {
+    pub(super) fn reference_input(&mut self) -> Option<ReferenceInput> {
         let newest = self.window.keyframes.last()?;
         let mut samples = Vec::with_capacity(self.window.points.len());
         for p in &self.window.points {
@@ -883,7 +916,7 @@ pub(crate) fn plausible_pose(pose: &Se3) -> bool {
 
 /// The inputs of a keyframe's tracking reference, taken from the window so that the reference
 /// can be built while the window changes.
-struct ReferenceInput {
+pub(super) struct ReferenceInput {
     pyramid: Arc<Pyramid>,
     camera: PinholeCamera,
     samples: Vec<DepthSample>,
@@ -893,7 +926,7 @@ struct ReferenceInput {
 }
 
 impl ReferenceInput {
-    fn build(&self) -> Option<TrackingReference> {
+    pub(super) fn build(&self) -> Option<TrackingReference> {
         TrackingReference::new(&self.pyramid, &self.camera, &self.samples, self.affine, self.exposure, &self.cost).ok()
     }
 }

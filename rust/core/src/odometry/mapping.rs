@@ -4,10 +4,13 @@
 //! the next frames, on the second core).
 //!
 //! The tracking side submits one job per tracked frame: a keyframe, or candidate tracing, in
-//! order. It keeps at most one keyframe in flight: a frame that asks to become a keyframe while
-//! the mapper is still on the previous one waits for it and asks again against the new
-//! keyframe, so keyframe decisions are those of sequential mapping and only the frames in
-//! between are tracked against the older keyframe. No frame is dropped or left untraced. The
+//! order. By default it keeps at most one keyframe in flight: a frame that asks to become a
+//! keyframe while the mapper is still on the previous one waits for it and asks again against
+//! the new keyframe, so keyframe decisions are those of sequential mapping and only the frames
+//! in between are tracked against the older keyframe. With `Settings::mapping_wait_score` above
+//! 1, such a frame is queued as a candidate instead (unless it moved too far); the mapper makes
+//! the newest candidate of a batch, after asking the keyframe criterion again relative to the
+//! keyframe it just made. No frame is dropped or left untraced. The
 //! outcomes (new tracking references) are picked up by the tracking side before its next
 //! frame; `drain` waits for the queue to empty.
 
@@ -35,7 +38,11 @@ fn process(mapper: &mut Mapper, job: &Job) -> Option<Outcome> {
             mapper.trace(*index, pyramid, *affine, *exposure);
             None
         }
-        Job::Keyframe(k) => Some(mapper.make_keyframe(k)),
+        Job::Keyframe(k) if mapper.keyframe_still_needed(k) => Some(mapper.make_keyframe(k)),
+        Job::Keyframe(k) => {
+            mapper.trace(k.index, &k.pyramid, k.affine, k.exposure);
+            None
+        }
     }
 }
 
@@ -50,6 +57,8 @@ struct Queue {
     failure: Option<String>,
     /// Seconds the mapping thread spent working.
     busy_seconds: f64,
+    /// Seconds callers spent waiting for it in [`Mapping::drain`].
+    waited_seconds: f64,
 }
 
 pub(crate) struct Shared {
@@ -107,8 +116,7 @@ fn run(shared: Arc<Shared>) {
 }
 
 /// What to do with a batch of queued jobs: in order, except that of several keyframe requests
-/// only the newest is kept (the others are traced). The tracking side keeps at most one
-/// keyframe in flight, so this only guards the queue's meaning.
+/// (queued candidates, see the module doc) only the newest is kept (the others are traced).
 fn plan(batch: Vec<Job>) -> Vec<Job> {
     let last_keyframe = batch.iter().rposition(|j| matches!(j, Job::Keyframe(_)));
     batch
@@ -187,10 +195,12 @@ impl Mapping {
         match self {
             Mapping::Sequential(_) => Vec::new(),
             Mapping::Concurrent { shared, .. } => {
+                let t0 = Instant::now();
                 let mut q = lock(&shared.queue);
                 while (!q.jobs.is_empty() || q.busy) && q.failure.is_none() {
                     q = shared.idle.wait(q).unwrap_or_else(|p| p.into_inner());
                 }
+                q.waited_seconds += t0.elapsed().as_secs_f64();
                 take_outcomes(&mut q)
             }
         }
@@ -230,6 +240,14 @@ impl Mapping {
         match self {
             Mapping::Sequential(_) => 0.0,
             Mapping::Concurrent { shared, .. } => lock(&shared.queue).busy_seconds,
+        }
+    }
+
+    /// Seconds callers have waited for the mapping thread (0 in sequential mapping).
+    pub fn waited_seconds(&self) -> f64 {
+        match self {
+            Mapping::Sequential(_) => 0.0,
+            Mapping::Concurrent { shared, .. } => lock(&shared.queue).waited_seconds,
         }
     }
 }

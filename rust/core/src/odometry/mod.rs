@@ -30,7 +30,7 @@ use crate::prior::PriorScale;
 use crate::refine::{FrameLink, GlobalRefinement, Reassociation, RefinementKeyframe};
 use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, RobustCost, PATTERN8};
 use crate::settings::Settings;
-use crate::track::{DepthSample, FrameTracker, TrackingReference};
+use crate::track::{DepthSample, FlowIndicators, FrameTracker, TrackingReference};
 use crate::window::{Keyframe, WindowPoint};
 
 use mapper::{KeyframeJob, Mapper, Outcome, ReferenceUpdate};
@@ -178,8 +178,9 @@ pub struct Odometry {
     last_tracked: Option<usize>,
     /// Active points and keyframes in the window after the last keyframe.
     window_size: (usize, usize),
-    /// A keyframe was handed to the mapping thread and its outcome has not come back.
-    keyframe_in_flight: bool,
+    /// Frames handed to the mapping thread as keyframes whose outcome has not come back, oldest
+    /// first (of several queued at once the mapper makes only the newest).
+    keyframes_in_flight: std::collections::VecDeque<usize>,
     last_timestamp: Option<f64>,
     initialized_at: Option<usize>,
     lost_events: usize,
@@ -243,7 +244,7 @@ impl Odometry {
             last_pose_cw: None,
             last_tracked: None,
             window_size: (0, 0),
-            keyframe_in_flight: false,
+            keyframes_in_flight: Default::default(),
             last_timestamp: None,
             initialized_at: None,
             lost_events: 0,
@@ -310,6 +311,13 @@ impl Odometry {
     /// Seconds the mapping thread has worked (0 in sequential mapping).
     pub fn mapping_seconds(&self) -> f64 {
         self.mapping.busy_seconds()
+    }
+
+    /// Seconds the tracking side has waited for the mapping thread (0 in sequential mapping):
+    /// for a young map's keyframes, for a keyframe request above `Settings::mapping_wait_score`
+    /// and in `flush`.
+    pub fn mapping_wait_seconds(&self) -> f64 {
+        self.mapping.waited_seconds()
     }
 
     pub fn frame_count(&self) -> usize {
@@ -599,7 +607,7 @@ impl Odometry {
         self.map_young = true;
         self.last_tracked = Some(index);
         self.last_pose_cw = Some(last_pose * origin);
-        let job = KeyframeJob { index, timestamp, pyramid, exposure, affine: res.affine };
+        let job = KeyframeJob { index, timestamp, pyramid, exposure, affine: res.affine, tracked_against: None };
         let outcomes = self.mapping.submit(Job::Keyframe(job), true);
         self.apply_outcomes(outcomes);
     }
@@ -650,11 +658,13 @@ impl Odometry {
         };
         self.last_pose_cw = Some(pose_cw);
         self.last_tracked = Some(index);
-        let mut wants_keyframe = self.needs_keyframe(&result, exposure);
-        if wants_keyframe && self.keyframe_in_flight {
-            // One keyframe at a time: wait for the mapper's, then ask again relative to it (the
-            // decisions stay those of sequential mapping; only the frames in between were
-            // tracked against the older keyframe).
+        let score = self.keyframe_score_of(&result, exposure);
+        let mut wants_keyframe = score > 1.0;
+        if wants_keyframe && !self.keyframes_in_flight.is_empty() && score > self.settings.mapping_wait_score {
+            // The mapper is still on a keyframe and this frame has moved too far from the one it
+            // was tracked against to track the next frames there too: wait for the mapper's, then
+            // ask again relative to it (below the score the request is queued, and the mapper
+            // asks again itself: `Mapper::keyframe_still_needed`).
             let outcomes = self.mapping.drain();
             self.apply_outcomes(outcomes);
             if self.tracker.is_none() {
@@ -663,7 +673,7 @@ impl Odometry {
             wants_keyframe = self.still_needs_keyframe(index, a.affine, exposure);
         }
         let job = if wants_keyframe {
-            Job::Keyframe(KeyframeJob { index, timestamp, pyramid, exposure, affine: a.affine })
+            Job::Keyframe(KeyframeJob { index, timestamp, pyramid, exposure, affine: a.affine, tracked_against: Some(self.reference) })
         } else {
             Job::Trace { index, pyramid, affine: a.affine, exposure }
         };
@@ -671,7 +681,9 @@ impl Odometry {
         // A young map's keyframes are finished before the next frame; otherwise the mapping
         // thread takes the frame when it is free.
         let wait = self.map_young || !self.mapping.is_concurrent();
-        self.keyframe_in_flight |= wants_keyframe && !wait;
+        if wants_keyframe && !wait {
+            self.keyframes_in_flight.push_back(index);
+        }
         let outcomes = self.mapping.submit(job, wait);
         self.apply_outcomes(outcomes);
         self.result(index, rmse, hypothesis, tried, wants_keyframe && !wait)
@@ -690,38 +702,38 @@ impl Odometry {
             }
         };
         let reference = tracker.reference();
-        let alignment = crate::track::Alignment {
-            pose,
-            affine,
-            rmse: [f64::NAN; 5],
-            iterations: [0; 5],
-            points: [0; 5],
-            saturated_fraction: 0.0,
-            flow: tracker.flow(&pose),
-            aborted: false,
-        };
-        keyframe_needed(&self.settings, &self.camera, reference.affine, reference.exposure, &alignment, exposure, None)
+        keyframe_score(&self.settings, &self.camera, (reference.affine, reference.exposure), (affine, exposure), &reference.flow(&pose), false) > 1.0
     }
 
-    /// DSO's keyframe criterion: weighted optical flow (translation-only and full) and brightness
-    /// change relative to the reference, or a tracking RMSE that doubled.
-    fn needs_keyframe(&self, result: &crate::track::TrackResult, exposure: f64) -> bool {
-        let Some(tracker) = &self.tracker else { return true };
+    /// The keyframe score of a tracked frame ([`keyframe_score`]; above 1 it asks to become a
+    /// keyframe): flow and brightness change relative to the reference, or a tracking RMSE that
+    /// doubled against the first frame tracked on it.
+    fn keyframe_score_of(&self, result: &crate::track::TrackResult, exposure: f64) -> f64 {
+        let Some(tracker) = &self.tracker else { return f64::INFINITY };
         let reference = tracker.reference();
-        keyframe_needed(&self.settings, &self.camera, reference.affine, reference.exposure, &result.alignment, exposure, self.first_rmse)
+        let a = &result.alignment;
+        let rmse_jump = self.first_rmse.is_some_and(|f| a.rmse[0] > self.settings.keyframe_rmse_factor * f);
+        keyframe_score(&self.settings, &self.camera, (reference.affine, reference.exposure), (a.affine, exposure), &a.flow, rmse_jump)
     }
 
     /// What the mapper finished: new tracking references, or the end of the map.
     fn apply_outcomes(&mut self, outcomes: Vec<Outcome>) {
         for outcome in outcomes {
-            self.keyframe_in_flight = false;
             match outcome {
-                Outcome::Reference(update) => self.use_reference(update),
+                Outcome::Reference(update) => {
+                    // Requests queued before this keyframe were traced instead.
+                    while self.keyframes_in_flight.front().is_some_and(|&k| k <= update.frame_index) {
+                        self.keyframes_in_flight.pop_front();
+                    }
+                    self.use_reference(update)
+                }
                 Outcome::Lost { index } => {
+                    self.keyframes_in_flight.clear();
                     self.lose_track(index);
                     return; // anything after it belonged to the ended map
                 }
                 Outcome::FailedInitialization(job) => {
+                    self.keyframes_in_flight.clear();
                     self.reset_failed_initialization(job);
                     return;
                 }
@@ -759,6 +771,7 @@ impl Odometry {
     fn end_segment(&mut self) {
         // Frames still queued belong to this map; then the mapper closes it.
         let _ = self.mapping.drain();
+        self.keyframes_in_flight.clear();
         self.mapping.with(|m| m.end_segment());
         // The next map continues from the last pose, unless that ran away with the map.
         if let Some(last) = self.last_pose_cw.filter(mapper::plausible_pose) {
@@ -904,16 +917,20 @@ impl Odometry {
 /// optical flow (translation-only and full) and the brightness change `|ln(e^{a_f − a_r} t_f /
 /// t_r)|` (with the exposure times `t`) exceed 1, or the tracking RMSE doubled against the first
 /// frame tracked on this reference.
-fn keyframe_needed(s: &Settings, camera: &PinholeCamera, reference_affine: AffineBrightness, reference_exposure: f64, a: &crate::track::Alignment, exposure: f64, first_rmse: Option<f64>) -> bool {
+/// DSO's keyframe score of a frame relative to its reference keyframe: weighted optical flow
+/// (translation-only and full) and brightness change; a keyframe is due above 1, and at once
+/// (an infinite score) when the tracking RMSE doubled (`rmse_jump`).
+pub(crate) fn keyframe_score(s: &Settings, camera: &PinholeCamera, reference: (AffineBrightness, f64), frame: (AffineBrightness, f64), flow: &FlowIndicators, rmse_jump: bool) -> f64 {
+    if rmse_jump {
+        return f64::INFINITY;
+    }
     let size = (camera.width + camera.height) as f64;
     let scale = 1120.0 / size; // weights are given for 640×480
-    let transfer = BrightnessTransfer::new(reference_affine, reference_exposure, a.affine, exposure);
-    let delta = s.keyframe_density
-        * (s.keyframe_translation_weight * scale * a.flow.translation
-            + s.keyframe_flow_weight * scale * a.flow.full
-            + s.keyframe_affine_weight * transfer.scale.ln().abs());
-    let rmse_jump = first_rmse.is_some_and(|f| a.rmse[0] > s.keyframe_rmse_factor * f);
-    delta > 1.0 || rmse_jump
+    let transfer = BrightnessTransfer::new(reference.0, reference.1, frame.0, frame.1);
+    s.keyframe_density
+        * (s.keyframe_translation_weight * scale * flow.translation
+            + s.keyframe_flow_weight * scale * flow.full
+            + s.keyframe_affine_weight * transfer.scale.ln().abs())
 }
 
 fn init_rmse(phase: &Phase) -> f64 {

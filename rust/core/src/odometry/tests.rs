@@ -180,37 +180,46 @@ fn keyframe_criterion_weighs_flow_brightness_and_rmse() {
     let reference = |exposure: f64, affine: AffineBrightness| Keyframe::new(0, 0, 0.0, pyramid.clone(), exposure, Se3::identity(), affine);
     let kf = reference(10.0, AffineBrightness::default());
     let still = still_alignment();
-    assert!(!keyframe_needed(&s, &cam, kf.affine, kf.exposure, &still, 10.0, Some(4.0)));
+    let needed = |a: &crate::track::Alignment, exposure: f64, first_rmse: Option<f64>| {
+        let jump = first_rmse.is_some_and(|f| a.rmse[0] > s.keyframe_rmse_factor * f);
+        keyframe_score(&s, &cam, (kf.affine, kf.exposure), (a.affine, exposure), &a.flow, jump) > 1.0
+    };
+    assert!(!needed(&still, 10.0, Some(4.0)));
     // Weights at 640×480 scale: translational flow 0.04·(w+h) px … (here w+h = 736).
     let scale = 1120.0 / 736.0;
     let mut a = still.clone();
     a.flow.translation = 0.98 / (s.keyframe_translation_weight * scale);
-    assert!(!keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, None));
+    assert!(!needed(&a, 10.0, None));
     a.flow.translation = 1.02 / (s.keyframe_translation_weight * scale);
-    assert!(keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, None));
+    assert!(needed(&a, 10.0, None));
     // … full flow 0.02·(w+h) …
     let mut a = still.clone();
     a.flow.full = 1.02 / (s.keyframe_flow_weight * scale);
-    assert!(keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, None));
+    assert!(needed(&a, 10.0, None));
     // … and the brightness change, exposure included: twice the exposure explained by the affine
     // a is no change; the same exposure with a changed by ln 2 is (2 · ln 2 > 1).
     let mut a = still.clone();
     a.affine = AffineBrightness::new(-(2.0f64).ln(), 0.0);
-    assert!(!keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 20.0, None));
-    assert!(keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, None));
+    assert!(!needed(&a, 20.0, None));
+    assert!(needed(&a, 10.0, None));
     // A tracking RMSE that doubled against the first frame on this reference.
     let mut a = still.clone();
     a.rmse[0] = 8.1;
-    assert!(keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, Some(4.0)));
-    assert!(!keyframe_needed(&s, &cam, kf.affine, kf.exposure, &a, 10.0, Some(4.1)));
+    assert!(needed(&a, 10.0, Some(4.0)));
+    assert!(!needed(&a, 10.0, Some(4.1)));
 }
 
 /// A mapper holding a rendered window of `n` keyframes, each with its points recorded as
 /// created.
 fn odometry_with_window(n: usize) -> Mapper {
+    mapper_and_store(n, Settings::default()).0
+}
+
+/// [`odometry_with_window`] with the given settings, and the trajectory store it shares.
+fn mapper_and_store(n: usize, settings: Settings) -> (Mapper, Arc<RwLock<TrajectoryStore>>) {
     let sc = crate::testing::corridor_window(n, 200, 0.0, 0.0, 0.0, 3);
     let store = Arc::new(RwLock::new(TrajectoryStore::default()));
-    let mut odo = Mapper::new(&Settings::default(), sc.window.camera, store);
+    let mut odo = Mapper::new(&settings, sc.window.camera, store.clone());
     for (i, kf) in sc.window.keyframes.iter().enumerate() {
         odo.new_keyframe_id(i, kf.pose);
     }
@@ -218,7 +227,7 @@ fn odometry_with_window(n: usize) -> Mapper {
     for kf in &odo.window.keyframes {
         odo.keyframe_stats[kf.id].points_created = odo.window.points.iter().filter(|p| p.host == kf.id).count();
     }
-    odo
+    (odo, store)
 }
 
 /// A pose one step further along the window's path than its newest keyframe.
@@ -226,6 +235,50 @@ fn next_pose(odo: &Mapper) -> Se3 {
     let k = &odo.window.keyframes;
     let (a, b) = (k[k.len() - 2].pose, k[k.len() - 1].pose);
     (b * a.inverse()) * b
+}
+
+#[test]
+fn a_queued_keyframe_request_is_asked_again_against_the_newest_keyframe() {
+    let settings = Settings { concurrent_mapping: true, mapping_wait_score: 4.0, ..Settings::default() };
+    let (mut odo, store) = mapper_and_store(5, settings);
+    let newest = odo.window.keyframes.last().unwrap().clone();
+    let older = odo.window.keyframes[3].id;
+    let reference = odo.reference_input().unwrap().build().unwrap();
+    odo.newest_reference = Some((newest.id, reference));
+    // Frame 0 sits at the newest keyframe (no flow relative to it), frame 1 ten path steps
+    // beyond it; both were tracked against the keyframe before.
+    let step = newest.pose * odo.window.keyframes[3].pose.inverse();
+    let far = (0..10).fold(Se3::identity(), |acc, _| step * acc);
+    {
+        let mut st = store.write().unwrap();
+        for (index, t_frame_kf) in [Se3::identity(), far].into_iter().enumerate() {
+            st.frames.push(FrameRecord {
+                index,
+                timestamp: index as f64,
+                status: FrameStatus::Tracking,
+                is_keyframe: false,
+                segment: 0,
+                link: PoseLink::Keyframe { kf: newest.id, t_frame_kf },
+                from_initializer: false,
+            });
+        }
+    }
+    let job = |index: usize, tracked_against: Option<usize>| KeyframeJob {
+        index,
+        timestamp: index as f64,
+        pyramid: newest.pyramid.clone(),
+        exposure: newest.exposure,
+        affine: newest.affine,
+        tracked_against,
+    };
+    assert!(!odo.keyframe_still_needed(&job(0, Some(older))), "no flow relative to the newest keyframe");
+    assert!(odo.keyframe_still_needed(&job(1, Some(older))), "far beyond the newest keyframe");
+    // Requests made against the newest keyframe, and the initializer's, are not asked again.
+    assert!(odo.keyframe_still_needed(&job(0, Some(newest.id))));
+    assert!(odo.keyframe_still_needed(&job(0, None)));
+    // Nor when the kept reference is not the newest keyframe's.
+    odo.newest_reference.as_mut().unwrap().0 = older;
+    assert!(odo.keyframe_still_needed(&job(0, Some(older))));
 }
 
 #[test]
