@@ -292,9 +292,10 @@ class Settings:
     concurrent_mapping: bool
     """Run the window work on a mapping thread while the next frames are tracked (not deterministic)."""
     mapping_wait_score: float
-    """With concurrent mapping: a frame whose keyframe score (1: a keyframe is due) is at most this
-    while the mapping thread is still on a keyframe is queued as a keyframe candidate, and tracking
-    goes on; above it, tracking waits for the mapper (1: always waits, the default)."""
+    """With concurrent mapping: while the mapping thread is still on a keyframe, a frame asking for
+    one is queued as a keyframe candidate (and tracking goes on) while its keyframe score (1: a
+    keyframe is due) and the score the next frame reaches at the same motion are at most this;
+    otherwise tracking waits for the mapper (1: always waits, the default)."""
     seed: int
     """Seed of the pixel selector's random directions."""
     def validate(self) -> None:

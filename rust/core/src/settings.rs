@@ -355,14 +355,13 @@ define_settings! {
     /// caller's thread and results are bit-identical between runs.
     concurrent_mapping: bool = false,
     /// With concurrent mapping: while the mapping thread is still making a keyframe, a frame
-    /// whose keyframe score (1: a keyframe is due, see the keyframe weights above) is at most
-    /// this is queued as a keyframe candidate and tracking goes on against the older keyframe;
-    /// the mapper makes the newest candidate it finds if it still needs to be one relative to
-    /// the keyframe just made. Above it, tracking waits for the mapper and asks again. At 1 (the
-    /// default) it always waits, and keyframe decisions are those of sequential mapping. Higher
-    /// values trade repeatability for speed: at 2-4, 7-Scenes ran at 1.2-1.7x the frames per
-    /// second but its APE varied between runs from 0.29 to 0.53 m (0.349 m at 1), and kitti00
-    /// lost track once in three runs at 4.
+    /// that asks to become one is queued as a keyframe candidate, and tracking goes on against
+    /// the older keyframe, as long as its keyframe score (1: a keyframe is due, see the keyframe
+    /// weights above), and the score the next frame reaches at the same motion, are at most
+    /// this. The mapper aligns the newest candidate it finds on the keyframe it just made and
+    /// makes it a keyframe if it still needs to be one. Otherwise tracking waits for the mapper
+    /// and asks again. At 1 (the default) it always waits, and keyframe decisions are those of
+    /// sequential mapping; higher values trade repeatability for speed (README, "Speed").
     mapping_wait_score: f64 = 1.0,
     /// Seed of the pixel selector's random directions.
     seed: u64 = 0,

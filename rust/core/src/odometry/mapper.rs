@@ -19,7 +19,7 @@ use crate::points::{optimize_candidate, ActivationTarget, ImmaturePoint, TracePr
 use crate::residual::{AffineBrightness, BrightnessTransfer, PairGeometry, PairProjection, RobustCost};
 use crate::select::{PixelSelector, SelectionSettings};
 use crate::settings::Settings;
-use crate::track::{DepthSample, TrackingReference};
+use crate::track::{DepthSample, FrameTracker, TrackingReference};
 use crate::window::hessian::{residual_energies, residual_energies_to};
 use crate::window::marginalize::{marginalize_keyframe, marginalize_points, remove_points};
 use crate::window::solve::{ConditioningScales, ReducedSolver, SolverChoice};
@@ -102,10 +102,10 @@ pub(crate) struct Mapper {
     /// Keyframes that left the window, for the global refinement (with
     /// `Settings::keep_keyframe_images`).
     pub kept_keyframes: Vec<KeptKeyframe>,
-    /// The newest keyframe's tracking reference, kept with a concurrent mapper that takes
-    /// keyframe requests queued against an older keyframe (`Settings::mapping_wait_score`),
-    /// to ask them again relative to the newest.
-    pub(super) newest_reference: Option<(usize, TrackingReference)>,
+    /// A tracker on the newest keyframe's reference (and that keyframe's id), kept with a
+    /// concurrent mapper that takes keyframe requests queued against an older keyframe
+    /// (`Settings::mapping_wait_score`), to align them on the newest and ask them again.
+    pub(super) newest_tracker: Option<(usize, FrameTracker)>,
     /// Fault injection for the tests: the next tracking-reference build fails.
     #[cfg(test)]
     pub fail_next_reference: bool,
@@ -131,7 +131,7 @@ impl Mapper {
             loops: settings.loop_closure.then(|| LoopCloser::new(settings.loop_min_keyframe_gap, settings.loop_min_inliers)),
             loop_points: HashMap::new(),
             kept_keyframes: Vec::new(),
-            newest_reference: None,
+            newest_tracker: None,
             #[cfg(test)]
             fail_next_reference: false,
         }
@@ -172,7 +172,7 @@ impl Mapper {
     /// The map segment ends (after a loss): the window's keyframes keep their latest estimates,
     /// its well-constrained points go to the map, and the next map starts empty.
     pub fn end_segment(&mut self) {
-        self.newest_reference = None;
+        self.newest_tracker = None;
         {
             let mut store = self.store_mut();
             for kf in &self.window.keyframes {
@@ -232,26 +232,40 @@ impl Mapper {
     }
 
     /// Trace the candidates in a tracked frame that does not become a keyframe.
-    /// Whether a frame asked to become a keyframe while tracked against an older keyframe than
-    /// the newest still needs to, by the keyframe criterion's flow and brightness relative to
-    /// the newest (its RMSE criterion needs a frame tracked against that keyframe). A frame
-    /// tracked against the newest keyframe, or the initializer's, is not asked again.
-    pub fn keyframe_still_needed(&self, job: &KeyframeJob) -> bool {
-        let (Some(against), Some(newest), Some((reference_id, reference))) = (job.tracked_against, self.window.keyframes.last(), &self.newest_reference) else {
-            return true;
+    /// A keyframe request queued while an older keyframe was the tracking reference
+    /// (`Settings::mapping_wait_score`), asked again relative to the newest keyframe. The frame
+    /// is aligned against the newest keyframe's reference, starting from its pose relative to
+    /// it; that alignment becomes its pose (so the window starts from an estimate as close as in
+    /// sequential mapping, not from one tracked across two keyframes) and the keyframe
+    /// criterion's flow and brightness are taken from it (the RMSE criterion needs a frame
+    /// tracked on the reference from its start). `None`: no longer a keyframe (trace it). A
+    /// request made against the newest keyframe, or the initializer's, is returned as it is.
+    pub fn requeued_keyframe(&mut self, job: &KeyframeJob) -> Option<KeyframeJob> {
+        let (Some(against), Some(newest), Some((tracker_id, tracker))) = (job.tracked_against, self.window.keyframes.last(), &self.newest_tracker) else {
+            return Some(job.clone());
         };
-        if against == newest.id || *reference_id != newest.id {
-            return true;
+        let newest_id = newest.id;
+        if against == newest_id || *tracker_id != newest_id {
+            return Some(job.clone());
         }
-        let pose = {
+        let t0 = Instant::now();
+        let initial = {
             let store = self.store();
             match store.pose_of(job.index) {
-                Some(p) => p * store.keyframe_poses[newest.id].inverse(),
-                None => return true,
+                Some(p) => p * store.keyframe_poses[newest_id].inverse(),
+                None => return Some(job.clone()),
             }
         };
-        let flow = reference.flow(&pose);
-        super::keyframe_score(&self.settings, &self.camera, (reference.affine, reference.exposure), (job.affine, job.exposure), &flow, false) > 1.0
+        let a = tracker.align(&job.pyramid, &initial, job.affine, job.exposure, &[f64::INFINITY; 5]);
+        let aligned = !a.aborted && a.rmse[0].is_finite();
+        let (flow, affine) = if aligned { (a.flow, a.affine) } else { (tracker.flow(&initial), job.affine) };
+        let reference = tracker.reference();
+        let due = super::keyframe_score(&self.settings, &self.camera, (reference.affine, reference.exposure), (affine, job.exposure), &flow, false) > 1.0;
+        if aligned {
+            self.store_mut().frames[job.index].link = PoseLink::Keyframe { kf: newest_id, t_frame_kf: a.pose };
+        }
+        self.timings.tracking += t0.elapsed().as_secs_f64();
+        due.then(|| KeyframeJob { affine, tracked_against: Some(newest_id), ..job.clone() })
     }
 
     pub fn trace(&mut self, index: usize, pyramid: &Pyramid, affine: AffineBrightness, exposure: f64) {
@@ -467,7 +481,7 @@ impl Mapper {
             self.candidates.extend(candidates);
         }
         if self.settings.concurrent_mapping && self.settings.mapping_wait_score > 1.0 {
-            self.newest_reference = Some((id, reference.clone()));
+            self.newest_tracker = Some((id, FrameTracker::new(&self.settings, reference.clone())));
         }
         self.timings.keyframe_other += candidates_s + t5.elapsed().as_secs_f64();
         Outcome::Reference(ReferenceUpdate {

@@ -38,11 +38,13 @@ fn process(mapper: &mut Mapper, job: &Job) -> Option<Outcome> {
             mapper.trace(*index, pyramid, *affine, *exposure);
             None
         }
-        Job::Keyframe(k) if mapper.keyframe_still_needed(k) => Some(mapper.make_keyframe(k)),
-        Job::Keyframe(k) => {
-            mapper.trace(k.index, &k.pyramid, k.affine, k.exposure);
-            None
-        }
+        Job::Keyframe(k) => match mapper.requeued_keyframe(k) {
+            Some(job) => Some(mapper.make_keyframe(&job)),
+            None => {
+                mapper.trace(k.index, &k.pyramid, k.affine, k.exposure);
+                None
+            }
+        },
     }
 }
 

@@ -166,6 +166,9 @@ pub struct Odometry {
     last_affine: AffineBrightness,
     last_rmse: Option<f64>,
     first_rmse: Option<f64>,
+    /// The keyframe score of the last frame tracked on the current reference (0 after a new
+    /// reference: that of the keyframe itself).
+    last_score: f64,
     prior_scale: PriorScale,
     segment: usize,
     /// The map is young (its first keyframes): keyframes are made before the next frame is
@@ -237,6 +240,7 @@ impl Odometry {
             last_affine: AffineBrightness::default(),
             last_rmse: None,
             first_rmse: None,
+            last_score: 0.0,
             prior_scale: PriorScale::default(),
             segment: 0,
             map_young: true,
@@ -659,12 +663,15 @@ impl Odometry {
         self.last_pose_cw = Some(pose_cw);
         self.last_tracked = Some(index);
         let score = self.keyframe_score_of(&result, exposure);
+        // The score the next frame reaches on this reference if the motion stays the same.
+        let next_score = 2.0 * score - self.last_score;
+        self.last_score = score;
         let mut wants_keyframe = score > 1.0;
-        if wants_keyframe && !self.keyframes_in_flight.is_empty() && score > self.settings.mapping_wait_score {
-            // The mapper is still on a keyframe and this frame has moved too far from the one it
-            // was tracked against to track the next frames there too: wait for the mapper's, then
-            // ask again relative to it (below the score the request is queued, and the mapper
-            // asks again itself: `Mapper::keyframe_still_needed`).
+        if wants_keyframe && !self.keyframes_in_flight.is_empty() && score.max(next_score) > self.settings.mapping_wait_score {
+            // The mapper is still on a keyframe and the next frame would move too far from the
+            // one this frame was tracked against to be tracked there too: wait for the mapper's,
+            // then ask again relative to it (below the score the request is queued, and the
+            // mapper asks again itself: `Mapper::requeued_keyframe`).
             let outcomes = self.mapping.drain();
             self.apply_outcomes(outcomes);
             if self.tracker.is_none() {
@@ -755,6 +762,7 @@ impl Odometry {
             self.last_pose_cw = Some(update.pose);
         }
         self.first_rmse = None;
+        self.last_score = 0.0;
         self.map_young = update.young;
         self.window_size = (update.active_points, update.keyframes_in_window);
         self.tracker = Some(FrameTracker::new(&self.settings, update.reference).with_parallel(!self.mapping.is_concurrent()));
@@ -786,6 +794,7 @@ impl Odometry {
         self.prior_scale.clear();
         self.last_rmse = None;
         self.first_rmse = None;
+        self.last_score = 0.0;
         self.last_affine = AffineBrightness::default();
     }
 
@@ -816,6 +825,7 @@ impl Odometry {
         self.prior_scale.clear();
         self.last_rmse = None;
         self.first_rmse = None;
+        self.last_score = 0.0;
         self.last_affine = AffineBrightness::default();
         self.start_initializer(job.index, job.timestamp, job.pyramid, job.exposure);
     }

@@ -238,47 +238,62 @@ fn next_pose(odo: &Mapper) -> Se3 {
 }
 
 #[test]
-fn a_queued_keyframe_request_is_asked_again_against_the_newest_keyframe() {
+fn a_queued_keyframe_request_is_aligned_and_asked_again_on_the_newest_keyframe() {
     let settings = Settings { concurrent_mapping: true, mapping_wait_score: 4.0, ..Settings::default() };
-    let (mut odo, store) = mapper_and_store(5, settings);
+    let (mut odo, store) = mapper_and_store(5, settings.clone());
     let newest = odo.window.keyframes.last().unwrap().clone();
     let older = odo.window.keyframes[3].id;
     let reference = odo.reference_input().unwrap().build().unwrap();
-    odo.newest_reference = Some((newest.id, reference));
-    // Frame 0 sits at the newest keyframe (no flow relative to it), frame 1 ten path steps
-    // beyond it; both were tracked against the keyframe before.
+    odo.newest_tracker = Some((newest.id, FrameTracker::new(&settings, reference)));
+    // Frame 0 is the newest keyframe's image, frame 1 the corridor six path steps beyond it.
+    // Both were tracked against the keyframe before, and their poses relative to the newest
+    // are off by a small shift that the alignment takes out.
     let step = newest.pose * odo.window.keyframes[3].pose.inverse();
-    let far = (0..10).fold(Se3::identity(), |acc, _| step * acc);
+    let far = (0..6).fold(Se3::identity(), |acc, _| step * acc);
+    let off = Se3::new(So3::exp(&Vector3::new(0.0, 0.002, 0.0)), Vector3::new(0.01, -0.01, 0.0));
+    let far_image = Arc::new(Pyramid::new(&render_corridor(&odo.window.camera, &(far * newest.pose), 1.0).0, 5));
     {
         let mut st = store.write().unwrap();
-        for (index, t_frame_kf) in [Se3::identity(), far].into_iter().enumerate() {
+        let to_older = newest.pose * st.keyframe_poses[older].inverse();
+        for (index, t_frame_kf) in [off, off * far].into_iter().enumerate() {
             st.frames.push(FrameRecord {
                 index,
                 timestamp: index as f64,
                 status: FrameStatus::Tracking,
                 is_keyframe: false,
                 segment: 0,
-                link: PoseLink::Keyframe { kf: newest.id, t_frame_kf },
+                link: PoseLink::Keyframe { kf: older, t_frame_kf: t_frame_kf * to_older },
                 from_initializer: false,
             });
         }
     }
-    let job = |index: usize, tracked_against: Option<usize>| KeyframeJob {
+    let job = |index: usize, pyramid: &Arc<Pyramid>, tracked_against: Option<usize>| KeyframeJob {
         index,
         timestamp: index as f64,
-        pyramid: newest.pyramid.clone(),
+        pyramid: pyramid.clone(),
         exposure: newest.exposure,
         affine: newest.affine,
         tracked_against,
     };
-    assert!(!odo.keyframe_still_needed(&job(0, Some(older))), "no flow relative to the newest keyframe");
-    assert!(odo.keyframe_still_needed(&job(1, Some(older))), "far beyond the newest keyframe");
+    assert!(odo.requeued_keyframe(&job(0, &newest.pyramid, Some(older))).is_none(), "no flow relative to the newest keyframe");
+    let again = odo.requeued_keyframe(&job(1, &far_image, Some(older))).expect("far beyond the newest keyframe");
+    assert_eq!(again.tracked_against, Some(newest.id));
+    // Both frames now hang off the newest keyframe at their aligned poses (most of the shift
+    // removed; the far frame shares fewer points with the keyframe).
+    let st = store.read().unwrap();
+    for (index, truth) in [(0, Se3::identity()), (1, far)] {
+        let PoseLink::Keyframe { kf, t_frame_kf } = st.frames[index].link else { panic!("frame {index} lost its pose") };
+        assert_eq!(kf, newest.id);
+        let err = (t_frame_kf * truth.inverse()).translation.norm();
+        assert!(err < 0.25 * off.translation.norm(), "frame {index}: {err} from the truth");
+    }
+    drop(st);
     // Requests made against the newest keyframe, and the initializer's, are not asked again.
-    assert!(odo.keyframe_still_needed(&job(0, Some(newest.id))));
-    assert!(odo.keyframe_still_needed(&job(0, None)));
-    // Nor when the kept reference is not the newest keyframe's.
-    odo.newest_reference.as_mut().unwrap().0 = older;
-    assert!(odo.keyframe_still_needed(&job(0, Some(older))));
+    assert_eq!(odo.requeued_keyframe(&job(0, &newest.pyramid, Some(newest.id))).map(|j| j.index), Some(0));
+    assert!(odo.requeued_keyframe(&job(0, &newest.pyramid, None)).is_some());
+    // Nor when the kept tracker is not the newest keyframe's.
+    odo.newest_tracker.as_mut().unwrap().0 = older;
+    assert!(odo.requeued_keyframe(&job(0, &newest.pyramid, Some(older))).is_some());
 }
 
 #[test]
