@@ -8,9 +8,9 @@
 //! keyframe while the mapper is still on the previous one waits for it and asks again against
 //! the new keyframe, so keyframe decisions are those of sequential mapping and only the frames
 //! in between are tracked against the older keyframe. With `Settings::mapping_wait_score` above
-//! 1, such a frame is queued as a candidate instead (unless it moved too far); the mapper makes
-//! the newest candidate of a batch, after asking the keyframe criterion again relative to the
-//! keyframe it just made. No frame is dropped or left untraced. The
+//! 1, such a frame is queued as a candidate instead (unless it moved too far); the mapper aligns
+//! the newest candidate of a batch on the keyframe it just made and makes it only if the
+//! keyframe criterion still asks for it there. No frame is dropped or left untraced. The
 //! outcomes (new tracking references) are picked up by the tracking side before its next
 //! frame; `drain` waits for the queue to empty.
 

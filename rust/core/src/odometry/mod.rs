@@ -344,7 +344,14 @@ impl Odometry {
     /// Wait until the mapping thread has finished every queued frame, so that
     /// [`Self::trajectory`] and the map include them (no effect in sequential mapping).
     pub fn flush(&mut self) {
+        self.drain_mapping();
+    }
+
+    /// Wait until the mapper has done every queued job and take its outcomes: no keyframe is in
+    /// flight after it (a queued candidate the mapper declined has no outcome of its own).
+    fn drain_mapping(&mut self) {
         let outcomes = self.mapping.drain();
+        self.keyframes_in_flight.clear();
         self.apply_outcomes(outcomes);
     }
 
@@ -672,8 +679,7 @@ impl Odometry {
             // one this frame was tracked against to be tracked there too: wait for the mapper's,
             // then ask again relative to it (below the score the request is queued, and the
             // mapper asks again itself: `Mapper::requeued_keyframe`).
-            let outcomes = self.mapping.drain();
-            self.apply_outcomes(outcomes);
+            self.drain_mapping();
             if self.tracker.is_none() {
                 return self.result(index, a.rmse[0], result.hypothesis, result.tried, false); // the map ended
             }
@@ -818,6 +824,7 @@ impl Odometry {
         // A restart after a loss still reports "reinitialized" when it finally succeeds.
         self.reinit_pending = self.segment > 0;
         let _ = self.mapping.drain();
+        self.keyframes_in_flight.clear();
         self.mapping.with(|m| m.clear_segment());
         self.tracker = None;
         self.map_young = true;
