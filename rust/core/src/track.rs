@@ -360,11 +360,6 @@ impl FrameTracker {
         ne
     }
 
-    /// The optical flow of the reference points under `pose` (`T_frame_ref`).
-    pub fn flow(&self, pose: &Se3) -> FlowIndicators {
-        self.reference.flow(pose)
-    }
-
     /// Align the frame starting from `initial` (`T_frame_ref`) and `affine`. A level whose RMSE
     /// exceeds `abort_rmse[level]` abandons the hypothesis.
     pub fn align(&self, frame: &Pyramid, initial: &Se3, affine: AffineBrightness, exposure: f64, abort_rmse: &[f64; 5]) -> Alignment {
@@ -457,7 +452,7 @@ impl FrameTracker {
         out.saturated_fraction = if terms > 0 { saturated as f64 / terms as f64 } else { 1.0 };
         out.pose = pose;
         out.affine = aff;
-        out.flow = self.flow(&pose);
+        out.flow = self.reference.flow(&pose);
         out
     }
 

@@ -258,7 +258,7 @@ impl Mapper {
         };
         let a = tracker.align(&job.pyramid, &initial, job.affine, job.exposure, &[f64::INFINITY; 5]);
         let aligned = !a.aborted && a.rmse[0].is_finite();
-        let (flow, affine) = if aligned { (a.flow, a.affine) } else { (tracker.flow(&initial), job.affine) };
+        let (flow, affine) = if aligned { (a.flow, a.affine) } else { (tracker.reference().flow(&initial), job.affine) };
         let reference = tracker.reference();
         let due = super::keyframe_score(&self.settings, &self.camera, (reference.affine, reference.exposure), (affine, job.exposure), &flow, false) > 1.0;
         if aligned {

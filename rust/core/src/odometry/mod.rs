@@ -181,9 +181,9 @@ pub struct Odometry {
     last_tracked: Option<usize>,
     /// Active points and keyframes in the window after the last keyframe.
     window_size: (usize, usize),
-    /// Frames handed to the mapping thread as keyframes whose outcome has not come back, oldest
-    /// first (of several queued at once the mapper makes only the newest).
-    keyframes_in_flight: std::collections::VecDeque<usize>,
+    /// The newest frame handed to the mapping thread as a keyframe whose outcome has not come
+    /// back (of several queued at once the mapper makes only the newest).
+    keyframe_in_flight: Option<usize>,
     last_timestamp: Option<f64>,
     initialized_at: Option<usize>,
     lost_events: usize,
@@ -248,7 +248,7 @@ impl Odometry {
             last_pose_cw: None,
             last_tracked: None,
             window_size: (0, 0),
-            keyframes_in_flight: Default::default(),
+            keyframe_in_flight: None,
             last_timestamp: None,
             initialized_at: None,
             lost_events: 0,
@@ -351,7 +351,7 @@ impl Odometry {
     /// flight after it (a queued candidate the mapper declined has no outcome of its own).
     fn drain_mapping(&mut self) {
         let outcomes = self.mapping.drain();
-        self.keyframes_in_flight.clear();
+        self.keyframe_in_flight = None;
         self.apply_outcomes(outcomes);
     }
 
@@ -674,7 +674,7 @@ impl Odometry {
         let next_score = 2.0 * score - self.last_score;
         self.last_score = score;
         let mut wants_keyframe = score > 1.0;
-        if wants_keyframe && !self.keyframes_in_flight.is_empty() && score.max(next_score) > self.settings.mapping_wait_score {
+        if wants_keyframe && self.keyframe_in_flight.is_some() && score.max(next_score) > self.settings.mapping_wait_score {
             // The mapper is still on a keyframe and the next frame would move too far from the
             // one this frame was tracked against to be tracked there too: wait for the mapper's,
             // then ask again relative to it (below the score the request is queued, and the
@@ -695,7 +695,7 @@ impl Odometry {
         // thread takes the frame when it is free.
         let wait = self.map_young || !self.mapping.is_concurrent();
         if wants_keyframe && !wait {
-            self.keyframes_in_flight.push_back(index);
+            self.keyframe_in_flight = Some(index);
         }
         let outcomes = self.mapping.submit(job, wait);
         self.apply_outcomes(outcomes);
@@ -735,18 +735,18 @@ impl Odometry {
             match outcome {
                 Outcome::Reference(update) => {
                     // Requests queued before this keyframe were traced instead.
-                    while self.keyframes_in_flight.front().is_some_and(|&k| k <= update.frame_index) {
-                        self.keyframes_in_flight.pop_front();
+                    if self.keyframe_in_flight.is_some_and(|k| k <= update.frame_index) {
+                        self.keyframe_in_flight = None;
                     }
                     self.use_reference(update)
                 }
                 Outcome::Lost { index } => {
-                    self.keyframes_in_flight.clear();
+                    self.keyframe_in_flight = None;
                     self.lose_track(index);
                     return; // anything after it belonged to the ended map
                 }
                 Outcome::FailedInitialization(job) => {
-                    self.keyframes_in_flight.clear();
+                    self.keyframe_in_flight = None;
                     self.reset_failed_initialization(job);
                     return;
                 }
@@ -785,7 +785,7 @@ impl Odometry {
     fn end_segment(&mut self) {
         // Frames still queued belong to this map; then the mapper closes it.
         let _ = self.mapping.drain();
-        self.keyframes_in_flight.clear();
+        self.keyframe_in_flight = None;
         self.mapping.with(|m| m.end_segment());
         // The next map continues from the last pose, unless that ran away with the map.
         if let Some(last) = self.last_pose_cw.filter(mapper::plausible_pose) {
@@ -824,7 +824,7 @@ impl Odometry {
         // A restart after a loss still reports "reinitialized" when it finally succeeds.
         self.reinit_pending = self.segment > 0;
         let _ = self.mapping.drain();
-        self.keyframes_in_flight.clear();
+        self.keyframe_in_flight = None;
         self.mapping.with(|m| m.clear_segment());
         self.tracker = None;
         self.map_young = true;
