@@ -161,6 +161,39 @@ def test_canonical_padding_modes_and_errors():
         to_canonical(np.zeros((480, 640, 3), np.uint8), zero_warp)
 
 
+@pytest.mark.parametrize("camera", [KITTI, KINECT, ddso.Camera(100.0, 110.0, 50.3, 30.1, 120, 64)])
+@pytest.mark.parametrize("padding", ["edge", "zero"])
+def test_the_core_resampler_is_the_numpy_warp(camera, padding):
+    """The prior resamples in the core (``CanonicalWarp.resampler``): on uint8 frames the
+    network input is bit-identical to the numpy reference, on float32 frames within rounding."""
+    warp = CanonicalWarp.plan(camera, CanonicalCamera(padding=padding))
+    rng = np.random.default_rng(7)
+    image = rng.integers(0, 256, (camera.height, camera.width), dtype=np.uint8)
+    resample = warp.resampler()
+    assert resample.size == (warp.canonical.width, warp.canonical.height)
+    got = resample(image)
+    assert got.dtype == np.float32 and got.shape == (warp.canonical.height, warp.canonical.width)
+    assert np.array_equal(got, to_canonical(image, warp))
+    # A non-contiguous view of the same pixels, and float32 frames.
+    wide = np.zeros((camera.height, 2 * camera.width), np.uint8)
+    wide[:, ::2] = image
+    assert np.array_equal(resample(wide[:, ::2]), got)
+    floats = image.astype(np.float32) + np.float32(0.25)
+    np.testing.assert_allclose(resample(floats), to_canonical(floats, warp), atol=1e-3)
+
+
+def test_the_core_resampler_refuses_bad_frames_and_plans():
+    resample = CanonicalWarp.plan(KINECT).resampler()
+    with pytest.raises(InvalidInput, match="640×480"):
+        resample(np.zeros((100, 100), np.uint8))
+    with pytest.raises(InvalidInput, match="uint8 or float32"):
+        resample(np.zeros((480, 640), np.int64))
+    with pytest.raises(InvalidInput, match="padding"):
+        ddso._core.Resampler(640, 480, 4, 4, 208, 64, 1.0, 0.0, 1.0, 0.0, "wrap")
+    with pytest.raises(InvalidInput, match="block size"):
+        ddso._core.Resampler(640, 480, 700, 4, 208, 64, 1.0, 0.0, 1.0, 0.0)
+
+
 # ----------------------------------------------------------------------------------------------
 # TrajNetPrior with hand-made ONNX graphs
 # ----------------------------------------------------------------------------------------------

@@ -325,6 +325,20 @@ class Pyramid:
     def sample(self, level: int, points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """Bilinear samples of [I, dI/dx, dI/dy] at (N, 2) points; NaN outside."""
 
+class Resampler:
+    """A planned resampling of one camera's frames onto a small grid: ``pool_x × pool_y`` block
+    means, then separable bilinear sampling of output pixel (i, j) at pooled
+    ``(scale_x·i + offset_x, scale_y·j + offset_y)``, edge- or zero-padded (TrajNet's input;
+    see ``ddso.priors.CanonicalWarp.resampler``)."""
+
+    def __init__(self, source_width: int, source_height: int, pool_x: int, pool_y: int, width: int, height: int,
+                 scale_x: float, offset_x: float, scale_y: float, offset_y: float, padding: str = "edge") -> None: ...
+    def __call__(self, image: npt.NDArray[np.uint8] | npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """The resampled frame, (height, width); the frame is (source_height, source_width)."""
+    @property
+    def size(self) -> tuple[int, int]:
+        """Output size, (width, height)."""
+
 def so3_exp(omega: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Rotation matrix of a rotation vector (3,)."""
 def so3_log(rotation: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:

@@ -351,6 +351,17 @@ class CanonicalWarp:
         """Fraction of canonical pixels that see the source image."""
         return float(self.valid_mask().mean())
 
+    def resampler(self) -> Any:
+        """This warp planned in the core (:class:`ddso._core.Resampler`): the same arithmetic as
+        :func:`to_canonical` (bit-identical on uint8 frames), several times faster, and what
+        :class:`TrajNetPrior` runs on every frame."""
+        from ddso import _core
+
+        fx, fy, cx, cy, w, h = self.source
+        c = self.canonical
+        return _core.Resampler(w, h, self.pool_x, self.pool_y, c.width, c.height, self.scale_x, self.offset_x,
+                               self.scale_y, self.offset_y, c.padding)
+
 
 def _axis_taps(coords: np.ndarray, size: int, padding: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Bilinear taps along one axis, as torch's ``grid_sample(align_corners=True)`` takes them:
@@ -435,6 +446,7 @@ class TrajNetPrior:
         self._session, self.metadata, self.canonical = self._load(self.model_path, self.threads)
         self._input_name = self._session.get_inputs()[0].name
         self._warp: CanonicalWarp | None = None
+        self._resampler: Any = None
         self._camera: Any = None
         # One-entry cache: the current frame of one call is the previous frame of the next.
         self._cache_key: np.ndarray | None = None
@@ -494,6 +506,7 @@ class TrajNetPrior:
     @camera.setter
     def camera(self, camera: Any) -> None:
         self._warp = CanonicalWarp.plan(camera, self.canonical) if camera is not None else None
+        self._resampler = self._warp.resampler() if self._warp is not None else None
         self._camera = camera
         self.reset()
 
@@ -530,12 +543,20 @@ class TrajNetPrior:
             raise InvalidInput(f"TrajNetPrior takes 2-D gray images, got shape {a.shape}")
         if a.dtype.kind not in "uif":
             raise InvalidInput(f"images must be numeric (uint8 or float32 in 0..255), got {a.dtype}")
+        if a.dtype in (np.uint8, np.float32) and self._resampler is not None:
+            fx, fy, cx, cy, w, h = self._warp.source
+            if a.shape != (h, w):
+                raise CalibrationError(f"the camera is for {w}×{h} images, but the image is {a.shape[1]}×{a.shape[0]}")
+            return self._resampler(a)
         return to_canonical(a, self._warp)
 
-    def _canonical(self, image: np.ndarray) -> np.ndarray:
+    def _canonical(self, image: np.ndarray, cached: bool) -> np.ndarray:
+        """The canonical image of a frame, remembered for the next call; with ``cached`` the
+        last call's current frame is reused when ``image`` equals it (the usual case for the
+        previous frame: comparing costs a fraction of resampling)."""
         a = np.asarray(image)
         key = self._cache_key
-        if key is not None and key.shape == a.shape and key.dtype == a.dtype and np.array_equal(key, a):
+        if cached and key is not None and key.shape == a.shape and key.dtype == a.dtype and np.array_equal(key, a):
             return self._cache_value  # type: ignore[return-value]
         out = self.preprocess(a)
         self._cache_key, self._cache_value = a.copy(), out
@@ -543,8 +564,9 @@ class TrajNetPrior:
 
     def predict(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray:
         """TrajNet's raw 6-vector ``(rx, ry, rz, tx, ty, tz)`` of ``T_{t,t-1}`` (float64)."""
-        prev = self._canonical(previous)
-        cur = self._canonical(current)
+        prev = self._canonical(previous, cached=True)
+        # The current frame is new in a stream: resampled without the comparison.
+        cur = self._canonical(current, cached=False)
         frames = np.stack([prev, cur])[None].astype(np.float32, copy=False)
         try:
             (pose,) = self._session.run(["pose"], {self._input_name: frames})

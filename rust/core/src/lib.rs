@@ -23,6 +23,7 @@ pub mod photometric;
 pub mod points;
 pub mod prior;
 pub mod refine;
+pub mod resample;
 pub mod residual;
 pub mod select;
 pub mod settings;

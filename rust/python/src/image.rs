@@ -1,11 +1,12 @@
 //! Image pyramids with gradients and bilinear sampling.
 use ddso_core::image::{Pyramid, MAX_PYRAMID_LEVELS};
-use numpy::ndarray::Array3;
-use numpy::{IntoPyArray, PyArray2, PyArray3};
+use ddso_core::resample::{Padding, Resampler, SourcePixels};
+use numpy::ndarray::{Array2, Array3};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
 use crate::arrays::{image_from_py, image_to_py, rows_from_py, rows_to_py};
-use crate::errors::{boundary, InvalidInput};
+use crate::errors::{boundary, to_py, InvalidInput};
 
 /// An image pyramid (levels halve while both sides are even and the level has more than 5000
 /// pixels, at most `max_levels`), each level with central-difference gradients.
@@ -76,6 +77,81 @@ impl PyPyramid {
     }
 }
 
+/// A planned resampling of one camera's frames onto a small grid: `pool_x × pool_y` block means,
+/// then separable bilinear sampling of output pixel (i, j) at pooled
+/// `(scale_x·i + offset_x, scale_y·j + offset_y)` (how TrajNet's input is made).
+#[pyclass(name = "Resampler", module = "ddso._core", frozen)]
+pub struct PyResampler {
+    inner: Resampler,
+}
+
+#[pymethods]
+impl PyResampler {
+    #[new]
+    #[pyo3(signature = (source_width, source_height, pool_x, pool_y, width, height, scale_x, offset_x, scale_y, offset_y, padding = "edge"))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(source_width: usize, source_height: usize, pool_x: usize, pool_y: usize, width: usize, height: usize, scale_x: f64, offset_x: f64, scale_y: f64, offset_y: f64, padding: &str) -> PyResult<Self> {
+        boundary(|| {
+            let padding = match padding {
+                "edge" => Padding::Edge,
+                "zero" => Padding::Zero,
+                other => return Err(InvalidInput::new_err(format!("padding must be 'edge' or 'zero', got {other:?}"))),
+            };
+            let inner = Resampler::new(source_width, source_height, pool_x, pool_y, width, height, scale_x, offset_x, scale_y, offset_y, padding).map_err(to_py)?;
+            Ok(PyResampler { inner })
+        })
+    }
+
+    /// The resampled frame, (height, width) float32; the frame is (source_height, source_width)
+    /// uint8 or float32.
+    fn __call__<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        boundary(|| {
+            let (sw, sh) = (self.inner.source_width, self.inner.source_height);
+            let check = |shape: &[usize]| {
+                if shape != [sh, sw] {
+                    return Err(InvalidInput::new_err(format!("the resampler is for {sw}×{sh} frames, got shape {shape:?}")));
+                }
+                Ok(())
+            };
+            let out = if let Ok(a) = image.extract::<PyReadonlyArray2<u8>>() {
+                check(a.shape())?;
+                let owned;
+                let s = match a.as_slice() {
+                    Ok(s) => s,
+                    Err(_) => {
+                        owned = a.as_array().iter().copied().collect::<Vec<u8>>();
+                        &owned[..]
+                    }
+                };
+                py.detach(|| self.inner.apply(SourcePixels::U8(s)))
+            } else if let Ok(a) = image.extract::<PyReadonlyArray2<f32>>() {
+                check(a.shape())?;
+                let owned;
+                let s = match a.as_slice() {
+                    Ok(s) => s,
+                    Err(_) => {
+                        owned = a.as_array().iter().copied().collect::<Vec<f32>>();
+                        &owned[..]
+                    }
+                };
+                py.detach(|| self.inner.apply(SourcePixels::F32(s)))
+            } else {
+                return Err(InvalidInput::new_err("the resampler takes 2-D uint8 or float32 frames"));
+            }
+            .map_err(to_py)?;
+            let arr = Array2::from_shape_vec((self.inner.height(), self.inner.width()), out).map_err(|e| InvalidInput::new_err(e.to_string()))?;
+            Ok(arr.into_pyarray(py))
+        })
+    }
+
+    /// Output size, (width, height).
+    #[getter]
+    fn size(&self) -> (usize, usize) {
+        (self.inner.width(), self.inner.height())
+    }
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_class::<PyPyramid>()
+    m.add_class::<PyPyramid>()?;
+    m.add_class::<PyResampler>()
 }
