@@ -265,6 +265,8 @@ def _entry_points() -> dict[str, object]:
         "Pyramid.image": lambda: pyr.image(0),
         "Pyramid.level": lambda: pyr.level(0),
         "Pyramid.sample": lambda: pyr.sample(0, np.array([[5.0, 5.0]])),
+        "Resampler": lambda: core.Resampler(img.shape[1], img.shape[0], 2, 2, 16, 8, 1.0, 0.0, 1.0, 0.0)(img),
+        "Resampler.size": lambda: core.Resampler(img.shape[1], img.shape[0], 2, 2, 16, 8, 1.0, 0.0, 1.0, 0.0).size,
         "Undistorter": lambda: core.Undistorter(cam, "radtan", [-0.1, 0.01, 0.0, 0.0]),
         "Undistorter.__call__": lambda: und(img),
         "Undistorter.map": lambda: und.map(),

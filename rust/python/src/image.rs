@@ -146,8 +146,8 @@ impl PyResampler {
 
     /// Output size, (width, height).
     #[getter]
-    fn size(&self) -> (usize, usize) {
-        (self.inner.width(), self.inner.height())
+    fn size(&self) -> PyResult<(usize, usize)> {
+        boundary(|| Ok((self.inner.width(), self.inner.height())))
     }
 }
 

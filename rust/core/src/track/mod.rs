@@ -21,6 +21,9 @@ use crate::settings::Settings;
 /// Distance in pixels that a projected reference point keeps from the border.
 const PROJECTION_MARGIN: f64 = 2.0;
 
+pub mod lanes;
+use lanes::{LevelProblem, ReferenceLanes};
+
 /// One reference pixel on one level: its position, inverse depth, intensity and gradient weight
 /// (a single-pixel residual; compact, because tracking sweeps thousands of them per iteration).
 #[derive(Debug, Clone, Copy)]
@@ -39,6 +42,8 @@ pub struct ReferencePoint {
 pub struct TrackingReference {
     pub camera: PinholeCamera,
     pub levels: Vec<Vec<ReferencePoint>>,
+    /// The same points by component, for the eight-lane accumulation ([`lanes`]).
+    pub lanes: Vec<ReferenceLanes>,
     pub affine: AffineBrightness,
     pub exposure: f64,
     /// Mean intensity of the keyframe's coarsest level, to catch large brightness jumps.
@@ -155,7 +160,8 @@ impl TrackingReference {
             }
             levels.push(points);
         }
-        Ok(TrackingReference { camera: *camera, levels, affine, exposure, mean_intensity: mean_intensity(pyramid) })
+        let lanes = levels.iter().map(|l| ReferenceLanes::new(l)).collect();
+        Ok(TrackingReference { camera: *camera, levels, lanes, affine, exposure, mean_intensity: mean_intensity(pyramid) })
     }
 
     pub fn level_count(&self) -> usize {
@@ -299,8 +305,43 @@ impl FrameTracker {
         [t, t, t, r, r, r, s.scale_affine_a, s.scale_affine_b]
     }
 
-    /// Normal equations of one level at a pose, with saturation `cutoff`.
+    /// Normal equations of one level at a pose, with saturation `cutoff`: eight points at a
+    /// time in single precision where the CPU has AVX2 ([`lanes`]), else one at a time.
     fn accumulate(&self, frame: &Pyramid, level: usize, pose: &Se3, affine: AffineBrightness, exposure: f64, cutoff: f64) -> NormalEquations<8> {
+        if lanes::available() {
+            let cam = self.reference.camera.at_level(level);
+            let transfer = BrightnessTransfer::new(self.reference.affine, self.reference.exposure, affine, exposure);
+            let k = cam.k();
+            let k_inv = Matrix3::new(1.0 / cam.fx, 0.0, -cam.cx / cam.fx, 0.0, 1.0 / cam.fy, -cam.cy / cam.fy, 0.0, 0.0, 1.0);
+            let krki = k * pose.rotation.matrix() * k_inv;
+            let kt = k * pose.translation;
+            let problem = LevelProblem {
+                krki: std::array::from_fn(|r| std::array::from_fn(|c| krki[(r, c)])),
+                kt: [kt.x, kt.y, kt.z],
+                fx: cam.fx,
+                fy: cam.fy,
+                cx: cam.cx,
+                cy: cam.cy,
+                lo: PROJECTION_MARGIN,
+                hi_u: cam.width as f64 - 1.0 - PROJECTION_MARGIN,
+                hi_v: cam.height as f64 - 1.0 - PROJECTION_MARGIN,
+                scale: transfer.scale,
+                host_b: transfer.host_b,
+                target_b: transfer.target_b,
+                cutoff,
+                cap_energy: self.cost.evaluate(cutoff, 1.0).0,
+                huber: self.cost.huber,
+                scales: self.scales(),
+            };
+            let mut ne = lanes::accumulate(&self.reference.lanes[level], frame.level(level), &problem, self.parallel);
+            ne.symmetrize();
+            return ne;
+        }
+        self.accumulate_points(frame, level, pose, affine, exposure, cutoff)
+    }
+
+    /// [`Self::accumulate`] one point at a time in double precision (the definition).
+    fn accumulate_points(&self, frame: &Pyramid, level: usize, pose: &Se3, affine: AffineBrightness, exposure: f64, cutoff: f64) -> NormalEquations<8> {
         let cam = self.reference.camera.at_level(level);
         let transfer = BrightnessTransfer::new(self.reference.affine, self.reference.exposure, affine, exposure);
         let target = frame.level(level);
@@ -723,6 +764,46 @@ mod tests {
             for (a, b) in s.iter().zip(d) {
                 assert_eq!((a.u, a.v), (b.0, b.1), "level {l}");
                 assert!((a.idepth - b.2).abs() <= 1e-12 * b.2, "level {l}: {} vs {}", a.idepth, b.2);
+            }
+        }
+    }
+
+    /// The eight-lane single-precision accumulation against the per-point double-precision
+    /// definition, at several poses (points leaving the image, saturated residuals, a brightness
+    /// change) and on every level: same terms and saturation counts, and H, g and the energy
+    /// within single-precision rounding.
+    #[test]
+    fn lane_accumulation_matches_the_per_point_definition() {
+        if !lanes::available() {
+            return;
+        }
+        let settings = Settings::default();
+        let (reference, cam) = reference(&settings, 1.0);
+        let tracker = FrameTracker::new(&settings, reference);
+        let moved = pose_at(Vector3::new(0.15, -0.05, 0.4), 2.0);
+        let (img, _) = render_corridor(&cam, &moved, 1.2);
+        let frame = Pyramid::new(&img, settings.pyramid_levels);
+        // (Not the identity: there the reference points on the margin project exactly onto it,
+        // and rounding decides on which side.)
+        let poses = [pose_at(Vector3::new(0.01, 0.0, 0.02), 0.3), moved, pose_at(Vector3::new(-0.3, 0.1, 0.2), -6.0)];
+        for (i, pose) in poses.iter().enumerate() {
+            for level in 0..tracker.reference.level_count() {
+                // Without saturation the sums agree to single-precision rounding; with a low
+                // cutoff a residual at the cutoff may round to either side of it, which moves
+                // its whole term between the sums, hence the looser bounds.
+                for (affine, cutoff, tol) in [(AffineBrightness::default(), 1e4, 1e-4), (AffineBrightness::new(0.15, 4.0), 1e4, 1e-4), (AffineBrightness::default(), settings.tracker_cutoff, 5e-3), (AffineBrightness::new(0.15, 4.0), 5.0, 5e-3)] {
+                    let a = tracker.accumulate(&frame, level, pose, affine, 1.0, cutoff);
+                    let b = tracker.accumulate_points(&frame, level, pose, affine, 1.0, cutoff);
+                    let what = format!("pose {i} level {level} cutoff {cutoff}");
+                    assert!(b.terms > 20, "{what}: {} terms", b.terms);
+                    // A point at the very border may round to the other side of it.
+                    assert!(a.terms.abs_diff(b.terms) <= 2 + b.terms / 500, "{what}: terms {} vs {}", a.terms, b.terms);
+                    assert!(a.saturated.abs_diff(b.saturated) <= 2 + b.terms / 500, "{what}: saturated {} vs {}", a.saturated, b.saturated);
+                    assert!((a.energy - b.energy).abs() < tol * b.energy, "{what}: energy {} vs {}", a.energy, b.energy);
+                    let (dh, dg) = ((a.hessian - b.hessian).abs().max() / b.hessian.abs().max(), (a.gradient - b.gradient).abs().max() / b.gradient.abs().max());
+                    assert!(dh < tol && dg < 10.0 * tol, "{what}: H differs by {dh:.2e}, g by {dg:.2e} (relative to their largest entries)");
+                    assert_eq!(a.hessian, a.hessian.transpose());
+                }
             }
         }
     }
