@@ -308,52 +308,54 @@ impl FrameTracker {
     /// Normal equations of one level at a pose, with saturation `cutoff`: eight points at a
     /// time in single precision where the CPU has AVX2 ([`lanes`]), else one at a time.
     fn accumulate(&self, frame: &Pyramid, level: usize, pose: &Se3, affine: AffineBrightness, exposure: f64, cutoff: f64) -> NormalEquations<8> {
+        let problem = self.level_problem(level, pose, affine, exposure, cutoff);
         if lanes::available() {
-            let cam = self.reference.camera.at_level(level);
-            let transfer = BrightnessTransfer::new(self.reference.affine, self.reference.exposure, affine, exposure);
-            let k = cam.k();
-            let k_inv = Matrix3::new(1.0 / cam.fx, 0.0, -cam.cx / cam.fx, 0.0, 1.0 / cam.fy, -cam.cy / cam.fy, 0.0, 0.0, 1.0);
-            let krki = k * pose.rotation.matrix() * k_inv;
-            let kt = k * pose.translation;
-            let problem = LevelProblem {
-                krki: std::array::from_fn(|r| std::array::from_fn(|c| krki[(r, c)])),
-                kt: [kt.x, kt.y, kt.z],
-                fx: cam.fx,
-                fy: cam.fy,
-                cx: cam.cx,
-                cy: cam.cy,
-                lo: PROJECTION_MARGIN,
-                hi_u: cam.width as f64 - 1.0 - PROJECTION_MARGIN,
-                hi_v: cam.height as f64 - 1.0 - PROJECTION_MARGIN,
-                scale: transfer.scale,
-                host_b: transfer.host_b,
-                target_b: transfer.target_b,
-                cutoff,
-                cap_energy: self.cost.evaluate(cutoff, 1.0).0,
-                huber: self.cost.huber,
-                scales: self.scales(),
-            };
             let mut ne = lanes::accumulate(&self.reference.lanes[level], frame.level(level), &problem, self.parallel);
             ne.symmetrize();
             return ne;
         }
-        self.accumulate_points(frame, level, pose, affine, exposure, cutoff)
+        self.accumulate_points(frame, level, &problem)
     }
 
-    /// [`Self::accumulate`] one point at a time in double precision (the definition).
-    fn accumulate_points(&self, frame: &Pyramid, level: usize, pose: &Se3, affine: AffineBrightness, exposure: f64, cutoff: f64) -> NormalEquations<8> {
+    /// What a level's accumulation needs: the projection in pixel form,
+    /// `x = K R K⁻¹ (u, v, 1)ᵀ + K t ρ` (once per level), the window, the transfer and the cost.
+    fn level_problem(&self, level: usize, pose: &Se3, affine: AffineBrightness, exposure: f64, cutoff: f64) -> LevelProblem {
         let cam = self.reference.camera.at_level(level);
         let transfer = BrightnessTransfer::new(self.reference.affine, self.reference.exposure, affine, exposure);
-        let target = frame.level(level);
-        let scales = self.scales();
-        let cost = self.cost;
-        let (cap_energy, _) = cost.evaluate(cutoff, 1.0);
-        // The projection in pixel form, x = K R K⁻¹ (u, v, 1)ᵀ + K t ρ, once per level.
         let k = cam.k();
         let k_inv = Matrix3::new(1.0 / cam.fx, 0.0, -cam.cx / cam.fx, 0.0, 1.0 / cam.fy, -cam.cy / cam.fy, 0.0, 0.0, 1.0);
         let krki = k * pose.rotation.matrix() * k_inv;
         let kt = k * pose.translation;
-        let (lo, hi_u, hi_v) = (PROJECTION_MARGIN, cam.width as f64 - 1.0 - PROJECTION_MARGIN, cam.height as f64 - 1.0 - PROJECTION_MARGIN);
+        LevelProblem {
+            krki: std::array::from_fn(|r| std::array::from_fn(|c| krki[(r, c)])),
+            kt: [kt.x, kt.y, kt.z],
+            fx: cam.fx,
+            fy: cam.fy,
+            cx: cam.cx,
+            cy: cam.cy,
+            lo: PROJECTION_MARGIN,
+            hi_u: cam.width as f64 - 1.0 - PROJECTION_MARGIN,
+            hi_v: cam.height as f64 - 1.0 - PROJECTION_MARGIN,
+            scale: transfer.scale,
+            host_b: transfer.host_b,
+            target_b: transfer.target_b,
+            cutoff,
+            cap_energy: self.cost.evaluate(cutoff, 1.0).0,
+            huber: self.cost.huber,
+            scales: self.scales(),
+        }
+    }
+
+    /// [`Self::accumulate`] one point at a time in double precision (the definition).
+    fn accumulate_points(&self, frame: &Pyramid, level: usize, q: &LevelProblem) -> NormalEquations<8> {
+        let cam = self.reference.camera.at_level(level);
+        let transfer = BrightnessTransfer { scale: q.scale, host_b: q.host_b, target_b: q.target_b };
+        let target = frame.level(level);
+        let (scales, cutoff, cap_energy) = (q.scales, q.cutoff, q.cap_energy);
+        let cost = self.cost;
+        let krki = Matrix3::from_fn(|r, c| q.krki[r][c]);
+        let kt = Vector3::from(q.kt);
+        let (lo, hi_u, hi_v) = (q.lo, q.hi_u, q.hi_v);
         let mut ne = chunked_reduce(
             &self.reference.levels[level],
             self.parallel,
@@ -793,7 +795,7 @@ mod tests {
                 // its whole term between the sums, hence the looser bounds.
                 for (affine, cutoff, tol) in [(AffineBrightness::default(), 1e4, 1e-4), (AffineBrightness::new(0.15, 4.0), 1e4, 1e-4), (AffineBrightness::default(), settings.tracker_cutoff, 5e-3), (AffineBrightness::new(0.15, 4.0), 5.0, 5e-3)] {
                     let a = tracker.accumulate(&frame, level, pose, affine, 1.0, cutoff);
-                    let b = tracker.accumulate_points(&frame, level, pose, affine, 1.0, cutoff);
+                    let b = tracker.accumulate_points(&frame, level, &tracker.level_problem(level, pose, affine, 1.0, cutoff));
                     let what = format!("pose {i} level {level} cutoff {cutoff}");
                     assert!(b.terms > 20, "{what}: {} terms", b.terms);
                     // A point at the very border may round to the other side of it.
