@@ -357,7 +357,7 @@ class CanonicalWarp:
         :class:`TrajNetPrior` runs on every frame."""
         from ddso import _core
 
-        fx, fy, cx, cy, w, h = self.source
+        w, h = self.source[4:]
         c = self.canonical
         return _core.Resampler(w, h, self.pool_x, self.pool_y, c.width, c.height, self.scale_x, self.offset_x,
                                self.scale_y, self.offset_y, c.padding)
@@ -544,7 +544,7 @@ class TrajNetPrior:
         if a.dtype.kind not in "uif":
             raise InvalidInput(f"images must be numeric (uint8 or float32 in 0..255), got {a.dtype}")
         if a.dtype in (np.uint8, np.float32) and self._resampler is not None:
-            fx, fy, cx, cy, w, h = self._warp.source
+            w, h = self._warp.source[4:]
             if a.shape != (h, w):
                 raise CalibrationError(f"the camera is for {w}×{h} images, but the image is {a.shape[1]}×{a.shape[0]}")
             return self._resampler(a)

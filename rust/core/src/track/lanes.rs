@@ -90,11 +90,23 @@ pub fn available() -> bool {
     false
 }
 
-/// The level's normal equations (upper triangle filled; the caller symmetrizes). Panics if
-/// [`available`] is false.
+/// Whether [`accumulate`] can take this level: the CPU has the lanes, the projection window
+/// keeps every bilinear cell inside the level, and the level's float offsets fit the gathers'
+/// 32-bit indices.
+pub fn supports(target: &ImageLevel, problem: &LevelProblem) -> bool {
+    available()
+        && target.width >= 2
+        && target.height >= 2
+        && problem.lo >= 0.0
+        && problem.hi_u <= (target.width - 1) as f64
+        && problem.hi_v <= (target.height - 1) as f64
+        && 3 * (target.width * target.height + target.width + 1) < i32::MAX as usize
+}
+
+/// The level's normal equations (upper triangle filled; the caller symmetrizes). Panics
+/// unless [`supports`] holds.
 pub fn accumulate(lanes: &ReferenceLanes, target: &ImageLevel, problem: &LevelProblem, parallel: bool) -> NormalEquations<8> {
-    assert!(available(), "the lane path needs AVX2 and FMA");
-    assert!(target.width >= 2 && target.height >= 2 && problem.lo >= 0.0 && problem.hi_u <= (target.width - 1) as f64 && problem.hi_v <= (target.height - 1) as f64);
+    assert!(supports(target, problem), "the lane path does not support this level");
     let chunks = lanes.len().div_ceil(CHUNK);
     let chunk = |c: usize| {
         let range = c * CHUNK..((c + 1) * CHUNK).min(lanes.len());

@@ -309,7 +309,7 @@ impl FrameTracker {
     /// time in single precision where the CPU has AVX2 ([`lanes`]), else one at a time.
     fn accumulate(&self, frame: &Pyramid, level: usize, pose: &Se3, affine: AffineBrightness, exposure: f64, cutoff: f64) -> NormalEquations<8> {
         let problem = self.level_problem(level, pose, affine, exposure, cutoff);
-        if lanes::available() {
+        if lanes::supports(frame.level(level), &problem) {
             let mut ne = lanes::accumulate(&self.reference.lanes[level], frame.level(level), &problem, self.parallel);
             ne.symmetrize();
             return ne;
