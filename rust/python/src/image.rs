@@ -77,6 +77,14 @@ impl PyPyramid {
     }
 }
 
+/// An array's pixels in row-major order: borrowed when contiguous, else copied.
+fn row_major<'a, T: numpy::Element + Copy>(a: &'a PyReadonlyArray2<'_, T>) -> std::borrow::Cow<'a, [T]> {
+    match a.as_slice() {
+        Ok(s) => std::borrow::Cow::Borrowed(s),
+        Err(_) => std::borrow::Cow::Owned(a.as_array().iter().copied().collect()),
+    }
+}
+
 /// A planned resampling of one camera's frames onto a small grid: `pool_x × pool_y` block means,
 /// then separable bilinear sampling of output pixel (i, j) at pooled
 /// `(scale_x·i + offset_x, scale_y·j + offset_y)` (how TrajNet's input is made).
@@ -115,26 +123,12 @@ impl PyResampler {
             };
             let out = if let Ok(a) = image.extract::<PyReadonlyArray2<u8>>() {
                 check(a.shape())?;
-                let owned;
-                let s = match a.as_slice() {
-                    Ok(s) => s,
-                    Err(_) => {
-                        owned = a.as_array().iter().copied().collect::<Vec<u8>>();
-                        &owned[..]
-                    }
-                };
-                py.detach(|| self.inner.apply(SourcePixels::U8(s)))
+                let s = row_major(&a);
+                py.detach(|| self.inner.apply(SourcePixels::U8(&s)))
             } else if let Ok(a) = image.extract::<PyReadonlyArray2<f32>>() {
                 check(a.shape())?;
-                let owned;
-                let s = match a.as_slice() {
-                    Ok(s) => s,
-                    Err(_) => {
-                        owned = a.as_array().iter().copied().collect::<Vec<f32>>();
-                        &owned[..]
-                    }
-                };
-                py.detach(|| self.inner.apply(SourcePixels::F32(s)))
+                let s = row_major(&a);
+                py.detach(|| self.inner.apply(SourcePixels::F32(&s)))
             } else {
                 return Err(InvalidInput::new_err("the resampler takes 2-D uint8 or float32 frames"));
             }
