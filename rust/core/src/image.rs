@@ -304,15 +304,29 @@ impl ImageLevel {
         // neighbour inside the level.
         let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
         let p = self.data.as_ptr() as *const f32;
-        // SAFETY: the indices are of pixels inside the level (see above).
-        let (a, b, c, d) = unsafe {
-            (
-                _mm256_i32gather_ps::<4>(p, i),
-                _mm256_i32gather_ps::<4>(p, _mm256_add_epi32(i, _mm256_set1_epi32(3))),
-                _mm256_i32gather_ps::<4>(p, _mm256_add_epi32(i, _mm256_set1_epi32(3 * w))),
-                _mm256_i32gather_ps::<4>(p, _mm256_add_epi32(i, _mm256_set1_epi32(3 * w + 3))),
-            )
+        // The four neighbours' intensities by plain loads, not gathers (which are slow on some
+        // CPUs): a 16-byte load at a pixel's intensity reads `[I, ∂I/∂x, ∂I/∂y]` and the right
+        // neighbour's I, so one load per row of the cell gives both of that row's values.
+        let mut at = [0i32; 8];
+        // SAFETY: eight i32 into an eight-element array.
+        unsafe { _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i) };
+        let below = 3 * self.width;
+        // SAFETY: the cell's top-left and bottom-left pixels and their right neighbours are
+        // inside the level (see above), so both 4-float loads stay inside it.
+        let rows = |k: usize| unsafe {
+            let q = p.add(at[k] as usize);
+            (_mm_loadu_ps(q), _mm_loadu_ps(q.add(below)))
         };
+        // Lanes 0 and 3 of four pixels' loads → ([left ×4], [right ×4]).
+        let split = |r0: __m128, r1: __m128, r2: __m128, r3: __m128| {
+            let (u01, u23) = (_mm_shuffle_ps::<0b11_00_11_00>(r0, r1), _mm_shuffle_ps::<0b11_00_11_00>(r2, r3));
+            (_mm_shuffle_ps::<0b10_00_10_00>(u01, u23), _mm_shuffle_ps::<0b11_01_11_01>(u01, u23))
+        };
+        let (r0, r1, r2, r3, r4, r5, r6, r7) = (rows(0), rows(1), rows(2), rows(3), rows(4), rows(5), rows(6), rows(7));
+        let ((a_lo, b_lo), (a_hi, b_hi)) = (split(r0.0, r1.0, r2.0, r3.0), split(r4.0, r5.0, r6.0, r7.0));
+        let ((c_lo, d_lo), (c_hi, d_hi)) = (split(r0.1, r1.1, r2.1, r3.1), split(r4.1, r5.1, r6.1, r7.1));
+        let (a, b) = (_mm256_set_m128(a_hi, a_lo), _mm256_set_m128(b_hi, b_lo));
+        let (c, d) = (_mm256_set_m128(c_hi, c_lo), _mm256_set_m128(d_hi, d_lo));
         let top = _mm256_add_ps(a, _mm256_mul_ps(fx, _mm256_sub_ps(b, a)));
         let bottom = _mm256_add_ps(c, _mm256_mul_ps(fx, _mm256_sub_ps(d, c)));
         let v = _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)));
