@@ -8,6 +8,7 @@
 //! projection ([`lens`] rectifies real cameras to the pinhole model), [`image`] holds pyramids.
 
 pub mod camera;
+pub mod cpu;
 pub mod diagnostics;
 pub mod error;
 pub mod geometry;

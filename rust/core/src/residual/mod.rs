@@ -25,6 +25,8 @@ use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::ImageLevel;
 
+pub mod lanes;
+
 /// DSO's 8-pixel residual pattern (spread over a 5×5 neighbourhood).
 pub const PATTERN8: [[i32; 2]; 8] = [[0, -2], [-1, -1], [1, -1], [-2, 0], [0, 0], [2, 0], [-1, 1], [0, 2]];
 /// A single-pixel pattern, used by the frame tracker on dilated reference points.
@@ -386,6 +388,7 @@ pub struct CenterJacobian {
 /// [`CenterJacobian`] of host pixel (u, v) with inverse depth ρ: d(u, v)/dδ for a left
 /// increment of `T_th` (DSO paper, eq. 8 ff., written out), d(u, v)/dρ through
 /// `q = R·ray + t·ρ`, and the intrinsics acting on both the host ray and the target projection.
+#[inline]
 pub fn center_jacobian(fej: &PairGeometry, u: f64, v: f64, idepth: f64, intrinsics: bool) -> CenterJacobian {
     let (r, t) = (&fej.rotation, &fej.translation);
     let (fx, fy) = (fej.camera.fx, fej.camera.fy);
@@ -460,8 +463,22 @@ impl PairProjection {
 /// Evaluate a patch in a target through a prepared pair: the energy and, with `JAC`, the
 /// [`PatchMoments`]. Fails when the point is behind the target or a pattern pixel leaves the
 /// bounds.
+///
+/// Where the CPU has AVX2 this runs [`lanes::patch_moments`], which gives the same result bit
+/// for bit; [`patch_moments_per_pixel`] is the definition.
 #[inline]
 pub fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
+    #[cfg(target_arch = "x86_64")]
+    if lanes::supports(target) {
+        // SAFETY: `supports` checked the CPU and the level.
+        return unsafe { lanes::patch_moments::<JAC>(pair, target, patch, idepth, cost) };
+    }
+    patch_moments_per_pixel::<JAC>(pair, target, patch, idepth, cost)
+}
+
+/// [`patch_moments`] pixel by pixel in double precision: the definition.
+#[inline]
+pub fn patch_moments_per_pixel<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
     let x = pair.krki * Vector3::new(patch.u, patch.v, 1.0) + pair.kt * idepth;
     let (c0, c1) = (pair.krki.column(0), pair.krki.column(1));
     let tr = &pair.transfer;

@@ -81,13 +81,7 @@ pub struct LevelProblem {
 
 /// Whether this CPU runs the lane path (AVX2 and FMA; checked once).
 pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *AVAILABLE.get_or_init(|| std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+    crate::cpu::has_avx2_fma()
 }
 
 /// Whether [`accumulate`] can take this level: the CPU has the lanes, the projection window

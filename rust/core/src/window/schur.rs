@@ -21,6 +21,7 @@ pub fn damped_hpp(p: &PointLinearization, lambda: f64) -> Option<f64> {
 }
 
 /// Subtract one point's `H_fp H_pp⁻¹ H_pf` and `H_fp H_pp⁻¹ g_p` from a frame system.
+#[inline(always)]
 fn eliminate_point(sys: &mut FrameSystem, coupling: &[(usize, Vector8)], p: &PointLinearization, hpp: f64) {
     let inv = 1.0 / hpp;
     for (a, (ia, ca)) in coupling.iter().enumerate() {
@@ -41,20 +42,24 @@ fn eliminate_point(sys: &mut FrameSystem, coupling: &[(usize, Vector8)], p: &Poi
     }
 }
 
+/// The frame system of some points' elimination alone.
+#[inline(always)]
+fn reduce_chunk(lin: &Linearization, points: &[PointLinearization], lambda: f64, k: usize, intrinsics: bool) -> FrameSystem {
+    let mut sys = FrameSystem::new(k, intrinsics);
+    for p in points {
+        if let Some(h) = damped_hpp(p, lambda) {
+            eliminate_point(&mut sys, lin.coupling(p), p, h);
+        }
+    }
+    sys
+}
+
 /// The reduced camera system: the linearization's frame system with every point eliminated
 /// (points damped by `lambda`). Parallel over fixed chunks, reduced in order.
 pub fn reduce(lin: &Linearization, lambda: f64, parallel: bool) -> FrameSystem {
     let chunk = chunk_size(lin.points.len());
     let (k, intr) = (lin.frames.frames, lin.frames.intrinsics);
-    let part = |points: &[PointLinearization]| {
-        let mut sys = FrameSystem::new(k, intr);
-        for p in points {
-            if let Some(h) = damped_hpp(p, lambda) {
-                eliminate_point(&mut sys, lin.coupling(p), p, h);
-            }
-        }
-        sys
-    };
+    let part = |points: &[PointLinearization]| crate::wide!(reduce_chunk(lin, points, lambda, k, intr));
     let parts: Vec<FrameSystem> = if parallel && lin.points.len() > chunk {
         lin.points.par_chunks(chunk).map(part).collect()
     } else {

@@ -1,0 +1,232 @@
+//! [`super::patch_moments`] with the eight pattern pixels in AVX2 lanes, bit for bit.
+//!
+//! The window's linearization, its energy passes, marginalization and activation all evaluate
+//! patches through `patch_moments`, one residual at a time. Its definition works pixel by pixel
+//! in double precision: eight projections, eight bilinear samples, eight Huber weights and the
+//! moment sums. Here the eight pixels are lanes: the projections in two 4-lane double vectors,
+//! the bilinear cells in one 8-lane integer vector, the twelve neighbour values (four per
+//! channel of the interleaved `[I, ∂I/∂x, ∂I/∂y]` level) gathered at once and interpolated in
+//! single precision, as the definition's sampler does, then each pixel's residual, weight and
+//! moment terms in double vectors.
+//!
+//! Every operation is the definition's, in its order and precision: no fused multiply-add, the
+//! same f32 interpolation, and the moment terms summed pixel after pixel in scalar code. So the
+//! result is identical to the definition's, not merely close, and switching paths changes no
+//! trajectory. The gain is in the projections, samples and terms, which are most of the work.
+
+#[cfg(target_arch = "x86_64")]
+use super::{HostPatch, PairProjection, PatchMoments, ProjectionFailure, RobustCost, MAX_PATTERN};
+use crate::image::ImageLevel;
+
+/// Whether [`patch_moments`] can take this target: the CPU has AVX2 (checked once) and the
+/// level's float offsets fit the gathers' 32-bit indices. Every projection is clamped into the
+/// level before it is read, so no bound on the pair is needed.
+#[inline]
+pub fn supports(target: &ImageLevel) -> bool {
+    crate::cpu::has_avx2_fma() && target.width >= 2 && target.height >= 2 && 3 * (target.width * target.height + target.width + 1) < i32::MAX as usize
+}
+
+/// [`super::patch_moments`] in lanes. The caller checks [`supports`].
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, and [`supports`] must hold for `target`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
+    use std::arch::x86_64::*;
+    let x = pair.krki * nalgebra::Vector3::new(patch.u, patch.v, 1.0) + pair.kt * idepth;
+    let (c0, c1) = (pair.krki.column(0), pair.krki.column(1));
+    let n = patch.len;
+    let du: [f64; MAX_PATTERN] = std::array::from_fn(|k| patch.offsets[k][0]);
+    let dv: [f64; MAX_PATTERN] = std::array::from_fn(|k| patch.offsets[k][1]);
+    let set = _mm256_set1_pd;
+    // Projections, half by half: z = x_z + c0_z·du + c1_z·dv, u = (x_x + c0_x·du + c1_x·dv)·(1/z).
+    let (mut us, mut vs) = ([_mm256_setzero_pd(); 2], [_mm256_setzero_pd(); 2]);
+    let (mut behind, mut outside, mut live_bits) = (0i32, 0i32, 0i32);
+    let (lo, hi_u, hi_v) = (set(pair.lo), set(pair.hi_u), set(pair.hi_v));
+    for h in 0..2 {
+        // SAFETY: lanes 4h..4h + 4 of eight-element arrays.
+        let (a, b) = unsafe { (_mm256_loadu_pd(du.as_ptr().add(4 * h)), _mm256_loadu_pd(dv.as_ptr().add(4 * h))) };
+        let along = |x0: f64, k0: f64, k1: f64| _mm256_add_pd(_mm256_add_pd(set(x0), _mm256_mul_pd(set(k0), a)), _mm256_mul_pd(set(k1), b));
+        let z = along(x.z, c0.z, c1.z);
+        let iz = _mm256_div_pd(set(1.0), z);
+        let u = _mm256_mul_pd(along(x.x, c0.x, c1.x), iz);
+        let v = _mm256_mul_pd(along(x.y, c0.y, c1.y), iz);
+        // Lanes at or past the pattern's length take no part (the definition's `k < n`).
+        let live = (((1i32 << n) - 1) >> (4 * h)) & 0xf;
+        live_bits |= live << (4 * h);
+        behind |= _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LE_OQ>(z, set(1e-9))) & live;
+        let inside = _mm256_and_pd(
+            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(u, lo), _mm256_cmp_pd::<_CMP_GE_OQ>(v, lo)),
+            _mm256_and_pd(_mm256_cmp_pd::<_CMP_LE_OQ>(u, hi_u), _mm256_cmp_pd::<_CMP_LE_OQ>(v, hi_v)),
+        );
+        outside |= !_mm256_movemask_pd(inside) & live;
+        us[h] = u;
+        vs[h] = v;
+    }
+    if behind != 0 {
+        return Err(ProjectionFailure::BehindCamera);
+    }
+    if outside != 0 {
+        return Err(ProjectionFailure::OutOfImage);
+    }
+    // Bilinear cells as in `ImageLevel::clamped_cell`: x0 = trunc(u) clamped to [0, w − 2]
+    // (the coordinates of live lanes are inside, so the clamp changes nothing for them and
+    // keeps the others' reads inside the level), fractions (u − x0) rounded to f32.
+    let (w, hgt) = (target.width as i32, target.height as i32);
+    let cell = |c: __m256d, max: i32| -> (__m128i, __m128) {
+        // Clamped to [−1, 2³⁰] first, which leaves the clamped cell of every input unchanged
+        // and keeps the conversion in range.
+        let c0 = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(c, _mm256_set1_pd(-1.0)), _mm256_set1_pd(1073741824.0)));
+        let c0 = _mm_min_epi32(_mm_max_epi32(c0, _mm_setzero_si128()), _mm_set1_epi32(max));
+        (c0, _mm256_cvtpd_ps(_mm256_sub_pd(c, _mm256_cvtepi32_pd(c0))))
+    };
+    let ((x_lo, fx_lo), (x_hi, fx_hi)) = (cell(us[0], w - 2), cell(us[1], w - 2));
+    let ((y_lo, fy_lo), (y_hi, fy_hi)) = (cell(vs[0], hgt - 2), cell(vs[1], hgt - 2));
+    let (x0, y0) = (_mm256_set_m128i(x_hi, x_lo), _mm256_set_m128i(y_hi, y_lo));
+    let (fx, fy) = (_mm256_set_m128(fx_hi, fx_lo), _mm256_set_m128(fy_hi, fy_lo));
+    let one = _mm256_set1_ps(1.0);
+    let w11 = _mm256_mul_ps(fx, fy);
+    let w10 = _mm256_sub_ps(fx, w11);
+    let w01 = _mm256_sub_ps(fy, w11);
+    let w00 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(one, fx), fy), w11);
+    let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
+    let base = target.data.as_ptr() as *const f32;
+    // The definition's products and sums, in its order: (w00·a + w10·b) + w01·c, + w11·d.
+    // SAFETY: x0 ≤ w − 2 and y0 ≤ h − 2, so the cell's four pixels are inside the level, and
+    // their float indices fit an i32 (`supports`).
+    let channel = |c: isize| unsafe {
+        let p = base.offset(c);
+        let a = _mm256_i32gather_ps::<4>(p, i);
+        let b = _mm256_i32gather_ps::<4>(p.offset(3), i);
+        let cc = _mm256_i32gather_ps::<4>(p.offset(3 * w as isize), i);
+        let d = _mm256_i32gather_ps::<4>(p.offset(3 * w as isize + 3), i);
+        let top = _mm256_add_ps(_mm256_mul_ps(w00, a), _mm256_mul_ps(w10, b));
+        _mm256_add_ps(_mm256_add_ps(top, _mm256_mul_ps(w01, cc)), _mm256_mul_ps(w11, d))
+    };
+    let (intensity, gx, gy) = (channel(0), channel(1), channel(2));
+    let tr = &pair.transfer;
+    let (scale, host_b, target_b, huber) = (set(tr.scale), set(tr.host_b), set(tr.target_b), set(cost.huber));
+    // Per-pixel terms, stored lane by lane and summed pixel after pixel below.
+    const TERMS: usize = 16;
+    let mut terms = [[0.0f64; MAX_PATTERN]; TERMS];
+    for h in 0..2 {
+        let half = |x: __m256| if h == 0 { _mm256_cvtps_pd(_mm256_castps256_ps128(x)) } else { _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(x)) };
+        let (s0, sgx, sgy) = (half(intensity), half(gx), half(gy));
+        // SAFETY: lanes 4h..4h + 4 of eight-element arrays.
+        let (ih, wh) = unsafe { (_mm256_loadu_pd(patch.intensity.as_ptr().add(4 * h)), _mm256_loadu_pd(patch.weight.as_ptr().add(4 * h))) };
+        let sh = _mm256_mul_pd(scale, _mm256_sub_pd(ih, host_b));
+        let r = _mm256_sub_pd(_mm256_sub_pd(s0, sh), target_b);
+        // `RobustCost::evaluate`: hw = min(γ/|r|, 1) (1 where that is NaN, as f64::min),
+        // energy w·hw·r·r·(2 − hw), weight w·hw.
+        let abs_r = _mm256_andnot_pd(set(-0.0), r);
+        let hw = _mm256_min_pd(_mm256_div_pd(huber, abs_r), set(1.0));
+        let whw = _mm256_mul_pd(wh, hw);
+        let e = _mm256_mul_pd(_mm256_mul_pd(_mm256_mul_pd(whw, r), r), _mm256_sub_pd(set(2.0), hw));
+        let mut out = [e; TERMS];
+        if JAC {
+            let (wgx, wgy) = (_mm256_mul_pd(whw, sgx), _mm256_mul_pd(whw, sgy));
+            let wsh = _mm256_mul_pd(whw, sh);
+            out = [
+                e,
+                _mm256_mul_pd(wgx, sgx),
+                _mm256_mul_pd(wgx, sgy),
+                _mm256_mul_pd(wgy, sgy),
+                _mm256_mul_pd(wgx, r),
+                _mm256_mul_pd(wgy, r),
+                _mm256_mul_pd(wgx, sh),
+                _mm256_mul_pd(wgy, sh),
+                wgx,
+                wgy,
+                _mm256_mul_pd(wsh, sh),
+                wsh,
+                whw,
+                _mm256_mul_pd(wsh, r),
+                _mm256_mul_pd(whw, r),
+                e,
+            ];
+        }
+        let used = if JAC { TERMS - 1 } else { 1 };
+        for (t, v) in terms.iter_mut().zip(&out).take(used) {
+            // SAFETY: lanes 4h..4h + 4 of an eight-element array.
+            unsafe { _mm256_storeu_pd(t.as_mut_ptr().add(4 * h), *v) };
+        }
+    }
+    // Pixel after pixel, from zero, as the definition sums (its lanes past `len` add exact
+    // zeros: weight 0); only live lanes are added here, which gives the same sums.
+    let sum = |t: &[f64; MAX_PATTERN]| {
+        let mut s = 0.0;
+        for (k, v) in t.iter().enumerate() {
+            if live_bits & (1 << k) != 0 {
+                s += v;
+            }
+        }
+        s
+    };
+    let mut m = PatchMoments { scale: tr.scale, energy: sum(&terms[0]), ..PatchMoments::default() };
+    if JAC {
+        m.gg = [sum(&terms[1]), sum(&terms[2]), sum(&terms[3])];
+        m.gr = [sum(&terms[4]), sum(&terms[5])];
+        m.g_sh = [sum(&terms[6]), sum(&terms[7])];
+        m.g = [sum(&terms[8]), sum(&terms[9])];
+        m.sh_sh = sum(&terms[10]);
+        m.sh = sum(&terms[11]);
+        m.w = sum(&terms[12]);
+        m.sh_r = sum(&terms[13]);
+        m.r = sum(&terms[14]);
+    }
+    Ok(m)
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::super::{patch_moments_per_pixel, BrightnessTransfer, HostPatch, PairGeometry, PairProjection, RobustCost, PATTERN1, PATTERN8};
+    use super::*;
+    use crate::camera::PinholeCamera;
+    use crate::geometry::{Se3, So3};
+    use crate::residual::AffineBrightness;
+    use crate::testing::TestRng;
+
+    /// Bit-identical to the definition (the `PatchMoments` compared with `==` field by field)
+    /// over poses that keep the patches inside, push some out of the image and put some behind
+    /// the target, for the 8-pixel and the 1-pixel pattern, with and without Jacobian terms.
+    #[test]
+    fn lanes_give_the_definition_bit_for_bit() {
+        if !crate::cpu::has_avx2_fma() {
+            return;
+        }
+        let (w, h) = (97usize, 61usize);
+        let mut rng = TestRng::new(7);
+        let intensity: Vec<f32> = (0..w * h).map(|i| (40.0 * ((i % w) as f64 * 0.31).sin() * ((i / w) as f64 * 0.17).cos() + 120.0 + rng.range(-25.0, 25.0)) as f32).collect();
+        let level = ImageLevel::from_intensities(w, h, &intensity);
+        assert!(supports(&level));
+        let cam = PinholeCamera::new(80.0, 80.0, 48.0, 30.0, w, h).unwrap();
+        let cost = RobustCost::default();
+        let (mut compared, mut failures) = (0usize, 0usize);
+        for case in 0..60 {
+            let rot = So3::exp(&(rng.vec3(1.0) * if case % 10 == 9 { 2.5 } else { 0.08 }));
+            let t_th = Se3::new(rot, rng.vec3(if case % 7 == 6 { 1.5 } else { 0.2 }));
+            let geom = PairGeometry::new(&t_th, &cam);
+            let transfer = BrightnessTransfer::new(AffineBrightness::new(rng.range(-0.3, 0.3), rng.range(-10.0, 10.0)), 1.0, AffineBrightness::new(rng.range(-0.3, 0.3), rng.range(-10.0, 10.0)), 1.2);
+            let pair = PairProjection::new(&geom, &geom, transfer, [0.0, 2.0, 4.0][case % 3]);
+            for _ in 0..40 {
+                let (u, v) = (rng.range(3.0, w as f64 - 4.0), rng.range(3.0, h as f64 - 4.0));
+                let pattern: &[[i32; 2]] = if case % 4 == 3 { &PATTERN1 } else { &PATTERN8 };
+                let Some(patch) = HostPatch::new(&level, u, v, pattern, &cost) else { continue };
+                let idepth = rng.range(-0.2, 2.0);
+                // SAFETY: the CPU has AVX2 and FMA (checked above) and `supports` holds.
+                let (lanes_e, lanes_j) = unsafe { (patch_moments::<false>(&pair, &level, &patch, idepth, &cost), patch_moments::<true>(&pair, &level, &patch, idepth, &cost)) };
+                let (def_e, def_j) = (patch_moments_per_pixel::<false>(&pair, &level, &patch, idepth, &cost), patch_moments_per_pixel::<true>(&pair, &level, &patch, idepth, &cost));
+                assert_eq!(lanes_e, def_e, "energy-only, case {case}");
+                assert_eq!(lanes_j, def_j, "with Jacobian terms, case {case}");
+                if let Ok(m) = def_j {
+                    assert_eq!(m.energy.to_bits(), lanes_j.unwrap().energy.to_bits());
+                    compared += 1;
+                } else {
+                    failures += 1;
+                }
+            }
+        }
+        assert!(compared > 1000 && failures > 100, "{compared} evaluated, {failures} failed to project");
+    }
+}
