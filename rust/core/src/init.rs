@@ -255,20 +255,32 @@ impl Initializer {
         // With a prior, DSO's own start (the last estimate) is aligned too and the better of the
         // two kept: a poor prior must never lead the initializer somewhere worse than none.
         let plain_start = if was_snapped { self.pose } else { Se3::new(self.pose.rotation, nalgebra::Vector3::zeros()) };
-        let before = prior.map(|_| self.levels.clone());
-        let mut chosen = self.optimize_pyramid(frame, exposure, pose, affine);
-        if let Some(before) = before {
-            let with_prior = std::mem::replace(&mut self.levels, before);
-            let plain = self.optimize_pyramid(frame, exposure, plain_start, affine);
+        let mut chosen = if prior.is_some() {
+            // The two alignments are independent and each is sequential: one per core. (The
+            // starts differ by little, yet the joint optimization of pose and depths from flat
+            // depth does not always end at the same optimum: the better one is worth having.)
+            let mut with_prior = std::mem::take(&mut self.levels);
+            let mut from_plain = with_prior.clone();
+            let (mut capped_prior, mut capped_plain) = (self.capped, self.capped);
+            let this = &*self;
+            let (chosen, plain) = rayon::join(
+                || this.align(&mut with_prior, &mut capped_prior, frame, exposure, pose, affine),
+                || this.align(&mut from_plain, &mut capped_plain, frame, exposure, plain_start, affine),
+            );
+            self.capped = capped_prior || capped_plain;
             if crate::diagnostics::enabled() {
                 eprintln!("  prior start vs plain start: RMSE {:.2} vs {:.2}", chosen.2, plain.2);
             }
             if plain.2 < chosen.2 {
-                chosen = plain;
+                self.levels = from_plain;
+                plain
             } else {
                 self.levels = with_prior;
+                chosen
             }
-        }
+        } else {
+            self.optimize_pyramid(frame, exposure, pose, affine)
+        };
         if prior.is_some() && self.settings.init_triangulate_with_prior && !self.triangulated && self.triangulation_failures < 2 {
             // DDSO: also triangulate the points along the epipolar lines of the prior's chained
             // poses, and keep that only if it explains this frame better than the regular
@@ -309,15 +321,26 @@ impl Initializer {
 
     /// Coarse-to-fine joint optimization of pose, affine brightness and depths; returns the
     /// finest level's photometric RMSE.
-    fn optimize_pyramid(&mut self, frame: &Pyramid, exposure: f64, mut pose: Se3, mut affine: AffineBrightness) -> (Se3, AffineBrightness, f64) {
-        let n = self.levels.len().min(frame.len());
+    fn optimize_pyramid(&mut self, frame: &Pyramid, exposure: f64, pose: Se3, affine: AffineBrightness) -> (Se3, AffineBrightness, f64) {
+        let mut levels = std::mem::take(&mut self.levels);
+        let mut capped = self.capped;
+        let result = self.align(&mut levels, &mut capped, frame, exposure, pose, affine);
+        self.levels = levels;
+        self.capped = capped;
+        result
+    }
+
+    /// [`Self::optimize_pyramid`] on given levels (the initializer's own, or a copy to try
+    /// another start on); `capped` is set when the unsnapped regularizer caps.
+    fn align(&self, levels: &mut [InitLevel], capped: &mut bool, frame: &Pyramid, exposure: f64, mut pose: Se3, mut affine: AffineBrightness) -> (Se3, AffineBrightness, f64) {
+        let n = levels.len().min(frame.len());
         let mut rmse = f64::NAN;
         for l in (0..n).rev() {
             if l + 1 < n {
-                self.propagate_down(l + 1);
+                propagate_down(levels, l + 1);
             }
             let iters = self.settings.init_iterations[l.min(4)];
-            let (p, a, r) = self.optimize_level(l, frame, exposure, pose, affine, iters);
+            let (p, a, r) = self.optimize_level(levels, capped, l, frame, exposure, pose, affine, iters);
             pose = p;
             affine = a;
             if l == 0 {
@@ -325,8 +348,8 @@ impl Initializer {
             }
         }
         // Too few points left in view is a breakdown, whatever the RMSE of the rest says.
-        let active = self.levels[0].points.iter().filter(|p| p.active).count();
-        if active * 5 < self.levels[0].points.len() {
+        let active = levels[0].points.iter().filter(|p| p.active).count();
+        if active * 5 < levels[0].points.len() {
             rmse = f64::INFINITY;
         }
         (pose, affine, rmse)
@@ -534,30 +557,10 @@ impl Initializer {
         }
     }
 
-    /// Fine points of level `l − 1` blend their inverse depth with their parent's on level `l`.
-    fn propagate_down(&mut self, l: usize) {
-        let (fine, coarse) = self.levels.split_at_mut(l);
-        let fine = &mut fine[l - 1];
-        let coarse = &coarse[0];
-        for p in &mut fine.points {
-            let Some(par) = p.parent else { continue };
-            let q = &coarse.points[par];
-            if !q.active {
-                continue;
-            }
-            if !p.active || p.hessian <= 0.0 {
-                p.idepth = q.idepth;
-            } else {
-                let (wp, wq) = (2.0 * p.hessian, q.hessian);
-                p.idepth = (p.idepth * wp + q.idepth * wq) / (wp + wq);
-            }
-        }
-    }
-
     /// After snapping: each point is pulled (weakly) toward the mean inverse depth of its
     /// neighbours. `(target, weight)` per point of a level.
-    fn smoothing(&self, l: usize) -> Vec<(f64, f64)> {
-        let pts = &self.levels[l].points;
+    fn smoothing(&self, level: &InitLevel) -> Vec<(f64, f64)> {
+        let pts = &level.points;
         pts.iter()
             .map(|p| {
                 let (mut s, mut n) = (0.0, 0.0);
@@ -576,8 +579,7 @@ impl Initializer {
     /// `α_w (Σ (ρ − 1)² + N |t|²)` holds depths at 1 and translation at 0 while they are
     /// unobservable; once it would exceed `α_k N` it is capped (and drops out of the
     /// derivatives): there is enough parallax, the initializer "snaps".
-    fn accumulate(&self, l: usize, frame: &Pyramid, exposure: f64, pose: &Se3, affine: AffineBrightness, idepths: &[f64], reg: &[(f64, f64)], active: &[bool]) -> LevelSystem {
-        let lvl = &self.levels[l];
+    fn accumulate(&self, lvl: &InitLevel, l: usize, frame: &Pyramid, exposure: f64, pose: &Se3, affine: AffineBrightness, idepths: &[f64], reg: &[(f64, f64)], active: &[bool]) -> LevelSystem {
         let n_active = active.iter().filter(|a| **a).count() as f64;
         let (alpha_w, alpha_k) = (self.settings.init_regularization_unsnapped, self.settings.init_snap_energy);
         let mut capped = false;
@@ -659,18 +661,19 @@ impl Initializer {
         sys
     }
 
-    fn optimize_level(&mut self, l: usize, frame: &Pyramid, exposure: f64, mut pose: Se3, mut affine: AffineBrightness, iterations: usize) -> (Se3, AffineBrightness, f64) {
+    #[allow(clippy::too_many_arguments)]
+    fn optimize_level(&self, levels: &mut [InitLevel], capped: &mut bool, l: usize, frame: &Pyramid, exposure: f64, mut pose: Se3, mut affine: AffineBrightness, iterations: usize) -> (Se3, AffineBrightness, f64) {
         let s = scales(&self.settings);
-        let reg = if self.snapped { self.smoothing(l) } else { Vec::new() };
-        let mut idepths: Vec<f64> = self.levels[l].points.iter().map(|p| p.idepth).collect();
+        let reg = if self.snapped { self.smoothing(&levels[l]) } else { Vec::new() };
+        let mut idepths: Vec<f64> = levels[l].points.iter().map(|p| p.idepth).collect();
         // Active set for this level: points whose energy at the start is not an outlier's. The
         // threshold adapts to the median, so that a frame that is all off (a sudden exposure
         // change before the affine brightness has caught up) keeps its points.
         let active = {
-            let geom = PairGeometry::new(&pose, &self.levels[l].camera);
+            let geom = PairGeometry::new(&pose, &levels[l].camera);
             let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
             let target = frame.level(l);
-            let energies: Vec<Option<f64>> = self.levels[l]
+            let energies: Vec<Option<f64>> = levels[l]
                 .points
                 .iter()
                 .map(|p| evaluate_patch::<_, false>(&geom, target, &p.patch, p.idepth, &transfer, MARGIN).ok().map(|r| r.energy(&self.cost)))
@@ -685,7 +688,7 @@ impl Initializer {
             let threshold = (self.settings.init_outlier_energy * 2.0).max(4.0 * median);
             energies.iter().map(|e| e.is_some_and(|e| e < threshold)).collect::<Vec<bool>>()
         };
-        let mut sys = self.accumulate(l, frame, exposure, &pose, affine, &idepths, &reg, &active);
+        let mut sys = self.accumulate(&levels[l], l, frame, exposure, &pose, affine, &idepths, &reg, &active);
         let mut lambda = 0.1;
         for _ in 0..iterations {
             let damp = |h: f64| h * (1.0 + lambda) + 1e-9;
@@ -723,7 +726,7 @@ impl Initializer {
                     }
                 })
                 .collect();
-            let new_sys = self.accumulate(l, frame, exposure, &new_pose, new_affine, &new_idepths, &reg, &active);
+            let new_sys = self.accumulate(&levels[l], l, frame, exposure, &new_pose, new_affine, &new_idepths, &reg, &active);
             if new_sys.energy < sys.energy {
                 pose = new_pose;
                 affine = new_affine;
@@ -732,7 +735,7 @@ impl Initializer {
                 lambda = (lambda * 0.5).max(1e-6);
                 if sys.capped && !self.snapped {
                     // The regularizer is off from here on for this frame.
-                    self.capped = true;
+                    *capped = true;
                 }
             } else {
                 lambda *= 4.0;
@@ -741,7 +744,7 @@ impl Initializer {
                 break;
             }
         }
-        for (i, p) in self.levels[l].points.iter_mut().enumerate() {
+        for (i, p) in levels[l].points.iter_mut().enumerate() {
             p.idepth = idepths[i];
             p.active = active[i];
             p.hessian = sys.points[i].0;
@@ -860,6 +863,26 @@ fn k_nearest(query: &[(f64, f64)], points: &[(f64, f64)], k: usize, skip_self: b
             }
         })
         .collect()
+}
+
+/// Fine points of level `l − 1` blend their inverse depth with their parent's on level `l`.
+fn propagate_down(levels: &mut [InitLevel], l: usize) {
+    let (fine, coarse) = levels.split_at_mut(l);
+    let fine = &mut fine[l - 1];
+    let coarse = &coarse[0];
+    for p in &mut fine.points {
+        let Some(par) = p.parent else { continue };
+        let q = &coarse.points[par];
+        if !q.active {
+            continue;
+        }
+        if !p.active || p.hessian <= 0.0 {
+            p.idepth = q.idepth;
+        } else {
+            let (wp, wq) = (2.0 * p.hessian, q.hessian);
+            p.idepth = (p.idepth * wp + q.idepth * wq) / (wp + wq);
+        }
+    }
 }
 
 #[cfg(test)]
