@@ -4,6 +4,8 @@
 //! as the Huber width 9, are in these units). Gradients are central differences,
 //! `∂I/∂x (x, y) = (I(x+1, y) − I(x−1, y)) / 2`, and zero on the one-pixel border.
 
+use std::sync::{Arc, Mutex};
+
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -111,12 +113,19 @@ impl ImageLevel {
     /// A level from row-major intensities: `[I, ∂I/∂x, ∂I/∂y]` in one pass (central
     /// differences, zero on the one-pixel border, as [`Image::gradients`]).
     pub fn from_intensities(width: usize, height: usize, intensity: &[f32]) -> Self {
+        Self::from_intensities_in(width, height, intensity, None)
+    }
+
+    /// [`Self::from_intensities`], written into a recycled buffer when `pool` has one of this
+    /// size (see [`LevelPool`]).
+    pub fn from_intensities_in(width: usize, height: usize, intensity: &[f32], pool: Option<&LevelPool>) -> Self {
         assert_eq!(intensity.len(), width * height, "intensities do not match the level size");
-        let mut data: Vec<[f32; 3]> = vec![[0.0; 3]; width * height];
+        let mut data: Vec<[f32; 3]> = pool.and_then(|p| p.take(width * height)).unwrap_or_else(|| vec![[0.0; 3]; width * height]);
+        // Every value is written below (a recycled buffer holds an older frame's).
         let fill_row = |(y, out): (usize, &mut [[f32; 3]])| {
             let row = &intensity[y * width..(y + 1) * width];
             for (o, &i) in out.iter_mut().zip(row) {
-                o[0] = i;
+                *o = [i, 0.0, 0.0];
             }
             if width < 3 || height < 3 || y == 0 || y + 1 == height {
                 return;
@@ -372,10 +381,82 @@ impl ImageLevel {
     }
 }
 
+/// The 2×2 block means of a `width × height` intensity image (an odd last row or column is
+/// dropped), summed in the order [`ImageLevel::downsampled`] sums them. Rows in parallel for
+/// large levels, on a worker of the caller's pool only (as [`ImageLevel::from_intensities`]).
+fn block_means(intensity: &[f32], width: usize, height: usize) -> Vec<f32> {
+    let (w, h) = (width / 2, height / 2);
+    let mut out = vec![0.0f32; w * h];
+    let row = |(y, o): (usize, &mut [f32])| {
+        let (r0, r1) = (&intensity[2 * y * width..2 * y * width + 2 * w], &intensity[(2 * y + 1) * width..(2 * y + 1) * width + 2 * w]);
+        for ((o, a), b) in o.iter_mut().zip(r0.chunks_exact(2)).zip(r1.chunks_exact(2)) {
+            *o = 0.25 * (a[0] + a[1] + b[0] + b[1]);
+        }
+    };
+    if w * h >= 1 << 16 && rayon::current_thread_index().is_some() {
+        out.par_chunks_mut(w.max(1)).enumerate().with_min_len(8).for_each(row);
+    } else {
+        out.chunks_mut(w.max(1)).enumerate().for_each(row);
+    }
+    out
+}
+
 /// An image pyramid: level 0 is full resolution, each next level half the size.
 #[derive(Debug, Clone)]
 pub struct Pyramid {
     pub levels: Vec<ImageLevel>,
+    /// Where the levels' buffers go when the pyramid is dropped.
+    pool: Option<LevelPool>,
+}
+
+impl Drop for Pyramid {
+    fn drop(&mut self) {
+        if let Some(pool) = &self.pool {
+            for level in self.levels.drain(..) {
+                pool.give(level.data);
+            }
+        }
+    }
+}
+
+/// The level buffers of dropped pyramids, for the next frames' pyramids. A frame's level 0 is
+/// megabytes (12 bytes per pixel), and memory fresh from the system costs a page fault per
+/// 4 KiB on first touch: at KITTI's size more than building the level itself. Most frames'
+/// pyramids are dropped a frame later, so a few buffers go round. One pool per odometry (no
+/// global state); a clone shares it.
+#[derive(Debug, Clone, Default)]
+pub struct LevelPool(Arc<Mutex<Vec<Vec<[f32; 3]>>>>);
+
+/// Buffers a pool keeps at most (a few pyramids' worth).
+const POOL_BUFFERS: usize = 16;
+
+impl LevelPool {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A buffer of exactly `len` pixels, if one is waiting.
+    fn take(&self, len: usize) -> Option<Vec<[f32; 3]>> {
+        let mut buffers = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        let i = buffers.iter().position(|b| b.len() == len)?;
+        Some(buffers.swap_remove(i))
+    }
+
+    fn give(&self, buffer: Vec<[f32; 3]>) {
+        let mut buffers = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        if buffers.len() < POOL_BUFFERS {
+            buffers.push(buffer);
+        }
+    }
+
+    /// Buffers waiting.
+    pub fn len(&self) -> usize {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 /// Most pyramid levels ever used (DSO's coarse-to-fine tracking uses up to 5).
@@ -396,14 +477,35 @@ impl Pyramid {
     }
 
     pub fn new(image: &Image, max_levels: usize) -> Self {
+        Self::build(image, max_levels, None)
+    }
+
+    /// [`Self::new`], its levels written into buffers recycled through `pool` (and given back
+    /// to it when dropped).
+    pub fn new_in(image: &Image, max_levels: usize, pool: &LevelPool) -> Self {
+        Self::build(image, max_levels, Some(pool))
+    }
+
+    /// A pyramid of given levels.
+    pub fn from_levels(levels: Vec<ImageLevel>) -> Self {
+        Pyramid { levels, pool: None }
+    }
+
+    fn build(image: &Image, max_levels: usize, pool: Option<&LevelPool>) -> Self {
         let n = Pyramid::level_count(image.width, image.height, max_levels);
         let mut levels: Vec<ImageLevel> = Vec::with_capacity(n);
-        levels.push(ImageLevel::from_image(image));
-        for l in 1..n {
-            let next = levels[l - 1].downsampled();
-            levels.push(next);
+        levels.push(ImageLevel::from_intensities_in(image.width, image.height, &image.data, pool));
+        // Each level's block means from the previous level's plain intensities (a third of the
+        // bytes of its `[I, gx, gy]` level): the same values as [`ImageLevel::downsampled`].
+        let mut finer: Option<Vec<f32>> = None;
+        for _ in 1..n {
+            let (fw, fh) = (levels[levels.len() - 1].width, levels[levels.len() - 1].height);
+            let source: &[f32] = finer.as_deref().unwrap_or(&image.data);
+            let coarse = block_means(source, fw, fh);
+            levels.push(ImageLevel::from_intensities_in(fw / 2, fh / 2, &coarse, pool));
+            finer = Some(coarse);
         }
-        Pyramid { levels }
+        Pyramid { levels, pool: pool.cloned() }
     }
 
     pub fn len(&self) -> usize {
@@ -446,6 +548,28 @@ mod tests {
             for k in 0..8 {
                 assert_eq!(eight[k].to_bits(), level.intensity_unchecked(us[k], vs[k]).to_bits(), "({}, {})", us[k], vs[k]);
             }
+        }
+    }
+
+    /// Levels built from the plain intensities, into recycled buffers, are those of
+    /// `downsampled()` on fresh ones, bit for bit; dropped pyramids give their buffers back.
+    #[test]
+    fn pooled_pyramids_equal_fresh_ones_bit_for_bit() {
+        let pool = LevelPool::new();
+        let first = Pyramid::new_in(&ramp(320, 256), 5, &pool);
+        assert!(first.len() > 2 && pool.is_empty());
+        drop(first);
+        assert_eq!(pool.len(), Pyramid::level_count(320, 256, 5));
+        let img = Image::from_fn(320, 256, |x, y| ((x * 13 + y * 7) % 17) as f32 * 9.5 + 0.25 * x as f32);
+        let pooled = Pyramid::new_in(&img, 5, &pool);
+        assert!(pool.is_empty(), "every level took a recycled buffer");
+        let mut fresh = ImageLevel::from_image(&img);
+        for (l, level) in pooled.levels.iter().enumerate() {
+            if l > 0 {
+                fresh = fresh.downsampled();
+            }
+            assert_eq!((level.width, level.height), (fresh.width, fresh.height));
+            assert!(level.data.iter().flatten().zip(fresh.data.iter().flatten()).all(|(a, b)| a.to_bits() == b.to_bits()), "level {l}");
         }
     }
 

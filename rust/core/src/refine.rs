@@ -223,7 +223,7 @@ impl GlobalRefinement {
                 if level.width != camera.width || level.height != camera.height {
                     return Err(Error::input(format!("keyframe {}: image {}×{} does not match the camera", k.kept.id, level.width, level.height)));
                 }
-                let pyramid = Arc::new(Pyramid { levels: vec![level] });
+                let pyramid = Arc::new(Pyramid::from_levels(vec![level]));
                 let mut kf = Keyframe::new(k.kept.id, k.kept.frame_index, k.kept.timestamp, pyramid, k.kept.exposure, k.pose, k.kept.affine);
                 kf.energy_threshold = k.kept.energy_threshold;
                 kf.anchored = n == 0;

@@ -21,7 +21,7 @@ use std::time::Instant;
 use crate::camera::PinholeCamera;
 use crate::error::{Error, Result};
 use crate::geometry::Se3;
-use crate::image::{Image, Pyramid};
+use crate::image::{Image, LevelPool, Pyramid};
 use crate::init::{InitFrame, InitStatus, Initializer};
 use crate::map::MapPoint;
 use crate::motion::MotionHistory;
@@ -153,6 +153,8 @@ pub struct Odometry {
     settings: Settings,
     camera: PinholeCamera,
     pool: Option<Arc<rayon::ThreadPool>>,
+    /// Buffers of dropped frames' pyramids, for the next frames'.
+    level_pool: LevelPool,
     store: Arc<RwLock<TrajectoryStore>>,
     mapping: Mapping,
     /// The raw prior `T_{t,t−1}` given with each frame (kept to give poses to frames that
@@ -230,6 +232,7 @@ impl Odometry {
             settings,
             camera,
             pool,
+            level_pool: LevelPool::new(),
             store,
             mapping,
             priors: Vec::new(),
@@ -406,8 +409,8 @@ impl Odometry {
     fn track_frame(&mut self, image: &Image, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
         let t0 = Instant::now();
         let pyramid = match &self.photometric {
-            Some(p) => Arc::new(Pyramid::new(&p.apply(image)?, self.settings.pyramid_levels)),
-            None => Arc::new(Pyramid::new(image, self.settings.pyramid_levels)),
+            Some(p) => Arc::new(Pyramid::new_in(&p.apply(image)?, self.settings.pyramid_levels, &self.level_pool)),
+            None => Arc::new(Pyramid::new_in(image, self.settings.pyramid_levels, &self.level_pool)),
         };
         // Nothing below fails: the frame is now recorded.
         self.timings.pyramid += t0.elapsed().as_secs_f64();
