@@ -180,7 +180,9 @@ class Settings:
     init_frames_after_snap: int
     """Frames tracked after snapping before the window is started …"""
     init_min_flow: float
-    """… and the median translational flow (pixels, at the 640×480 scale) the depths must be triangulated from by then."""
+    """… and the median translational flow (pixels, at the 640×480 scale) the depths must be triangulated from by then (DSO asks for none; with 20 the shared 7-Scenes map came at frame 25, DSO's at 15, for no fewer wrong starts in ``bench_starts.py``)."""
+    init_min_flow_triangulated: float
+    """The same when the depths were triangulated along the prior's epipolar lines (DDSO)."""
     init_triangulate_with_prior: bool
     """With a pose prior, triangulate the first frame's points along the epipolar lines of the prior's poses instead of waiting for the regularized alignment to snap (DDSO)."""
     init_frames_after_triangulation: int

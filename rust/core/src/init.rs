@@ -392,7 +392,7 @@ impl Initializer {
             self.flow_steps = vec![self.last_flow / elapsed];
         }
         self.capped = false;
-        let min_flow = self.settings.init_min_flow * scale;
+        let min_flow = if self.triangulated { self.settings.init_min_flow_triangulated } else { self.settings.init_min_flow } * scale;
         let after = if self.triangulated { self.settings.init_frames_after_triangulation } else { self.settings.init_frames_after_snap };
         if self.snapped && self.frames_since_snap >= after && self.last_flow >= min_flow {
             InitStatus::Done

@@ -216,8 +216,11 @@ define_settings! {
     /// Frames tracked after snapping before the window is started …
     init_frames_after_snap: usize = 5,
     /// … and the median translational flow (pixels, at the 640×480 scale) the depths must be
-    /// triangulated from by then.
-    init_min_flow: f64 = 20.0,
+    /// triangulated from by then (DSO asks for none; with 20 the shared 7-Scenes map came at
+    /// frame 25, DSO's at 15, for no fewer wrong starts in `bench_starts.py`).
+    init_min_flow: f64 = 10.0,
+    /// The same when the depths were triangulated along the prior's epipolar lines (DDSO).
+    init_min_flow_triangulated: f64 = 20.0,
     /// With a pose prior, triangulate the first frame's points along the epipolar lines of the
     /// prior's poses instead of waiting for the regularized alignment to snap (DDSO).
     init_triangulate_with_prior: bool = true,
@@ -391,6 +394,7 @@ impl Settings {
             ("init_snap_energy", self.init_snap_energy),
             ("init_snap_flow", self.init_snap_flow),
             ("init_min_flow", self.init_min_flow),
+            ("init_min_flow_triangulated", self.init_min_flow_triangulated),
             ("init_max_flow_jump", self.init_max_flow_jump),
             ("init_outlier_energy", self.init_outlier_energy),
             ("init_max_rmse", self.init_max_rmse),
