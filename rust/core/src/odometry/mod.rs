@@ -156,19 +156,17 @@ pub struct PreparedFrame {
 }
 
 enum PreparedPyramid {
-    /// Built in place, in this many seconds (counted as the frame's pyramid time when tracked).
-    Ready(Result<Arc<Pyramid>>, f64),
+    Ready(Result<Arc<Pyramid>>),
     Building(std::sync::mpsc::Receiver<std::thread::Result<Result<Arc<Pyramid>>>>),
 }
 
 impl PreparedFrame {
-    /// The pyramid, once built (a panic of the build is raised here), and the seconds it took
-    /// in place before (none when it was built on the workers).
-    fn wait(self) -> (Result<Arc<Pyramid>>, f64) {
+    /// The pyramid, once built (a panic of the build is raised here).
+    fn wait(self) -> Result<Arc<Pyramid>> {
         match self.pyramid {
-            PreparedPyramid::Ready(r, seconds) => (r, seconds),
+            PreparedPyramid::Ready(r) => r,
             PreparedPyramid::Building(rx) => match rx.recv() {
-                Ok(Ok(r)) => (r, 0.0),
+                Ok(Ok(r)) => r,
                 Ok(Err(panic)) => std::panic::resume_unwind(panic),
                 Err(_) => panic!("the pyramid build ended without a result"),
             },
@@ -453,11 +451,7 @@ impl Odometry {
                 PreparedPyramid::Building(rx)
             }
             // With concurrent mapping the pool is the mapper's: build here.
-            None => {
-                let t0 = Instant::now();
-                let pyramid = build();
-                PreparedPyramid::Ready(pyramid, t0.elapsed().as_secs_f64())
-            }
+            None => PreparedPyramid::Ready(build()),
         };
         Ok(PreparedFrame { width, height, pyramid })
     }
@@ -491,14 +485,12 @@ impl Odometry {
 
     fn track_frame(&mut self, frame: FrameSource, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
         let t0 = Instant::now();
-        let (pyramid, before) = match frame {
-            FrameSource::Image(image) => (build_pyramid(image, self.photometric.as_deref(), self.settings.pyramid_levels, &self.level_pool), 0.0),
-            FrameSource::Prepared(p) => p.wait(),
+        let pyramid = match frame {
+            FrameSource::Image(image) => build_pyramid(image, self.photometric.as_deref(), self.settings.pyramid_levels, &self.level_pool)?,
+            FrameSource::Prepared(p) => p.wait()?,
         };
-        let pyramid = pyramid?;
-        // Nothing below fails: the frame is now recorded. (The pyramid's time is what this
-        // thread spent on it: building it, or waiting for the workers.)
-        self.timings.pyramid += before + t0.elapsed().as_secs_f64();
+        // Nothing below fails: the frame is now recorded.
+        self.timings.pyramid += t0.elapsed().as_secs_f64();
         self.timings.frames += 1;
         self.last_timestamp = Some(timestamp);
         self.priors.push(prior);
