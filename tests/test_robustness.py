@@ -12,7 +12,6 @@ refuses good input, raises another class, or panics fails the test.
 from __future__ import annotations
 
 import inspect
-import itertools
 import os
 import signal
 import subprocess
@@ -252,8 +251,6 @@ def _entry_points() -> dict[str, object]:
     refinable = core.Odometry(cam, core.Settings(keep_keyframe_images=True))
     refinement = refinable.refinement()
     odo.track(img, 0.0)
-    prepared = core.Odometry(cam)
-    stamps = itertools.count()
     eye = np.eye(4)
     return {
         "Camera": lambda: core.Camera(200.0, 200.0, 79.5, 59.5, 160, 120),
@@ -295,10 +292,6 @@ def _entry_points() -> dict[str, object]:
         "Odometry.settings": lambda: odo.settings,
         "Odometry.check_frame": lambda: odo.check_frame(img.shape[1], img.shape[0], 1.0),
         "Odometry.track": lambda: odo.track(img, 1.0),
-        "Odometry.prepare": lambda: odo.prepare(img),
-        "Odometry.track_prepared": lambda: prepared.track_prepared(prepared.prepare(img), float(next(stamps))),
-        # Made only by Odometry.prepare (no constructor of its own).
-        "PreparedFrame": lambda: odo.prepare(img),
         "Odometry.reset": lambda: odo.reset(),
         "Odometry.flush": lambda: odo.flush(),
         "Odometry.trajectory": lambda: odo.trajectory(),

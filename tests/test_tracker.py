@@ -75,36 +75,6 @@ def test_same_input_gives_identical_trajectory_files(tmp_path) -> None:
     assert paths[0].read_bytes() == paths[1].read_bytes()
 
 
-def test_prepared_frames_track_exactly_as_plain_ones() -> None:
-    """A pyramid built ahead on the worker threads (what Tracker does while a prior runs) gives
-    the same poses, bit for bit, as one built inside track(); a prepared frame is tracked once,
-    and a frame of the wrong size is refused before anything is recorded."""
-    from ddso import _core
-    from ddso.errors import DdsoError, TrackerStateError
-
-    seq = drive_frames(202, 40)
-    runs = []
-    for prepared in (False, True):
-        odo = _core.Odometry(seq.camera)
-        poses = []
-        for f in seq:
-            image = np.asarray(f.image)
-            r = odo.track_prepared(odo.prepare(image), f.timestamp) if prepared else odo.track(image, f.timestamp)
-            poses.append(np.full((4, 4), np.nan) if r["pose"] is None else r["pose"])
-        runs.append(np.array(poses))
-        if prepared:
-            frame = odo.prepare(np.asarray(seq[0].image))
-            odo.track_prepared(frame, 1e6)
-            with pytest.raises(TrackerStateError, match="once"):
-                odo.track_prepared(frame, 2e6)
-            count = odo.stats()["frames"]
-            with pytest.raises(DdsoError):
-                odo.prepare(np.zeros((10, 12), np.uint8))
-            assert odo.stats()["frames"] == count
-    assert np.isfinite(runs[0][-1]).all()
-    np.testing.assert_array_equal(runs[0], runs[1])
-
-
 def test_real_kitti_frames_track_to_the_end() -> None:
     from ddso.datasets import KittiOdometry
 

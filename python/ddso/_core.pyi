@@ -396,9 +396,6 @@ class OdometryResult(TypedDict):
     active_points: int
     keyframes_in_window: int
 
-class PreparedFrame:
-    """A frame whose pyramid :meth:`Odometry.prepare` is building, for :meth:`Odometry.track_prepared`."""
-
 class Odometry:
     """Monocular DSO with optional relative-pose priors; ``ddso.Tracker`` wraps it."""
 
@@ -417,12 +414,6 @@ class Odometry:
         """Track the next frame. A refused frame leaves the odometry unchanged; after an
         ``InternalError`` frames are refused until :meth:`reset`. Calls from several threads
         are serialized."""
-    def prepare(self, image: Image) -> PreparedFrame:
-        """Start building the frame's pyramid and return at once (on the worker threads with
-        sequential mapping, e.g. while a prior's network runs); records nothing."""
-    def track_prepared(self, frame: PreparedFrame, timestamp: float, exposure: float | None = None,
-                       prior: npt.NDArray[np.float64] | None = None) -> OdometryResult:
-        """:meth:`track` of a frame from :meth:`prepare` (each is tracked once)."""
     def reset(self) -> None:
         """Forget everything."""
     def flush(self) -> None:

@@ -402,16 +402,13 @@ class Tracker:
             self._odometry.check_frame(image.shape[1], image.shape[0], timestamp, exposure)
             given = image
             image = self._intensities(image, index)
+            prior = None
             if self._prior is not None and self._previous is not None:
-                # The core builds the frame's pyramid on its worker threads while the prior runs.
-                frame = self._odometry.prepare(image)
                 t0 = time.perf_counter()
                 value = self._prior(self._previous, image)
                 self._prior_seconds += time.perf_counter() - t0
                 prior = _check_prior_output(value, index)
-                r = self._odometry.track_prepared(frame, timestamp, exposure, prior)
-            else:
-                r = self._odometry.track(image, timestamp, exposure, None)
+            r = self._odometry.track(image, timestamp, exposure, prior)
             pose = r["pose"]
             result = TrackResult(
                 index=index,

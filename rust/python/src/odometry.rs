@@ -36,24 +36,6 @@ pub struct PyOdometry {
     broken: AtomicBool,
 }
 
-/// A frame being prepared for :meth:`Odometry.track_prepared` (what :meth:`Odometry.prepare`
-/// returns).
-#[pyclass(name = "PreparedFrame", module = "ddso._core", frozen)]
-pub struct PyPreparedFrame {
-    inner: Mutex<Option<ddso_core::odometry::PreparedFrame>>,
-}
-
-/// A prior relative pose (4×4) from Python, `None` when absent.
-fn prior_from_py(prior: Option<&Bound<'_, PyAny>>) -> PyResult<Option<Se3>> {
-    match prior {
-        Some(p) if !p.is_none() => {
-            let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
-            Ok(Some(guarded(|| Se3::from_matrix(&m)).map_err(|e| InvalidInput::new_err(format!("prior: {e}")))?))
-        }
-        _ => Ok(None),
-    }
-}
-
 fn frame_result<'py>(py: Python<'py>, r: &FrameResult) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("index", r.index)?;
@@ -121,19 +103,6 @@ impl PyOdometry {
             let mut odometry = self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
             guarded(|| f(&mut odometry))
         })
-    }
-
-    /// Run a tracking call: its result as a dict; an internal error marks the odometry broken.
-    fn tracked<'py>(&self, py: Python<'py>, f: impl FnOnce(&mut Odometry) -> ddso_core::Result<FrameResult> + Send) -> PyResult<Bound<'py, PyDict>> {
-        match self.with(py, f) {
-            Ok(r) => frame_result(py, &r),
-            Err(e) => {
-                if e.is_instance_of::<InternalError>(py) {
-                    self.broken.store(true, Ordering::SeqCst);
-                }
-                Err(e)
-            }
-        }
     }
 
     fn check_usable(&self) -> PyResult<()> {
@@ -217,43 +186,23 @@ impl PyOdometry {
         boundary(|| {
             self.check_usable()?;
             let img = image_from_py(image, "image")?;
-            let prior = prior_from_py(prior)?;
-            self.tracked(py, |o| o.track(&img, timestamp, exposure, prior))
-        })
-    }
-
-    /// Start building a frame's image pyramid and return at once (with sequential mapping it is
-    /// built on the worker threads meanwhile, e.g. while a pose prior's network runs); pass the
-    /// result to :meth:`track_prepared`. Refuses an image of the wrong size or type. Records
-    /// nothing.
-    fn prepare(&self, py: Python<'_>, image: &Bound<'_, PyAny>) -> PyResult<PyPreparedFrame> {
-        boundary(|| {
-            self.check_usable()?;
-            let img = image_from_py(image, "image")?;
-            let frame = self.with(py, move |o| o.prepare(img))?;
-            Ok(PyPreparedFrame { inner: Mutex::new(Some(frame)) })
-        })
-    }
-
-    /// :meth:`track` of a frame started with :meth:`prepare` (each prepared frame is tracked
-    /// once).
-    #[pyo3(signature = (frame, timestamp, exposure = None, prior = None))]
-    fn track_prepared<'py>(
-        &self,
-        py: Python<'py>,
-        frame: &PyPreparedFrame,
-        timestamp: f64,
-        exposure: Option<f64>,
-        prior: Option<&Bound<'py, PyAny>>,
-    ) -> PyResult<Bound<'py, PyDict>> {
-        boundary(|| {
-            self.check_usable()?;
-            let prior = prior_from_py(prior)?;
-            let prepared = frame.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).take();
-            let Some(prepared) = prepared else {
-                return Err(TrackerStateError::new_err("this prepared frame was tracked already: prepare() each frame once"));
+            let prior = match prior {
+                Some(p) if !p.is_none() => {
+                    let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
+                    Some(guarded(|| Se3::from_matrix(&m)).map_err(|e| InvalidInput::new_err(format!("prior: {e}")))?)
+                }
+                _ => None,
             };
-            self.tracked(py, move |o| o.track_prepared(prepared, timestamp, exposure, prior))
+            let result = self.with(py, |o| o.track(&img, timestamp, exposure, prior));
+            match result {
+                Ok(r) => frame_result(py, &r),
+                Err(e) => {
+                    if e.is_instance_of::<InternalError>(py) {
+                        self.broken.store(true, Ordering::SeqCst);
+                    }
+                    Err(e)
+                }
+            }
         })
     }
 
@@ -442,7 +391,6 @@ impl PyOdometry {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyOdometry>()?;
-    m.add_class::<PyPreparedFrame>()?;
     m.add_class::<crate::refine::PyRefinement>()?;
     m.add("ROTATION_TOLERANCE", ddso_core::geometry::ROTATION_TOLERANCE)
 }

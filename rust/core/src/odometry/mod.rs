@@ -148,46 +148,6 @@ enum Phase {
     Tracking,
 }
 
-/// A frame whose pyramid [`Odometry::prepare`] is building, for [`Odometry::track_prepared`].
-pub struct PreparedFrame {
-    width: usize,
-    height: usize,
-    pyramid: PreparedPyramid,
-}
-
-enum PreparedPyramid {
-    Ready(Result<Arc<Pyramid>>),
-    Building(std::sync::mpsc::Receiver<std::thread::Result<Result<Arc<Pyramid>>>>),
-}
-
-impl PreparedFrame {
-    /// The pyramid, once built (a panic of the build is raised here).
-    fn wait(self) -> Result<Arc<Pyramid>> {
-        match self.pyramid {
-            PreparedPyramid::Ready(r) => r,
-            PreparedPyramid::Building(rx) => match rx.recv() {
-                Ok(Ok(r)) => r,
-                Ok(Err(panic)) => std::panic::resume_unwind(panic),
-                Err(_) => panic!("the pyramid build ended without a result"),
-            },
-        }
-    }
-}
-
-/// What a frame is tracked from: its image, or a pyramid being prepared.
-enum FrameSource<'a> {
-    Image(&'a Image),
-    Prepared(PreparedFrame),
-}
-
-/// A frame's pyramid: the photometric calibration applied, levels from the pool's buffers.
-fn build_pyramid(image: &Image, photometric: Option<&PhotometricCalibration>, levels: usize, pool: &LevelPool) -> Result<Arc<Pyramid>> {
-    Ok(Arc::new(match photometric {
-        Some(p) => Pyramid::new_in(&p.apply(image)?, levels, pool),
-        None => Pyramid::new_in(image, levels, pool),
-    }))
-}
-
 /// Monocular direct sparse odometry.
 pub struct Odometry {
     settings: Settings,
@@ -233,7 +193,7 @@ pub struct Odometry {
     /// The tracking side's stage timings (the mapper keeps its own).
     timings: StageTimings,
     cost: RobustCost,
-    photometric: Option<Arc<PhotometricCalibration>>,
+    photometric: Option<PhotometricCalibration>,
 }
 
 impl Odometry {
@@ -322,7 +282,7 @@ impl Odometry {
                 }
             }
         }
-        self.photometric = calibration.map(Arc::new);
+        self.photometric = calibration;
         Ok(())
     }
 
@@ -429,44 +389,7 @@ impl Odometry {
     /// every fallible step runs before any state changes, and what follows cannot fail (a
     /// breakdown of the map is reported as a `Lost` frame, never as an error).
     pub fn track(&mut self, image: &Image, timestamp: f64, exposure: Option<f64>, prior: Option<Se3>) -> Result<FrameResult> {
-        self.track_source(FrameSource::Image(image), timestamp, exposure, prior)
-    }
-
-    /// Start building a frame's pyramid (photometric correction and levels) for
-    /// [`Self::track_prepared`], and return at once: with sequential mapping the build runs on
-    /// the worker pool while the caller does other work (a pose prior's network, say). Nothing
-    /// is recorded; a frame of the wrong size is refused here.
-    pub fn prepare(&self, image: Image) -> Result<PreparedFrame> {
-        self.camera.check_image_size(image.width, image.height)?;
-        let (photometric, levels, pool) = (self.photometric.clone(), self.settings.pyramid_levels, self.level_pool.clone());
-        let build = move || build_pyramid(&image, photometric.as_deref(), levels, &pool);
-        let (width, height) = (self.camera.width, self.camera.height);
-        let pyramid = match self.pool.as_ref().filter(|_| !self.mapping.is_concurrent()) {
-            Some(workers) => {
-                let (tx, rx) = std::sync::mpsc::channel();
-                // A panic is carried to `track_prepared`, to be raised there like any other.
-                workers.spawn(move || {
-                    let _ = tx.send(std::panic::catch_unwind(std::panic::AssertUnwindSafe(build)));
-                });
-                PreparedPyramid::Building(rx)
-            }
-            // With concurrent mapping the pool is the mapper's: build here.
-            None => PreparedPyramid::Ready(build()),
-        };
-        Ok(PreparedFrame { width, height, pyramid })
-    }
-
-    /// [`Self::track`] with the pyramid [`Self::prepare`] started (waiting for it if needed).
-    pub fn track_prepared(&mut self, frame: PreparedFrame, timestamp: f64, exposure: Option<f64>, prior: Option<Se3>) -> Result<FrameResult> {
-        self.track_source(FrameSource::Prepared(frame), timestamp, exposure, prior)
-    }
-
-    fn track_source(&mut self, frame: FrameSource, timestamp: f64, exposure: Option<f64>, prior: Option<Se3>) -> Result<FrameResult> {
-        let (width, height) = match &frame {
-            FrameSource::Image(image) => (image.width, image.height),
-            FrameSource::Prepared(p) => (p.width, p.height),
-        };
-        self.check_frame(width, height, timestamp, exposure)?;
+        self.check_frame(image.width, image.height, timestamp, exposure)?;
         let exposure = exposure.unwrap_or(1.0);
         if let Some(p) = &prior {
             if p.translation.iter().any(|v| !v.is_finite()) {
@@ -478,16 +401,16 @@ impl Odometry {
         // waiting for the mapper could otherwise take the worker the mapper needs).
         let pool = self.pool.clone().filter(|_| !self.mapping.is_concurrent());
         match &pool {
-            Some(p) => p.install(|| self.track_frame(frame, timestamp, exposure, prior)),
-            None => self.track_frame(frame, timestamp, exposure, prior),
+            Some(p) => p.install(|| self.track_frame(image, timestamp, exposure, prior)),
+            None => self.track_frame(image, timestamp, exposure, prior),
         }
     }
 
-    fn track_frame(&mut self, frame: FrameSource, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
+    fn track_frame(&mut self, image: &Image, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
         let t0 = Instant::now();
-        let pyramid = match frame {
-            FrameSource::Image(image) => build_pyramid(image, self.photometric.as_deref(), self.settings.pyramid_levels, &self.level_pool)?,
-            FrameSource::Prepared(p) => p.wait()?,
+        let pyramid = match &self.photometric {
+            Some(p) => Arc::new(Pyramid::new_in(&p.apply(image)?, self.settings.pyramid_levels, &self.level_pool)),
+            None => Arc::new(Pyramid::new_in(image, self.settings.pyramid_levels, &self.level_pool)),
         };
         // Nothing below fails: the frame is now recorded.
         self.timings.pyramid += t0.elapsed().as_secs_f64();
