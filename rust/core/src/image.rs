@@ -151,15 +151,8 @@ impl ImageLevel {
     /// The next coarser level: 2×2 block means of this level's intensities (an odd last row or
     /// column is dropped), with their gradients.
     pub fn downsampled(&self) -> ImageLevel {
-        let (w, h) = (self.width / 2, self.height / 2);
-        let sw = self.width;
-        let src = &self.data;
-        let mut intensity = Vec::with_capacity(w * h);
-        for y in 0..h {
-            let (r0, r1) = (&src[2 * y * sw..2 * y * sw + 2 * w], &src[(2 * y + 1) * sw..(2 * y + 1) * sw + 2 * w]);
-            intensity.extend(r0.chunks_exact(2).zip(r1.chunks_exact(2)).map(|(a, b)| 0.25 * (a[0][0] + a[1][0] + b[0][0] + b[1][0])));
-        }
-        ImageLevel::from_intensities(w, h, &intensity)
+        let intensity: Vec<f32> = self.data.iter().map(|d| d[0]).collect();
+        ImageLevel::from_intensities(self.width / 2, self.height / 2, &block_means(&intensity, self.width, self.height))
     }
 
     #[inline]
@@ -382,8 +375,8 @@ impl ImageLevel {
 }
 
 /// The 2×2 block means of a `width × height` intensity image (an odd last row or column is
-/// dropped), summed in the order [`ImageLevel::downsampled`] sums them. Rows in parallel for
-/// large levels, on a worker of the caller's pool only (as [`ImageLevel::from_intensities`]).
+/// dropped). Rows in parallel for large levels, on a worker of the caller's pool only (as
+/// [`ImageLevel::from_intensities`]).
 fn block_means(intensity: &[f32], width: usize, height: usize) -> Vec<f32> {
     let (w, h) = (width / 2, height / 2);
     let mut out = vec![0.0f32; w * h];
@@ -496,7 +489,7 @@ impl Pyramid {
         let mut levels: Vec<ImageLevel> = Vec::with_capacity(n);
         levels.push(ImageLevel::from_intensities_in(image.width, image.height, &image.data, pool));
         // Each level's block means from the previous level's plain intensities (a third of the
-        // bytes of its `[I, gx, gy]` level): the same values as [`ImageLevel::downsampled`].
+        // bytes of its `[I, gx, gy]` level, which [`ImageLevel::downsampled`] starts from).
         let mut finer: Option<Vec<f32>> = None;
         for _ in 1..n {
             let (fw, fh) = (levels[levels.len() - 1].width, levels[levels.len() - 1].height);

@@ -104,11 +104,13 @@ pub unsafe fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &Ima
         let top = _mm256_add_ps(_mm256_mul_ps(w00, a), _mm256_mul_ps(w10, b));
         _mm256_add_ps(_mm256_add_ps(top, _mm256_mul_ps(w01, cc)), _mm256_mul_ps(w11, d))
     };
-    let (intensity, gx, gy) = (channel(0), channel(1), channel(2));
+    // Energy-only evaluations need no gradients.
+    let intensity = channel(0);
+    let (gx, gy) = if JAC { (channel(1), channel(2)) } else { (_mm256_setzero_ps(), _mm256_setzero_ps()) };
     let tr = &pair.transfer;
     let (scale, host_b, target_b, huber) = (set(tr.scale), set(tr.host_b), set(tr.target_b), set(cost.huber));
     // Per-pixel terms, stored lane by lane and summed pixel after pixel below.
-    const TERMS: usize = 16;
+    const TERMS: usize = 15;
     let mut terms = [[0.0f64; MAX_PATTERN]; TERMS];
     for h in 0..2 {
         let half = |x: __m256| if h == 0 { _mm256_cvtps_pd(_mm256_castps256_ps128(x)) } else { _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(x)) };
@@ -143,10 +145,9 @@ pub unsafe fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &Ima
                 whw,
                 _mm256_mul_pd(wsh, r),
                 _mm256_mul_pd(whw, r),
-                e,
             ];
         }
-        let used = if JAC { TERMS - 1 } else { 1 };
+        let used = if JAC { TERMS } else { 1 };
         for (t, v) in terms.iter_mut().zip(&out).take(used) {
             // SAFETY: lanes 4h..4h + 4 of an eight-element array.
             unsafe { _mm256_storeu_pd(t.as_mut_ptr().add(4 * h), *v) };
