@@ -16,6 +16,8 @@ use nalgebra::{Matrix3, Vector3};
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::ImageLevel;
+mod lanes;
+
 use crate::residual::{center_jacobian, patch_moments, BrightnessTransfer, HostPatch, PairProjection, RobustCost, PATTERN8};
 
 /// Margin in pixels that traced positions keep from the border.
@@ -117,6 +119,63 @@ impl TraceProjection {
         }
         let reach = offsets.iter().flat_map(|o| [o[0].abs(), o[1].abs()]).fold(0.0, f64::max);
         TraceProjection { camera: *camera, krki, kt: k * t_th.translation, offsets, reach }
+    }
+}
+
+/// One candidate's epipolar search in a target: what the photometric energy of its pattern at
+/// a position of the line needs.
+pub(crate) struct LineSearch<'a> {
+    target: &'a ImageLevel,
+    /// The pattern as it appears in the target.
+    offsets: &'a [[f64; 2]; 8],
+    /// Host intensities brought into the target's brightness.
+    predicted: [f64; 8],
+    weight: [f64; 8],
+    cost: RobustCost,
+    /// Positions in `[lo, hi_u) × [lo, hi_v)` have every pattern pixel inside the level.
+    lo: f64,
+    hi_u: f64,
+    hi_v: f64,
+}
+
+impl LineSearch<'_> {
+    /// The pattern's energy with its centre at (x, y): the definition, pixel by pixel, 10¹⁰ if a
+    /// pattern pixel is outside.
+    fn energy_at(&self, x: f64, y: f64) -> f64 {
+        let (offsets, target) = (self.offsets, self.target);
+        let mut e = 0.0;
+        if x >= self.lo && y >= self.lo && x < self.hi_u && y < self.hi_v {
+            // Every pattern pixel is inside: no per-pixel checks, the intensity alone.
+            let us: [f64; 8] = std::array::from_fn(|i| x + offsets[i][0]);
+            let vs: [f64; 8] = std::array::from_fn(|i| y + offsets[i][1]);
+            let values = target.intensities8_unchecked(&us, &vs);
+            for i in 0..8 {
+                e += self.cost.energy(values[i] as f64 - self.predicted[i], self.weight[i]);
+            }
+            return e;
+        }
+        for i in 0..8 {
+            match target.sample(x + offsets[i][0], y + offsets[i][1]) {
+                Some(v) => e += self.cost.energy(v[0] - self.predicted[i], self.weight[i]),
+                None => return 1e10,
+            }
+        }
+        e
+    }
+
+    /// `out[i]` = the energy at `start + dir·min(i·step, t_max)`, the discrete search's steps;
+    /// four steps at a time in lanes where the CPU has AVX2 (the same values bit for bit).
+    fn energies_along(&self, start: (f64, f64), dir: (f64, f64), step: f64, t_max: f64, out: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        if lanes::supports(self.target) {
+            // SAFETY: `supports` checked the CPU and the level.
+            unsafe { lanes::energies_along(self, start, dir, step, t_max, out) };
+            return;
+        }
+        for (i, e) in out.iter_mut().enumerate() {
+            let t = (i as f64 * step).min(t_max);
+            *e = self.energy_at(start.0 + dir.0 * t, start.1 + dir.1 * t);
+        }
     }
 }
 
@@ -255,28 +314,15 @@ impl ImmaturePoint {
             return TraceStatus::BadCondition;
         }
         error_px = error_px.min(10.0);
-        let offsets = &pair.offsets;
-        let predicted: [f64; 8] = std::array::from_fn(|i| transfer.apply(self.patch.intensity[i]));
-        let (lo, hi_u, hi_v) = (pair.reach, target.width as f64 - 1.0 - pair.reach - 1e-6, target.height as f64 - 1.0 - pair.reach - 1e-6);
-        let energy_at = |x: f64, y: f64| -> f64 {
-            let mut e = 0.0;
-            if x >= lo && y >= lo && x < hi_u && y < hi_v {
-                // Every pattern pixel is inside: no per-pixel checks, the intensity alone.
-                let us: [f64; 8] = std::array::from_fn(|i| x + offsets[i][0]);
-                let vs: [f64; 8] = std::array::from_fn(|i| y + offsets[i][1]);
-                let values = target.intensities8_unchecked(&us, &vs);
-                for i in 0..8 {
-                    e += cost.energy(values[i] as f64 - predicted[i], self.patch.weight[i]);
-                }
-                return e;
-            }
-            for i in 0..8 {
-                match target.sample(x + offsets[i][0], y + offsets[i][1]) {
-                    Some(v) => e += cost.energy(v[0] - predicted[i], self.patch.weight[i]),
-                    None => return 1e10,
-                }
-            }
-            e
+        let search = LineSearch {
+            target,
+            offsets: &pair.offsets,
+            predicted: std::array::from_fn(|i| transfer.apply(self.patch.intensity[i])),
+            weight: std::array::from_fn(|i| self.patch.weight[i]),
+            cost: *cost,
+            lo: pair.reach,
+            hi_u: target.width as f64 - 1.0 - pair.reach - 1e-6,
+            hi_v: target.height as f64 - 1.0 - pair.reach - 1e-6,
         };
         // Discrete search.
         let mut n_steps = (dist / s.step).floor() as usize + 2;
@@ -294,10 +340,7 @@ impl ImmaturePoint {
             on_heap.resize(n_steps, 0.0);
             &mut on_heap
         };
-        for (i, e) in energies.iter_mut().enumerate() {
-            let t = (i as f64 * step).min(dist + s.step);
-            *e = energy_at(p_min.0 + dirx * t, p_min.1 + diry * t);
-        }
+        search.energies_along(p_min, (dirx, diry), step, dist + s.step, energies);
         let energies: &[f64] = energies;
         let (best_i, best_e) = energies.iter().enumerate().fold((0, f64::INFINITY), |b, (i, &e)| if e < b.1 { (i, e) } else { b });
         let second = energies
@@ -319,11 +362,11 @@ impl ImmaturePoint {
             let (mut h, mut b) = (0.0, 0.0);
             let mut ok = true;
             for i in 0..8 {
-                let Some(v) = target.sample(x + offsets[i][0], y + offsets[i][1]) else {
+                let Some(v) = target.sample(x + pair.offsets[i][0], y + pair.offsets[i][1]) else {
                     ok = false;
                     break;
                 };
-                let r = v[0] - predicted[i];
+                let r = v[0] - search.predicted[i];
                 let j = v[1] * dirx + v[2] * diry;
                 let (_, w) = cost.evaluate(r, self.patch.weight[i]);
                 h += w * j * j;
@@ -334,7 +377,7 @@ impl ImmaturePoint {
             }
             let delta = (-b / h).clamp(-0.5 * step.max(1.0), 0.5 * step.max(1.0));
             let t_new = t_best + delta;
-            let e_new = energy_at(p_min.0 + dirx * t_new, p_min.1 + diry * t_new);
+            let e_new = search.energy_at(p_min.0 + dirx * t_new, p_min.1 + diry * t_new);
             if e_new < e_best {
                 t_best = t_new;
                 e_best = e_new;

@@ -1,0 +1,182 @@
+//! The epipolar search's energies with four positions of the line in AVX2 lanes, bit for bit.
+//!
+//! A candidate's first trace after its keyframe searches up to 44 positions of an open line
+//! (KITTI size), and the frame after every keyframe traces some 1500 such candidates: the
+//! discrete search is most of a non-keyframe's time. Its definition,
+//! [`LineSearch::energy_at`], evaluates one position at a time: eight bilinear samples, then
+//! eight Huber energies summed in double precision. Here four consecutive positions are the
+//! lanes and the pattern pixels the loop, so each lane sums its own eight terms in the
+//! definition's order with no horizontal step, and positions, cells, interpolation (in single
+//! precision, as the definition's sampler) and energies are four-wide.
+//!
+//! Every operation is the definition's, in its order and precision (no fused multiply-add), so
+//! the energies are identical to it, not merely close. Groups of four with a position near the
+//! border, and the last steps, go through the definition itself.
+
+use super::LineSearch;
+use crate::image::ImageLevel;
+
+/// Whether [`energies_along`] can take this target: the CPU has AVX2 and FMA (checked once),
+/// and the level's float offsets fit 32-bit integers.
+#[inline]
+pub fn supports(target: &ImageLevel) -> bool {
+    crate::cpu::has_avx2_fma() && target.width >= 2 && target.height >= 2 && 3 * (target.width * target.height + target.width + 1) < i32::MAX as usize
+}
+
+/// [`LineSearch::energies_along`] in lanes.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, and [`supports`] must hold for the search's target.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn energies_along(search: &LineSearch, start: (f64, f64), dir: (f64, f64), step: f64, t_max: f64, out: &mut [f64]) {
+    use std::arch::x86_64::*;
+    let target = search.target;
+    let set = _mm256_set1_pd;
+    let (w, h) = (target.width as i32, target.height as i32);
+    let base = target.data.as_ptr() as *const f32;
+    let below = 3 * target.width;
+    let (lo, hi_u, hi_v) = (set(search.lo), set(search.hi_u), set(search.hi_v));
+    let (x_start, y_start, dx, dy) = (set(start.0), set(start.1), set(dir.0), set(dir.1));
+    let (step_v, t_max_v) = (set(step), set(t_max));
+    let (huber, two, sign) = (set(search.cost.huber), set(2.0), set(-0.0));
+    // Bilinear cell of four coordinates as `ImageLevel::clamped_cell`: clamped to [−1, 2³⁰]
+    // (no cell changes, the conversion stays in range), truncated, clamped to [0, max]; the
+    // fractions rounded to f32.
+    let cell = |c: __m256d, max: i32| -> (__m128i, __m128) {
+        let c0 = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(c, set(-1.0)), set(1073741824.0)));
+        let c0 = _mm_min_epi32(_mm_max_epi32(c0, _mm_setzero_si128()), _mm_set1_epi32(max));
+        (c0, _mm256_cvtpd_ps(_mm256_sub_pd(c, _mm256_cvtepi32_pd(c0))))
+    };
+    // Lanes 0 and 3 of four 16-byte loads → ([left ×4], [right ×4]): a load at a pixel's
+    // intensity reads `[I, ∂I/∂x, ∂I/∂y]` and the right neighbour's I.
+    let split = |r0: __m128, r1: __m128, r2: __m128, r3: __m128| {
+        let (u01, u23) = (_mm_shuffle_ps::<0b11_00_11_00>(r0, r1), _mm_shuffle_ps::<0b11_00_11_00>(r2, r3));
+        (_mm_shuffle_ps::<0b10_00_10_00>(u01, u23), _mm_shuffle_ps::<0b11_01_11_01>(u01, u23))
+    };
+    let groups = out.len() / 4;
+    for g in 0..groups {
+        let i0 = 4 * g;
+        // t = min(i·step, t_max), x = start + dir·t, lane by lane as the definition.
+        let t = _mm256_min_pd(_mm256_mul_pd(_mm256_set_pd((i0 + 3) as f64, (i0 + 2) as f64, (i0 + 1) as f64, i0 as f64), step_v), t_max_v);
+        let x = _mm256_add_pd(x_start, _mm256_mul_pd(dx, t));
+        let y = _mm256_add_pd(y_start, _mm256_mul_pd(dy, t));
+        let inside = _mm256_and_pd(
+            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, lo), _mm256_cmp_pd::<_CMP_GE_OQ>(y, lo)),
+            _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(x, hi_u), _mm256_cmp_pd::<_CMP_LT_OQ>(y, hi_v)),
+        );
+        // SAFETY: four doubles into a four-element slice.
+        let slot = unsafe { out.as_mut_ptr().add(i0) };
+        if _mm256_movemask_pd(inside) != 0b1111 {
+            // Near the border: the definition, with its per-pixel checks.
+            let (mut xs, mut ys) = ([0.0f64; 4], [0.0f64; 4]);
+            // SAFETY: four doubles into four-element arrays.
+            unsafe { (_mm256_storeu_pd(xs.as_mut_ptr(), x), _mm256_storeu_pd(ys.as_mut_ptr(), y)) };
+            for k in 0..4 {
+                // SAFETY: lane k of the group, inside `out`.
+                unsafe { *slot.add(k) = search.energy_at(xs[k], ys[k]) };
+            }
+            continue;
+        }
+        let mut e = _mm256_setzero_pd();
+        for k in 0..8 {
+            let [ox, oy] = search.offsets[k];
+            let (x0, fx) = cell(_mm256_add_pd(x, set(ox)), w - 2);
+            let (y0, fy) = cell(_mm256_add_pd(y, set(oy)), h - 2);
+            let i = _mm_mullo_epi32(_mm_add_epi32(_mm_mullo_epi32(y0, _mm_set1_epi32(w)), x0), _mm_set1_epi32(3));
+            let mut at = [0i32; 4];
+            // SAFETY: four i32 into a four-element array.
+            unsafe { _mm_storeu_si128(at.as_mut_ptr() as *mut __m128i, i) };
+            // SAFETY: x0 ≤ w − 2 and y0 ≤ h − 2, so the cell's pixels and their right
+            // neighbours are inside the level and both 4-float loads stay inside it.
+            let rows = |l: usize| unsafe {
+                let q = base.add(at[l] as usize);
+                (_mm_loadu_ps(q), _mm_loadu_ps(q.add(below)))
+            };
+            let (r0, r1, r2, r3) = (rows(0), rows(1), rows(2), rows(3));
+            let (a, b) = split(r0.0, r1.0, r2.0, r3.0);
+            let (c, d) = split(r0.1, r1.1, r2.1, r3.1);
+            // `ImageLevel::intensity_unchecked`: the same f32 products and sums, in its order.
+            let top = _mm_add_ps(a, _mm_mul_ps(fx, _mm_sub_ps(b, a)));
+            let bottom = _mm_add_ps(c, _mm_mul_ps(fx, _mm_sub_ps(d, c)));
+            let value = _mm_add_ps(top, _mm_mul_ps(fy, _mm_sub_ps(bottom, top)));
+            // `RobustCost::energy`: w·c·(2|r| − c), c = min(|r|, γ).
+            let r = _mm256_sub_pd(_mm256_cvtps_pd(value), set(search.predicted[k]));
+            let abs_r = _mm256_andnot_pd(sign, r);
+            let c = _mm256_min_pd(abs_r, huber);
+            let term = _mm256_mul_pd(_mm256_mul_pd(set(search.weight[k]), c), _mm256_sub_pd(_mm256_mul_pd(two, abs_r), c));
+            e = _mm256_add_pd(e, term);
+        }
+        // SAFETY: as above.
+        unsafe { _mm256_storeu_pd(slot, e) };
+    }
+    for (i, e) in out.iter_mut().enumerate().skip(4 * groups) {
+        let t = (i as f64 * step).min(t_max);
+        *e = search.energy_at(start.0 + dir.0 * t, start.1 + dir.1 * t);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::PinholeCamera;
+    use crate::geometry::{Se3, So3};
+    use crate::image::Pyramid;
+    use crate::points::TraceProjection;
+    use crate::residual::RobustCost;
+    use crate::testing::render_corridor;
+    use nalgebra::Vector3;
+
+    /// Lines in every direction, from inside the image and across its border, with rotated
+    /// patterns and fractional steps: the lanes give the definition's energies bit for bit.
+    #[test]
+    fn lanes_give_the_definition_bit_for_bit() {
+        let cam = PinholeCamera::new(300.0, 300.0, 159.5, 119.5, 320, 240).unwrap();
+        let (img, _) = render_corridor(&cam, &Se3::identity(), 1.0);
+        let level = Pyramid::new(&img, 1);
+        let target = level.level(0);
+        if !supports(target) {
+            eprintln!("no AVX2 + FMA here: nothing to compare");
+            return;
+        }
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut uniform = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut compared, mut near_border) = (0usize, 0usize);
+        for case in 0..400 {
+            let rotation = So3::exp(&Vector3::new(0.0, 0.0, (uniform() - 0.5) * 1.2));
+            let pair = TraceProjection::new(&Se3::new(rotation, Vector3::zeros()), &cam);
+            let search = LineSearch {
+                target,
+                offsets: &pair.offsets,
+                predicted: std::array::from_fn(|_| 255.0 * uniform()),
+                weight: std::array::from_fn(|_| uniform()),
+                cost: RobustCost::default(),
+                lo: pair.reach,
+                hi_u: target.width as f64 - 1.0 - pair.reach - 1e-6,
+                hi_v: target.height as f64 - 1.0 - pair.reach - 1e-6,
+            };
+            let start = (uniform() * 340.0 - 10.0, uniform() * 260.0 - 10.0);
+            let angle = uniform() * std::f64::consts::TAU;
+            let dir = (angle.cos(), angle.sin());
+            let step = if case % 3 == 0 { 1.0 } else { 0.3 + 1.5 * uniform() };
+            let n = 1 + (uniform() * 99.0) as usize;
+            let t_max = step * (n as f64) * uniform();
+            let mut lanes = vec![0.0; n];
+            // SAFETY: `supports` held above.
+            unsafe { energies_along(&search, start, dir, step, t_max, &mut lanes) };
+            for (i, got) in lanes.iter().enumerate() {
+                let t = (i as f64 * step).min(t_max);
+                let want = search.energy_at(start.0 + dir.0 * t, start.1 + dir.1 * t);
+                assert_eq!(got.to_bits(), want.to_bits(), "case {case}, step {i}: {got} against {want}");
+                compared += 1;
+                near_border += (want == 1e10) as usize;
+            }
+        }
+        assert!(compared > 10_000 && near_border > 100, "{compared} positions compared, {near_border} outside");
+    }
+}
