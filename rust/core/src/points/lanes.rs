@@ -1,17 +1,18 @@
-//! The epipolar search's energies with four positions of the line in AVX2 lanes, bit for bit.
+//! The epipolar search's energies with eight positions of the line in AVX2 lanes, bit for bit.
 //!
 //! A candidate's first trace after its keyframe searches up to 44 positions of an open line
 //! (KITTI size), and the frame after every keyframe traces some 1500 such candidates: the
 //! discrete search is most of a non-keyframe's time. Its definition,
 //! [`LineSearch::energy_at`], evaluates one position at a time: eight bilinear samples, then
-//! eight Huber energies summed in double precision. Here four consecutive positions are the
+//! eight Huber energies summed in double precision. Here eight consecutive positions are the
 //! lanes and the pattern pixels the loop, so each lane sums its own eight terms in the
-//! definition's order with no horizontal step, and positions, cells, interpolation (in single
-//! precision, as the definition's sampler) and energies are four-wide.
+//! definition's order with no horizontal step. Positions and energies are in two halves of four
+//! doubles, cells and the interpolation (in single precision, as the definition's sampler) in
+//! eight-wide vectors.
 //!
 //! Every operation is the definition's, in its order and precision (no fused multiply-add), so
-//! the energies are identical to it, not merely close. Groups of four with a position near the
-//! border, and the last steps, go through the definition itself.
+//! the energies are identical to it, not merely close. Groups with a position near the border go
+//! through the definition itself.
 
 use super::LineSearch;
 use crate::image::ImageLevel;
@@ -40,79 +41,106 @@ pub unsafe fn energies_along(search: &LineSearch, start: (f64, f64), dir: (f64, 
     let (x_start, y_start, dx, dy) = (set(start.0), set(start.1), set(dir.0), set(dir.1));
     let (step_v, t_max_v) = (set(step), set(t_max));
     let (huber, two, sign) = (set(search.cost.huber), set(2.0), set(-0.0));
-    // Bilinear cell of four coordinates as `ImageLevel::clamped_cell`: clamped to [−1, 2³⁰]
-    // (no cell changes, the conversion stays in range), truncated, clamped to [0, max]; the
-    // fractions rounded to f32.
-    let cell = |c: __m256d, max: i32| -> (__m128i, __m128) {
-        let c0 = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(c, set(-1.0)), set(1073741824.0)));
-        let c0 = _mm_min_epi32(_mm_max_epi32(c0, _mm_setzero_si128()), _mm_set1_epi32(max));
-        (c0, _mm256_cvtpd_ps(_mm256_sub_pd(c, _mm256_cvtepi32_pd(c0))))
-    };
+    let (max_x, max_y) = (_mm256_set1_epi32(w - 2), _mm256_set1_epi32(h - 2));
     // Lanes 0 and 3 of four 16-byte loads → ([left ×4], [right ×4]): a load at a pixel's
     // intensity reads `[I, ∂I/∂x, ∂I/∂y]` and the right neighbour's I.
     let split = |r0: __m128, r1: __m128, r2: __m128, r3: __m128| {
         let (u01, u23) = (_mm_shuffle_ps::<0b11_00_11_00>(r0, r1), _mm_shuffle_ps::<0b11_00_11_00>(r2, r3));
         (_mm_shuffle_ps::<0b10_00_10_00>(u01, u23), _mm_shuffle_ps::<0b11_01_11_01>(u01, u23))
     };
-    let groups = out.len() / 4;
-    for g in 0..groups {
-        let i0 = 4 * g;
-        // t = min(i·step, t_max), x = start + dir·t, lane by lane as the definition.
-        let t = _mm256_min_pd(_mm256_mul_pd(_mm256_set_pd((i0 + 3) as f64, (i0 + 2) as f64, (i0 + 1) as f64, i0 as f64), step_v), t_max_v);
-        let x = _mm256_add_pd(x_start, _mm256_mul_pd(dx, t));
-        let y = _mm256_add_pd(y_start, _mm256_mul_pd(dy, t));
-        let inside = _mm256_and_pd(
-            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, lo), _mm256_cmp_pd::<_CMP_GE_OQ>(y, lo)),
-            _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(x, hi_u), _mm256_cmp_pd::<_CMP_LT_OQ>(y, hi_v)),
-        );
-        // SAFETY: four doubles into a four-element slice.
-        let slot = unsafe { out.as_mut_ptr().add(i0) };
-        if _mm256_movemask_pd(inside) != 0b1111 {
+    let n = out.len();
+    if n == 0 {
+        return;
+    }
+    // Eight positions per group, two halves of four double lanes. The last group's spare lanes
+    // repeat the last position (so they are inside exactly when it is) and are not stored.
+    for i0 in (0..n).step_by(8) {
+        let index = |l: usize| (i0 + l).min(n - 1) as f64;
+        let half = |l: usize| {
+            // t = min(i·step, t_max), x = start + dir·t, lane by lane as the definition.
+            let t = _mm256_min_pd(_mm256_mul_pd(_mm256_set_pd(index(l + 3), index(l + 2), index(l + 1), index(l)), step_v), t_max_v);
+            (_mm256_add_pd(x_start, _mm256_mul_pd(dx, t)), _mm256_add_pd(y_start, _mm256_mul_pd(dy, t)))
+        };
+        let count = (n - i0).min(8);
+        let ((x_lo, y_lo), (x_hi, y_hi)) = (half(0), half(4));
+        let inside = |x: __m256d, y: __m256d| {
+            let ok = _mm256_and_pd(
+                _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, lo), _mm256_cmp_pd::<_CMP_GE_OQ>(y, lo)),
+                _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(x, hi_u), _mm256_cmp_pd::<_CMP_LT_OQ>(y, hi_v)),
+            );
+            _mm256_movemask_pd(ok) == 0b1111
+        };
+        if !(inside(x_lo, y_lo) && inside(x_hi, y_hi)) {
             // Near the border: the definition, with its per-pixel checks.
-            let (mut xs, mut ys) = ([0.0f64; 4], [0.0f64; 4]);
-            // SAFETY: four doubles into four-element arrays.
-            unsafe { (_mm256_storeu_pd(xs.as_mut_ptr(), x), _mm256_storeu_pd(ys.as_mut_ptr(), y)) };
-            for k in 0..4 {
-                // SAFETY: lane k of the group, inside `out`.
-                unsafe { *slot.add(k) = search.energy_at(xs[k], ys[k]) };
+            let mut xy = [[0.0f64; 4]; 4];
+            // SAFETY: four doubles into each four-element array.
+            unsafe {
+                _mm256_storeu_pd(xy[0].as_mut_ptr(), x_lo);
+                _mm256_storeu_pd(xy[1].as_mut_ptr(), x_hi);
+                _mm256_storeu_pd(xy[2].as_mut_ptr(), y_lo);
+                _mm256_storeu_pd(xy[3].as_mut_ptr(), y_hi);
+            }
+            for l in 0..count {
+                out[i0 + l] = search.energy_at(xy[l / 4][l % 4], xy[2 + l / 4][l % 4]);
             }
             continue;
         }
-        let mut e = _mm256_setzero_pd();
+        let (mut e_lo, mut e_hi) = (_mm256_setzero_pd(), _mm256_setzero_pd());
         for k in 0..8 {
             let [ox, oy] = search.offsets[k];
-            let (x0, fx) = cell(_mm256_add_pd(x, set(ox)), w - 2);
-            let (y0, fy) = cell(_mm256_add_pd(y, set(oy)), h - 2);
-            let i = _mm_mullo_epi32(_mm_add_epi32(_mm_mullo_epi32(y0, _mm_set1_epi32(w)), x0), _mm_set1_epi32(3));
-            let mut at = [0i32; 4];
-            // SAFETY: four i32 into a four-element array.
-            unsafe { _mm_storeu_si128(at.as_mut_ptr() as *mut __m128i, i) };
+            let (u_lo, u_hi) = (_mm256_add_pd(x_lo, set(ox)), _mm256_add_pd(x_hi, set(ox)));
+            let (v_lo, v_hi) = (_mm256_add_pd(y_lo, set(oy)), _mm256_add_pd(y_hi, set(oy)));
+            // Bilinear cells as `ImageLevel::clamped_cell`. Every position of the group is
+            // inside [lo, hi) and no offset exceeds `lo` in size, so each coordinate is in
+            // [0, size − 1): truncation is the floor and the clamp to [0, size − 2] changes
+            // nothing (it stays, to keep every read inside the level whatever the inputs).
+            let trunc = |lo: __m256d, hi: __m256d, max: __m256i| {
+                let c = _mm256_set_m128i(_mm256_cvttpd_epi32(hi), _mm256_cvttpd_epi32(lo));
+                _mm256_min_epi32(_mm256_max_epi32(c, _mm256_setzero_si256()), max)
+            };
+            let (x0, y0) = (trunc(u_lo, u_hi, max_x), trunc(v_lo, v_hi, max_y));
+            let fraction = |lo: __m256d, hi: __m256d, c: __m256i| {
+                let (c_lo, c_hi) = (_mm256_castsi256_si128(c), _mm256_extracti128_si256::<1>(c));
+                _mm256_set_m128(_mm256_cvtpd_ps(_mm256_sub_pd(hi, _mm256_cvtepi32_pd(c_hi))), _mm256_cvtpd_ps(_mm256_sub_pd(lo, _mm256_cvtepi32_pd(c_lo))))
+            };
+            let (fx, fy) = (fraction(u_lo, u_hi, x0), fraction(v_lo, v_hi, y0));
+            let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
+            let mut at = [0i32; 8];
+            // SAFETY: eight i32 into an eight-element array.
+            unsafe { _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i) };
             // SAFETY: x0 ≤ w − 2 and y0 ≤ h − 2, so the cell's pixels and their right
             // neighbours are inside the level and both 4-float loads stay inside it.
             let rows = |l: usize| unsafe {
                 let q = base.add(at[l] as usize);
                 (_mm_loadu_ps(q), _mm_loadu_ps(q.add(below)))
             };
-            let (r0, r1, r2, r3) = (rows(0), rows(1), rows(2), rows(3));
-            let (a, b) = split(r0.0, r1.0, r2.0, r3.0);
-            let (c, d) = split(r0.1, r1.1, r2.1, r3.1);
+            let (r0, r1, r2, r3, r4, r5, r6, r7) = (rows(0), rows(1), rows(2), rows(3), rows(4), rows(5), rows(6), rows(7));
+            let ((a_lo, b_lo), (a_hi, b_hi)) = (split(r0.0, r1.0, r2.0, r3.0), split(r4.0, r5.0, r6.0, r7.0));
+            let ((c_lo, d_lo), (c_hi, d_hi)) = (split(r0.1, r1.1, r2.1, r3.1), split(r4.1, r5.1, r6.1, r7.1));
+            let (a, b) = (_mm256_set_m128(a_hi, a_lo), _mm256_set_m128(b_hi, b_lo));
+            let (c, d) = (_mm256_set_m128(c_hi, c_lo), _mm256_set_m128(d_hi, d_lo));
             // `ImageLevel::intensity_unchecked`: the same f32 products and sums, in its order.
-            let top = _mm_add_ps(a, _mm_mul_ps(fx, _mm_sub_ps(b, a)));
-            let bottom = _mm_add_ps(c, _mm_mul_ps(fx, _mm_sub_ps(d, c)));
-            let value = _mm_add_ps(top, _mm_mul_ps(fy, _mm_sub_ps(bottom, top)));
+            let top = _mm256_add_ps(a, _mm256_mul_ps(fx, _mm256_sub_ps(b, a)));
+            let bottom = _mm256_add_ps(c, _mm256_mul_ps(fx, _mm256_sub_ps(d, c)));
+            let value = _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)));
             // `RobustCost::energy`: w·c·(2|r| − c), c = min(|r|, γ).
-            let r = _mm256_sub_pd(_mm256_cvtps_pd(value), set(search.predicted[k]));
-            let abs_r = _mm256_andnot_pd(sign, r);
-            let c = _mm256_min_pd(abs_r, huber);
-            let term = _mm256_mul_pd(_mm256_mul_pd(set(search.weight[k]), c), _mm256_sub_pd(_mm256_mul_pd(two, abs_r), c));
-            e = _mm256_add_pd(e, term);
+            let (predicted, weight) = (set(search.predicted[k]), set(search.weight[k]));
+            let term = |v: __m128| {
+                let r = _mm256_sub_pd(_mm256_cvtps_pd(v), predicted);
+                let abs_r = _mm256_andnot_pd(sign, r);
+                let c = _mm256_min_pd(abs_r, huber);
+                _mm256_mul_pd(_mm256_mul_pd(weight, c), _mm256_sub_pd(_mm256_mul_pd(two, abs_r), c))
+            };
+            e_lo = _mm256_add_pd(e_lo, term(_mm256_castps256_ps128(value)));
+            e_hi = _mm256_add_pd(e_hi, term(_mm256_extractf128_ps::<1>(value)));
         }
-        // SAFETY: as above.
-        unsafe { _mm256_storeu_pd(slot, e) };
-    }
-    for (i, e) in out.iter_mut().enumerate().skip(4 * groups) {
-        let t = (i as f64 * step).min(t_max);
-        *e = search.energy_at(start.0 + dir.0 * t, start.1 + dir.1 * t);
+        let mut energies = [0.0f64; 8];
+        // SAFETY: eight doubles into an eight-element array.
+        unsafe {
+            _mm256_storeu_pd(energies.as_mut_ptr(), e_lo);
+            _mm256_storeu_pd(energies.as_mut_ptr().add(4), e_hi);
+        }
+        out[i0..i0 + count].copy_from_slice(&energies[..count]);
     }
 }
 
