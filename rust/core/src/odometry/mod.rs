@@ -205,12 +205,20 @@ impl Odometry {
                 camera.width, camera.height
             )));
         }
-        let pool = if settings.threads > 0 {
+        // Sequential mapping runs every stage inside the pool, and some loops go parallel only
+        // on a pool's worker (pyramid rows; see `ImageLevel::from_intensities_in`), so
+        // `threads = 0` builds one with a thread per core. With concurrent mapping, 0 leaves
+        // both threads on rayon's global pool.
+        let threads = match settings.threads {
+            0 if !settings.concurrent_mapping => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        };
+        let pool = if threads > 0 {
             Some(Arc::new(
                 rayon::ThreadPoolBuilder::new()
-                    .num_threads(settings.threads)
+                    .num_threads(threads)
                     .build()
-                    .map_err(|e| Error::state(format!("could not start {} worker threads: {e}", settings.threads)))?,
+                    .map_err(|e| Error::state(format!("could not start {threads} worker threads: {e}")))?,
             ))
         } else {
             None
