@@ -10,7 +10,8 @@ mapping mode.
 Images are decoded before the clock starts (as in DSO C++'s numbers, DESIGN.md section 8); the
 clock covers every ``Tracker.track`` call, the prior included, and in concurrent mapping the
 final ``Tracker.flush()``. Per-frame times are the wall time of each ``track`` call, split by
-whether the frame became a keyframe; in concurrent mapping a keyframe's window work runs on the
+whether the frame became a keyframe (other frames also after initialization alone: the
+initializer's frames cost more); in concurrent mapping a keyframe's window work runs on the
 mapping thread, so the per-stage table (cumulative core timings / frames) is what shows its cost.
 ``--viewer rrd`` adds runs that log every frame to a Rerun recording (``ddso run --save-rrd``:
 :class:`ddso.viz.RerunView`), the clock covering each frame's ``log`` and the final ``close``, to
@@ -105,6 +106,10 @@ def run_once(seq, frames, mode: str, mapping: str, threads: int, viewer: str = "
     is_kf = np.asarray(traj.is_keyframe, dtype=bool)
     times = np.array([t for t, _ in per_frame]) * 1000
     kf_ms, other_ms = times[is_kf], times[~is_kf]
+    # Non-keyframes tracked against the map (after the initializer's frames, which align against
+    # the first frame at several levels and cost more).
+    init_at = stats["initialized_at_frame"]
+    tracked_ms = times[(~is_kf) & (np.arange(n) > init_at)] if init_at is not None else times[:0]
     return {
         "fps": n / wall,
         "wall_s": wall,
@@ -113,6 +118,8 @@ def run_once(seq, frames, mode: str, mapping: str, threads: int, viewer: str = "
         "kf_p90": float(np.percentile(kf_ms, 90)) if len(kf_ms) else float("nan"),
         "other_mean": float(other_ms.mean()) if len(other_ms) else float("nan"),
         "other_p90": float(np.percentile(other_ms, 90)) if len(other_ms) else float("nan"),
+        "tracked_mean": float(tracked_ms.mean()) if len(tracked_ms) else float("nan"),
+        "tracked_p90": float(np.percentile(tracked_ms, 90)) if len(tracked_ms) else float("nan"),
         "stages": {k: 1000 * v / n for k, v in stats["seconds"].items()},
         "mapping_ms_per_keyframe": 1000 * stats.get("mapping_seconds", 0.0) / max(int(is_kf.sum()), 1),
         # Time the tracking side stood waiting for the mapping thread (concurrent mapping).
@@ -155,10 +162,10 @@ def main() -> None:
                     label = mapping if viewer == "none" else f"{mapping} + rrd"
                     rows.append({"sequence": seq.name, "frames": len(frames), "mode": mode, "mapping": label, **best})
                     print(f"{seq.name} {mode} {label}: {best['fps']:.1f} fps, keyframe {best['kf_mean']:.1f} ms, "
-                          f"other {best['other_mean']:.1f} ms, APE {best['ape_rmse']}", flush=True)
+                          f"other {best['other_mean']:.1f} ms ({best['tracked_mean']:.1f} after initialization), APE {best['ape_rmse']}", flush=True)
 
     head = ("| sequence | mode | mapping | fps | DSO C++ fps ST / MT | ms per keyframe mean / p90 | DSO C++ ms per keyframe ST / MT "
-            "| ms per other frame mean / p90 | DSO C++ ms per other frame ST / MT | keyframes | init | lost | APE RMSE | DSO C++ APE | threads |")
+            "| ms per other frame mean / p90 | ms per other frame after initialization mean / p90 | DSO C++ ms per other frame ST / MT | keyframes | init | lost | APE RMSE | DSO C++ APE | threads |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         d = DSO_CPP.get(r["sequence"])
@@ -166,7 +173,7 @@ def main() -> None:
         ape = "-" if r["ape_rmse"] is None else f"{r['ape_rmse']:.3f}"
         lines.append(
             f"| {r['sequence']} | {r['mode']} | {r['mapping']} | {r['fps']:.1f} | {dso(0, 1)} | {r['kf_mean']:.1f} / {r['kf_p90']:.1f} | "
-            f"{dso(2, 3)} | {r['other_mean']:.1f} / {r['other_p90']:.1f} | {dso(4, 5)} | {r['keyframes']} | {r['initialized_at_frame']} | "
+            f"{dso(2, 3)} | {r['other_mean']:.1f} / {r['other_p90']:.1f} | {r['tracked_mean']:.1f} / {r['tracked_p90']:.1f} | {dso(4, 5)} | {r['keyframes']} | {r['initialized_at_frame']} | "
             f"{r['lost_events']} | {ape} | {d[6] if d else '-'} | {r['threads']} |"
         )
     stages_head = "| sequence | mode | mapping | " + " | ".join(f"{s}" for s in STAGES) + " | mapping thread ms per keyframe | tracking waited ms per frame |"

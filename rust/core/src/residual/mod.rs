@@ -271,16 +271,32 @@ pub fn evaluate_patch<S: IntensitySampler, const JAC: bool>(
     transfer: &BrightnessTransfer,
     margin: f64,
 ) -> Result<PatchResidual, ProjectionFailure> {
-    evaluate_patch_fej::<S, JAC>(geometry, geometry, target, patch, idepth, transfer, margin)
+    evaluate_patch_fej::<S, JAC, JAC>(geometry, geometry, target, patch, idepth, transfer, margin)
+}
+
+/// [`evaluate_patch`] with the Jacobians of pose, inverse depth and brightness only (the
+/// intrinsics' entries stay zero, and their share of the work is skipped): what the
+/// initializer's alignment uses.
+#[inline]
+pub fn evaluate_patch_without_intrinsics<S: IntensitySampler>(
+    geometry: &PairGeometry,
+    target: &S,
+    patch: &HostPatch,
+    idepth: f64,
+    transfer: &BrightnessTransfer,
+    margin: f64,
+) -> Result<PatchResidual, ProjectionFailure> {
+    evaluate_patch_fej::<S, true, false>(geometry, geometry, target, patch, idepth, transfer, margin)
 }
 
 /// As [`evaluate_patch`], with the geometric part of the Jacobians (d pixel / d pose, inverse
 /// depth, intrinsics) evaluated at `jacobian_geometry` — the First-Estimate linearization point
 /// of the window optimizer — while residuals and image gradients use `geometry`, the current
 /// estimate. Keeping every frame's Jacobians at one linearization point keeps the gauge null
-/// space of the energy intact across marginalization (DSO paper, section 2.3).
+/// space of the energy intact across marginalization (DSO paper, section 2.3). Without
+/// `INTRINSICS` the intrinsics' Jacobians stay zero.
 #[inline]
-pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool>(
+pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool, const INTRINSICS: bool>(
     geometry: &PairGeometry,
     jacobian_geometry: &PairGeometry,
     target: &S,
@@ -323,7 +339,7 @@ pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool>(
             let (gx, gy) = (s[1], s[2]);
             // d(u, v)/d(pose, ρ, intrinsics) at the First-Estimate point (DSO paper, eq. 8 ff.),
             // chained with the image gradient.
-            let cj = center_jacobian(jacobian_geometry, hu, hv, idepth, true);
+            let cj = center_jacobian(jacobian_geometry, hu, hv, idepth, INTRINSICS);
             let mut jac = PixelJacobian::default();
             for i in 0..6 {
                 jac.pose[i] = gx * cj.pose[0][i] + gy * cj.pose[1][i];
@@ -332,8 +348,10 @@ pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool>(
             // Brightness: r = I_t − scale·(I_h − b_h) − b_t with scale ∝ e^{a_t − a_h}.
             let sh = transfer.scale * host_centered;
             jac.affine = [sh, transfer.scale, -sh, -1.0];
-            for i in 0..4 {
-                jac.intrinsics[i] = gx * cj.intrinsics[0][i] + gy * cj.intrinsics[1][i];
+            if INTRINSICS {
+                for i in 0..4 {
+                    jac.intrinsics[i] = gx * cj.intrinsics[0][i] + gy * cj.intrinsics[1][i];
+                }
             }
             out.jacobians[k] = jac;
         }
