@@ -66,6 +66,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol, runtime_checkable
@@ -417,7 +418,10 @@ class TrajNetPrior:
         a :class:`ddso.Tracker` uses :meth:`for_camera` with its own camera and never changes
         this object.
     threads:
-        onnxruntime intra-op threads (small: the tracker runs beside it).
+        onnxruntime intra-op threads; ``None`` (default) for two where the machine has two
+        cores or more, else one. The tracker's workers wait while the prior runs (sequential
+        mapping), so a second thread takes a core that would idle; the threads sleep instead of
+        spinning when the model is done, leaving the cores to the tracker.
 
     ONNX contract (what ``training/export.py`` writes, checked here on load): one input
     ``frames``, float32 ``(1, 2, H, W)``: channel 0 the previous frame I_{t−1}, channel 1 the
@@ -438,8 +442,10 @@ class TrajNetPrior:
         t_10 = prior(seq[0].image, seq[1].image)     # 4×4 T_{1,0}, translation up to scale
     """
 
-    def __init__(self, model_path: str | Path | None = None, camera: Any = None, threads: int = 1) -> None:
+    def __init__(self, model_path: str | Path | None = None, camera: Any = None, threads: int | None = None) -> None:
         self.model_path = Path(model_path) if model_path is not None else BUNDLED_MODEL
+        if threads is None:
+            threads = min(2, os.cpu_count() or 1)
         if int(threads) < 1:
             raise InvalidInput(f"threads must be at least 1, got {threads}")
         self.threads = int(threads)
@@ -470,6 +476,9 @@ class TrajNetPrior:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         options.log_severity_level = 3  # errors only: a prior should not chatter on stderr
+        # onnxruntime's workers spin for a while after each run by default, which takes the
+        # cores from the tracker's own threads between frames.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             session = ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for bad files

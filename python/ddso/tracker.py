@@ -115,6 +115,15 @@ def _check_image(image: Any, camera: Camera, index: int) -> np.ndarray:
     return image
 
 
+def _rigid_inverse(t: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid 4×4 transform, ``[Rᵀ, −Rᵀ t]`` (no general matrix inverse)."""
+    inv = np.eye(4)
+    r_t = t[:3, :3].T
+    inv[:3, :3] = r_t
+    inv[:3, 3] = -r_t @ t[:3, 3]
+    return inv
+
+
 def _check_prior_output(value: Any, index: int) -> np.ndarray | None:
     if value is None:
         return None
@@ -421,14 +430,15 @@ class Tracker:
                 active_points=int(r["active_points"]),
             )
             self._results.append(result)
-            observe = getattr(self._prior, "observe", None)
-            if callable(observe) and result.pose is not None and self._previous_pose is not None:
-                # The tracked motion T_{t,t-1} = T_{t,w} · T_{t-1,w}^-1 (poses are camera-to-world).
-                observe(np.linalg.inv(result.pose) @ self._previous_pose)
-            # Keep a copy of the caller's array: callers may reuse one buffer for every frame (video
-            # readers do). A rescaled frame is ours already.
-            self._previous = image.copy() if image is given else image
-            self._previous_pose = result.pose
+            if self._prior is not None:
+                observe = getattr(self._prior, "observe", None)
+                if callable(observe) and result.pose is not None and self._previous_pose is not None:
+                    # The tracked motion T_{t,t-1} = T_{t,w} · T_{t-1,w}^-1 (poses are camera-to-world).
+                    observe(_rigid_inverse(result.pose) @ self._previous_pose)
+                # Keep a copy of the caller's array for the next prior call: callers may reuse one
+                # buffer for every frame (video readers do). A rescaled frame is ours already.
+                self._previous = image.copy() if image is given else image
+                self._previous_pose = result.pose
             return result
 
     def reset(self) -> None:
