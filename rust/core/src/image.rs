@@ -302,19 +302,39 @@ impl ImageLevel {
         let (w, h) = (self.width as i32, self.height as i32);
         let (x0, fx) = cells(us, w - 2);
         let (y0, fy) = cells(vs, h - 2);
-        // Float index of each cell's top-left intensity; x0 ≤ w − 2 and y0 ≤ h − 2 keep every
-        // neighbour inside the level.
-        let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
+        // SAFETY: the CPU has AVX2 (this function's contract), and the cells are clamped into
+        // [0, w − 2] × [0, h − 2].
+        let v = unsafe { self.cell_intensities8_avx2(x0, y0, fx, fy) };
+        let mut out = [0.0f32; 8];
+        // SAFETY: eight floats.
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), v) };
+        out
+    }
+
+    /// The bilinear intensities of eight cells in AVX2 lanes, each as
+    /// [`Self::intensity_unchecked`] computes it: `x0`, `y0` the cells' top-left pixels, `fx`,
+    /// `fy` the fractions within them. The four neighbours come by plain loads, not gathers
+    /// (which are slow on some CPUs): a 16-byte load at a pixel's intensity reads
+    /// `[I, ∂I/∂x, ∂I/∂y]` and the right neighbour's I, so one load per row of a cell gives both
+    /// of that row's values.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2; every cell must lie in `[0, w − 2] × [0, h − 2]`, and the level's
+    /// float offsets must fit an i32.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(crate) unsafe fn cell_intensities8_avx2(&self, x0: std::arch::x86_64::__m256i, y0: std::arch::x86_64::__m256i, fx: std::arch::x86_64::__m256, fy: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+        use std::arch::x86_64::*;
+        // Float index of each cell's top-left intensity.
+        let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(self.width as i32)), x0), _mm256_set1_epi32(3));
         let p = self.data.as_ptr() as *const f32;
-        // The four neighbours' intensities by plain loads, not gathers (which are slow on some
-        // CPUs): a 16-byte load at a pixel's intensity reads `[I, ∂I/∂x, ∂I/∂y]` and the right
-        // neighbour's I, so one load per row of the cell gives both of that row's values.
         let mut at = [0i32; 8];
         // SAFETY: eight i32 into an eight-element array.
         unsafe { _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i) };
         let below = 3 * self.width;
         // SAFETY: the cell's top-left and bottom-left pixels and their right neighbours are
-        // inside the level (see above), so both 4-float loads stay inside it.
+        // inside the level (the contract), so both 4-float loads stay inside it.
         let rows = |k: usize| unsafe {
             let q = p.add(at[k] as usize);
             (_mm_loadu_ps(q), _mm_loadu_ps(q.add(below)))
@@ -329,13 +349,10 @@ impl ImageLevel {
         let ((c_lo, d_lo), (c_hi, d_hi)) = (split(r0.1, r1.1, r2.1, r3.1), split(r4.1, r5.1, r6.1, r7.1));
         let (a, b) = (_mm256_set_m128(a_hi, a_lo), _mm256_set_m128(b_hi, b_lo));
         let (c, d) = (_mm256_set_m128(c_hi, c_lo), _mm256_set_m128(d_hi, d_lo));
+        // `intensity_unchecked`'s f32 products and sums, in its order.
         let top = _mm256_add_ps(a, _mm256_mul_ps(fx, _mm256_sub_ps(b, a)));
         let bottom = _mm256_add_ps(c, _mm256_mul_ps(fx, _mm256_sub_ps(d, c)));
-        let v = _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)));
-        let mut out = [0.0f32; 8];
-        // SAFETY: eight floats.
-        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), v) };
-        out
+        _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)))
     }
 
     /// Ask the CPU to fetch the pixels a bilinear lookup within `radius` of (u, v) will read

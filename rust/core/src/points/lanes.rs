@@ -35,19 +35,11 @@ pub unsafe fn energies_along(search: &LineSearch, start: (f64, f64), dir: (f64, 
     let target = search.target;
     let set = _mm256_set1_pd;
     let (w, h) = (target.width as i32, target.height as i32);
-    let base = target.data.as_ptr() as *const f32;
-    let below = 3 * target.width;
     let (lo, hi_u, hi_v) = (set(search.lo), set(search.hi_u), set(search.hi_v));
     let (x_start, y_start, dx, dy) = (set(start.0), set(start.1), set(dir.0), set(dir.1));
     let (step_v, t_max_v) = (set(step), set(t_max));
     let (huber, two, sign) = (set(search.cost.huber), set(2.0), set(-0.0));
     let (max_x, max_y) = (_mm256_set1_epi32(w - 2), _mm256_set1_epi32(h - 2));
-    // Lanes 0 and 3 of four 16-byte loads → ([left ×4], [right ×4]): a load at a pixel's
-    // intensity reads `[I, ∂I/∂x, ∂I/∂y]` and the right neighbour's I.
-    let split = |r0: __m128, r1: __m128, r2: __m128, r3: __m128| {
-        let (u01, u23) = (_mm_shuffle_ps::<0b11_00_11_00>(r0, r1), _mm_shuffle_ps::<0b11_00_11_00>(r2, r3));
-        (_mm_shuffle_ps::<0b10_00_10_00>(u01, u23), _mm_shuffle_ps::<0b11_01_11_01>(u01, u23))
-    };
     let n = out.len();
     if n == 0 {
         return;
@@ -104,25 +96,9 @@ pub unsafe fn energies_along(search: &LineSearch, start: (f64, f64), dir: (f64, 
                 _mm256_set_m128(_mm256_cvtpd_ps(_mm256_sub_pd(hi, _mm256_cvtepi32_pd(c_hi))), _mm256_cvtpd_ps(_mm256_sub_pd(lo, _mm256_cvtepi32_pd(c_lo))))
             };
             let (fx, fy) = (fraction(u_lo, u_hi, x0), fraction(v_lo, v_hi, y0));
-            let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
-            let mut at = [0i32; 8];
-            // SAFETY: eight i32 into an eight-element array.
-            unsafe { _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i) };
-            // SAFETY: x0 ≤ w − 2 and y0 ≤ h − 2, so the cell's pixels and their right
-            // neighbours are inside the level and both 4-float loads stay inside it.
-            let rows = |l: usize| unsafe {
-                let q = base.add(at[l] as usize);
-                (_mm_loadu_ps(q), _mm_loadu_ps(q.add(below)))
-            };
-            let (r0, r1, r2, r3, r4, r5, r6, r7) = (rows(0), rows(1), rows(2), rows(3), rows(4), rows(5), rows(6), rows(7));
-            let ((a_lo, b_lo), (a_hi, b_hi)) = (split(r0.0, r1.0, r2.0, r3.0), split(r4.0, r5.0, r6.0, r7.0));
-            let ((c_lo, d_lo), (c_hi, d_hi)) = (split(r0.1, r1.1, r2.1, r3.1), split(r4.1, r5.1, r6.1, r7.1));
-            let (a, b) = (_mm256_set_m128(a_hi, a_lo), _mm256_set_m128(b_hi, b_lo));
-            let (c, d) = (_mm256_set_m128(c_hi, c_lo), _mm256_set_m128(d_hi, d_lo));
-            // `ImageLevel::intensity_unchecked`: the same f32 products and sums, in its order.
-            let top = _mm256_add_ps(a, _mm256_mul_ps(fx, _mm256_sub_ps(b, a)));
-            let bottom = _mm256_add_ps(c, _mm256_mul_ps(fx, _mm256_sub_ps(d, c)));
-            let value = _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)));
+            // SAFETY: the CPU has AVX2 (this function's contract), the cells are clamped into
+            // [0, w − 2] × [0, h − 2], and `supports` checked the level's offsets.
+            let value = unsafe { target.cell_intensities8_avx2(x0, y0, fx, fy) };
             // `RobustCost::energy`: w·c·(2|r| − c), c = min(|r|, γ).
             let (predicted, weight) = (set(search.predicted[k]), set(search.weight[k]));
             let term = |v: __m128| {
