@@ -196,6 +196,18 @@ pub struct Odometry {
     photometric: Option<PhotometricCalibration>,
 }
 
+/// The worker pool of sequential odometries with `threads = 0`: one thread per core, started on
+/// first use and shared by all of them (`None` if it could not be started: they then run on the
+/// caller's thread beside rayon's global pool).
+fn shared_pool() -> Option<Arc<rayon::ThreadPool>> {
+    static POOL: std::sync::OnceLock<Option<Arc<rayon::ThreadPool>>> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("ddso-worker-{i}")).build().ok().map(Arc::new)
+    })
+    .clone()
+}
+
 impl Odometry {
     pub fn new(camera: PinholeCamera, settings: Settings) -> Result<Self> {
         settings.validate()?;
@@ -206,22 +218,19 @@ impl Odometry {
             )));
         }
         // Sequential mapping runs every stage inside the pool, and some loops go parallel only
-        // on a pool's worker (pyramid rows; see `ImageLevel::from_intensities_in`), so
-        // `threads = 0` builds one with a thread per core. With concurrent mapping, 0 leaves
-        // both threads on rayon's global pool.
-        let threads = match settings.threads {
-            0 if !settings.concurrent_mapping => std::thread::available_parallelism().map_or(1, |n| n.get()),
-            n => n,
-        };
-        let pool = if threads > 0 {
-            Some(Arc::new(
+        // on a pool's worker (pyramid rows; see `ImageLevel::from_intensities_in`), so with
+        // `threads = 0` it runs on a pool of one thread per core that all such odometries share
+        // (many trackers in one process do not multiply the threads). With concurrent mapping,
+        // 0 leaves both threads on rayon's global pool.
+        let pool = match settings.threads {
+            0 if settings.concurrent_mapping => None,
+            0 => shared_pool(),
+            n => Some(Arc::new(
                 rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
+                    .num_threads(n)
                     .build()
-                    .map_err(|e| Error::state(format!("could not start {threads} worker threads: {e}")))?,
-            ))
-        } else {
-            None
+                    .map_err(|e| Error::state(format!("could not start {n} worker threads: {e}")))?,
+            )),
         };
         Self::with_pool(camera, settings, pool)
     }
