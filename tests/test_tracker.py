@@ -75,6 +75,28 @@ def test_same_input_gives_identical_trajectory_files(tmp_path) -> None:
     assert paths[0].read_bytes() == paths[1].read_bytes()
 
 
+def test_trackers_in_parallel_threads_track_as_one_alone() -> None:
+    """Sequential trackers with the default ``threads=0`` share the core's worker pool; run from
+    three Python threads at once, each gives the poses a tracker alone gives, bit for bit."""
+    import threading
+
+    seq = drive_frames(202, 60)
+    alone = np.asarray(track_all(seq).trajectory().poses)
+    results: dict[int, np.ndarray] = {}
+
+    def run(k: int) -> None:
+        results[k] = np.asarray(track_all(seq).trajectory().poses)
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=600)
+    assert sorted(results) == [0, 1, 2], "a tracker thread did not finish"
+    for k in range(3):
+        assert np.array_equal(results[k], alone, equal_nan=True), f"thread {k} tracked differently"
+
+
 def test_real_kitti_frames_track_to_the_end() -> None:
     from ddso.datasets import KittiOdometry
 
