@@ -16,9 +16,9 @@ use nalgebra::{Matrix3, Vector3};
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::ImageLevel;
-mod lanes;
-
 use crate::residual::{center_jacobian, patch_moments, BrightnessTransfer, HostPatch, PairProjection, RobustCost, PATTERN8};
+
+mod lanes;
 
 /// Margin in pixels that traced positions keep from the border.
 const TRACE_MARGIN: f64 = 4.0;
