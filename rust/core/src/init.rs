@@ -23,7 +23,7 @@ use crate::geometry::Se3;
 use crate::image::Pyramid;
 use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
 use crate::track::mean_intensity;
-use crate::residual::{evaluate_patch, evaluate_patch_without_intrinsics, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
+use crate::residual::{evaluate_patch, evaluate_patch_fej, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
 
@@ -607,7 +607,7 @@ impl Initializer {
                 sys.points.push((0.0, 0.0, SVector::zeros()));
                 continue;
             }
-            let Ok(res) = evaluate_patch_without_intrinsics(&geom, target, &p.patch, rho, &transfer, MARGIN) else {
+            let Ok(res) = evaluate_patch_fej::<_, true, false>(&geom, &geom, target, &p.patch, rho, &transfer, MARGIN) else {
                 // Out of view: costs the outlier energy, so that leaving the image is no escape.
                 sys.energy += cutoff_energy + reg_energy;
                 sys.photometric += cutoff_energy;

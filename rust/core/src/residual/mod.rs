@@ -274,27 +274,13 @@ pub fn evaluate_patch<S: IntensitySampler, const JAC: bool>(
     evaluate_patch_fej::<S, JAC, JAC>(geometry, geometry, target, patch, idepth, transfer, margin)
 }
 
-/// [`evaluate_patch`] with the Jacobians of pose, inverse depth and brightness only (the
-/// intrinsics' entries stay zero, and their share of the work is skipped): what the
-/// initializer's alignment uses.
-#[inline]
-pub fn evaluate_patch_without_intrinsics<S: IntensitySampler>(
-    geometry: &PairGeometry,
-    target: &S,
-    patch: &HostPatch,
-    idepth: f64,
-    transfer: &BrightnessTransfer,
-    margin: f64,
-) -> Result<PatchResidual, ProjectionFailure> {
-    evaluate_patch_fej::<S, true, false>(geometry, geometry, target, patch, idepth, transfer, margin)
-}
-
 /// As [`evaluate_patch`], with the geometric part of the Jacobians (d pixel / d pose, inverse
 /// depth, intrinsics) evaluated at `jacobian_geometry` — the First-Estimate linearization point
 /// of the window optimizer — while residuals and image gradients use `geometry`, the current
 /// estimate. Keeping every frame's Jacobians at one linearization point keeps the gauge null
 /// space of the energy intact across marginalization (DSO paper, section 2.3). Without
-/// `INTRINSICS` the intrinsics' Jacobians stay zero.
+/// `INTRINSICS` the intrinsics' Jacobians stay zero and their share of the work is skipped (the
+/// initializer, which does not estimate intrinsics, evaluates so).
 #[inline]
 pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool, const INTRINSICS: bool>(
     geometry: &PairGeometry,
