@@ -120,6 +120,11 @@ class Settings:
     """Huber threshold of the photometric residual (intensity units)."""
     gradient_weight_c: float
     """Constant c of the gradient weight c²/(c² + |∇I|²)."""
+    clipping_intensity: float
+    """Intensities at or above this are taken as clipped (overexposed): not selected for the map,
+    and left out of the window's and the frame tracker's residuals like samples outside the image
+    (the initializer ignores it). With a photometric calibration it is a raw 8-bit value.
+    ``inf`` (the default) keeps them; try 250 for footage with blown-out highlights."""
     candidates_per_keyframe: int
     """Points selected per new keyframe (candidates for activation)."""
     selection_gradient_add: float

@@ -103,6 +103,9 @@ pub struct ImageLevel {
     pub width: usize,
     pub height: usize,
     pub data: Vec<[f32; 3]>,
+    /// Samples at or above this intensity are clipped (overexposed) and carry no brightness
+    /// information: photometric residuals leave them out (infinity: none is).
+    pub clipping: f32,
 }
 
 impl ImageLevel {
@@ -145,19 +148,27 @@ impl ImageLevel {
         } else {
             data.chunks_mut(width).enumerate().for_each(fill_row);
         }
-        ImageLevel { width, height, data }
+        ImageLevel { width, height, data, clipping: f32::INFINITY }
     }
 
     /// The next coarser level: 2×2 block means of this level's intensities (an odd last row or
     /// column is dropped), with their gradients.
     pub fn downsampled(&self) -> ImageLevel {
         let intensity: Vec<f32> = self.data.iter().map(|d| d[0]).collect();
-        ImageLevel::from_intensities(self.width / 2, self.height / 2, &block_means(&intensity, self.width, self.height))
+        let mut coarse = ImageLevel::from_intensities(self.width / 2, self.height / 2, &block_means(&intensity, self.width, self.height));
+        coarse.clipping = self.clipping;
+        coarse
     }
 
     #[inline]
     pub fn intensity(&self, x: usize, y: usize) -> f32 {
         self.data[y * self.width + x][0]
+    }
+
+    /// True when an intensity (a pixel's or an interpolated one) is clipped at this level.
+    #[inline]
+    pub fn is_clipped(&self, intensity: f64) -> bool {
+        intensity >= self.clipping as f64
     }
 
     /// Squared gradient magnitude at an integer pixel.
@@ -516,6 +527,15 @@ impl Pyramid {
             finer = Some(coarse);
         }
         Pyramid { levels, pool: pool.cloned() }
+    }
+
+    /// Set every level's clipping intensity ([`ImageLevel::clipping`]). Coarse levels are block
+    /// means, so a coarse pixel counts as clipped once its mean reaches it.
+    pub fn with_clipping(mut self, clipping: f64) -> Self {
+        for l in &mut self.levels {
+            l.clipping = clipping as f32;
+        }
+        self
     }
 
     pub fn len(&self) -> usize {

@@ -23,7 +23,7 @@ use crate::geometry::Se3;
 use crate::image::Pyramid;
 use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
 use crate::track::mean_intensity;
-use crate::residual::{evaluate_patch, evaluate_patch_fej, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, PATTERN8};
+use crate::residual::{evaluate_patch, evaluate_patch_fej, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, Unclipped, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
 
@@ -149,9 +149,15 @@ impl Initializer {
     pub fn new(first: InitFrame, camera: &PinholeCamera, settings: &Settings) -> Option<Self> {
         let cost = RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c };
         let n_levels = first.pyramid.len().min(settings.pyramid_levels);
+        // Clipping is ignored here, in the points and in their residuals. Leaving clipped
+        // pixels out of the initializer made it accept wrong starts where it had not: kitti00
+        // from frame 110 (3.4-7.3 % of the path instead of 0.05-0.15 %) and the rendered orbit
+        // of the loop tests. A bright blob's edge is a good point while the exposure holds.
+        // The window and the frame tracker leave clipped samples out once the map exists.
         let sel_settings = SelectionSettings {
             gradient_threshold_add: settings.selection_gradient_add as f32,
             coarse_level_downweight: settings.selection_level_downweight as f32,
+            skip_clipped: false,
             ..SelectionSettings::default()
         };
         let mut levels: Vec<InitLevel> = Vec::with_capacity(n_levels);
@@ -163,7 +169,7 @@ impl Initializer {
             let points: Vec<InitPoint> = sel
                 .iter()
                 .filter_map(|p| {
-                    HostPatch::new(lvl, p.x as f64, p.y as f64, &PATTERN8, &cost).map(|patch| InitPoint {
+                    HostPatch::new(&Unclipped(lvl), p.x as f64, p.y as f64, &PATTERN8, &cost).map(|patch| InitPoint {
                         patch,
                         idepth: 1.0,
                         hessian: 0.0,

@@ -12,6 +12,8 @@ pub struct PhotometricCalibration {
     inverse_response: [f32; 256],
     /// Per-pixel attenuation in (0, 1], maximum 1; `None` for no vignetting.
     vignette: Option<Image>,
+    /// The vignette's smallest value (1 without one).
+    vignette_min: f32,
 }
 
 impl PhotometricCalibration {
@@ -54,7 +56,29 @@ impl PhotometricCalibration {
                 Some(v)
             }
         };
-        Ok(PhotometricCalibration { inverse_response: g, vignette })
+        let vignette_min = vignette.as_ref().map_or(1.0, |v| v.data.iter().fold(1.0f32, |m, &x| m.min(x)));
+        Ok(PhotometricCalibration { inverse_response: g, vignette, vignette_min })
+    }
+
+    /// The calibrated intensity from which a pixel counts as clipped, for a raw clipping
+    /// level: `G⁻¹(raw) / min V`. No pixel below the raw level anywhere in the image reaches it,
+    /// so nothing is taken as clipped that is not; with a vignette, raw-clipped pixels where it
+    /// darkens less go unnoticed (the raw image is gone once calibrated).
+    pub fn calibrated_clipping(&self, raw: f64) -> f64 {
+        if !(raw < 255.0) {
+            return f64::INFINITY;
+        }
+        (self.response(raw.max(0.0) as f32) / self.vignette_min) as f64
+    }
+
+    /// `G⁻¹` interpolated between the 8-bit levels.
+    #[inline]
+    fn response(&self, x: f32) -> f32 {
+        let g = &self.inverse_response;
+        let x = x.clamp(0.0, 255.0);
+        let k = (x as usize).min(254);
+        let f = x - k as f32;
+        g[k] * (1.0 - f) + g[k + 1] * f
     }
 
     /// The vignette's size, if there is one.
@@ -72,18 +96,8 @@ impl PhotometricCalibration {
                 )));
             }
         }
-        let g = &self.inverse_response;
-        let mut data: Vec<f32> = image
-            .data
-            .iter()
-            .map(|&x| {
-                // Interpolate between 8-bit levels (float input is allowed).
-                let x = x.clamp(0.0, 255.0);
-                let k = (x as usize).min(254);
-                let f = x - k as f32;
-                g[k] * (1.0 - f) + g[k + 1] * f
-            })
-            .collect();
+        // Interpolated between 8-bit levels (float input is allowed).
+        let mut data: Vec<f32> = image.data.iter().map(|&x| self.response(x)).collect();
         if let Some(v) = &self.vignette {
             for (d, &a) in data.iter_mut().zip(&v.data) {
                 *d /= a;
@@ -113,6 +127,24 @@ mod tests {
                 assert!((out.at(x, y) - expect).abs() < 1.0, "({x},{y}): {} vs {expect}", out.at(x, y));
             }
         }
+    }
+
+    /// Every calibrated pixel below the raw clipping level stays below the calibrated one, and
+    /// a raw-clipped pixel where the vignette is darkest reaches it.
+    #[test]
+    fn clipping_marks_no_unclipped_pixel() {
+        let (w, h) = (40usize, 30usize);
+        let vig = Image::from_fn(w, h, |x, y| 1.0 - 0.4 * (((x as f32 - 20.0) / 20.0).powi(2) + ((y as f32 - 15.0) / 15.0).powi(2)) / 2.0);
+        let g_inv: Vec<f64> = (0..256).map(|k| (k as f64 / 255.0).powf(2.2)).collect();
+        let cal = PhotometricCalibration::new(&g_inv, Some(vig)).unwrap();
+        let th = cal.calibrated_clipping(250.0);
+        let below = cal.apply(&Image::from_fn(w, h, |_, _| 249.9)).unwrap();
+        assert!(below.data.iter().all(|&v| (v as f64) < th));
+        let clipped = cal.apply(&Image::from_fn(w, h, |_, _| 255.0)).unwrap();
+        assert!(clipped.at(0, 0) as f64 >= th, "corner {} vs {th}", clipped.at(0, 0));
+        assert!(cal.calibrated_clipping(f64::INFINITY).is_infinite());
+        let plain = PhotometricCalibration::new(&(0..256).map(|k| k as f64).collect::<Vec<_>>(), None).unwrap();
+        assert_eq!(plain.calibrated_clipping(250.0), 250.0);
     }
 
     #[test]

@@ -26,11 +26,13 @@ pub struct SelectionSettings {
     /// Pixels closer than this to the image border are never selected (room for the residual
     /// pattern and for bilinear lookups on coarse levels).
     pub border: usize,
+    /// Never select a pixel that is clipped at the first level ([`ImageLevel::clipping`]).
+    pub skip_clipped: bool,
 }
 
 impl Default for SelectionSettings {
     fn default() -> Self {
-        SelectionSettings { gradient_threshold_add: 7.0, coarse_level_downweight: 0.75, border: 4 }
+        SelectionSettings { gradient_threshold_add: 7.0, coarse_level_downweight: 0.75, border: 4, skip_clipped: true }
     }
 }
 
@@ -165,6 +167,14 @@ impl<'a> PixelSelector<'a> {
                     let last = row.len() - 1;
                     for (x, o) in (lo..hi).zip(out[lo..hi].iter_mut()) {
                         *o |= ((grad_sq(row[(x >> l).min(last)]) > t) as u8) << l;
+                    }
+                }
+                // A clipped pixel is never selected: its pattern could not be compared.
+                if settings.skip_clipped && l0.clipping.is_finite() {
+                    for (o, d) in out[lo..hi].iter_mut().zip(&rows[0][lo..hi]) {
+                        if d[0] >= l0.clipping {
+                            *o = 0;
+                        }
                     }
                 }
             }
@@ -413,6 +423,21 @@ mod tests {
         };
         assert_eq!(with_threads(1), with_threads(3));
         assert_eq!(with_threads(1), select_pixels(&pyr, 0, 2000, SelectionSettings::default(), 7));
+    }
+
+    /// Brightened so that a good part clips: no clipped pixel is selected, and the selection
+    /// still finds its points among the others.
+    #[test]
+    fn clipped_pixels_are_not_selected() {
+        let bright = textured(640, 480);
+        let bright = Image::from_fn(640, 480, |x, y| (bright.at(x, y) * 1.6).min(255.0));
+        let clipped = bright.data.iter().filter(|&&v| v >= 250.0).count();
+        assert!(clipped > bright.data.len() / 10, "{clipped} clipped pixels");
+        let plain = select_pixels(&Pyramid::new(&bright, 5), 0, 2000, SelectionSettings::default(), 3);
+        assert!(plain.iter().any(|p| bright.at(p.x, p.y) >= 250.0), "the case should tempt the selector");
+        let sel = select_pixels(&Pyramid::new(&bright, 5).with_clipping(250.0), 0, 2000, SelectionSettings::default(), 3);
+        assert!(sel.len() > 1500, "{} selected", sel.len());
+        assert!(sel.iter().all(|p| bright.at(p.x, p.y) < 250.0));
     }
 
     #[test]

@@ -141,6 +141,15 @@ define_settings! {
     huber_threshold: f64 = 9.0,
     /// Constant c of the gradient weight c²/(c² + |∇I|²).
     gradient_weight_c: f64 = 50.0,
+    /// Intensities at or above this are taken as clipped by the sensor (overexposed): such
+    /// pixels are not selected, and a residual whose host or target sample reaches it is left
+    /// out like one outside the image, since a clipped value is no affine function of the
+    /// scene's brightness (DSO paper, eq. 4). The initializer ignores it (see
+    /// `Initializer::new`). With a photometric calibration it is a raw value (see
+    /// `PhotometricCalibration::calibrated_clipping`). Off (`inf`) by default: 250 made the
+    /// shared real sequences neither better nor worse, and on the synthetic drives with exposure
+    /// jumps it traded wrong starts in plain mode for others with TrajNet.
+    clipping_intensity: f64 = f64::INFINITY,
 
     // --- pixel selection ---
     /// Points selected per new keyframe (candidates for activation).
@@ -454,6 +463,9 @@ impl Settings {
             if !(v > 0.0 && v <= 1.0) {
                 return Err(Error::input(format!("setting {name} must be in (0, 1], got {v}")));
             }
+        }
+        if !(self.clipping_intensity > 0.0) {
+            return Err(Error::input(format!("setting clipping_intensity must be > 0 (inf: off), got {}", self.clipping_intensity)));
         }
         if !(1..=5).contains(&self.pyramid_levels) {
             return Err(Error::input(format!("setting pyramid_levels must be 1..5, got {}", self.pyramid_levels)));

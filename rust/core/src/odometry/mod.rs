@@ -426,9 +426,11 @@ impl Odometry {
     fn track_frame(&mut self, image: &Image, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
         let t0 = Instant::now();
         let pyramid = match &self.photometric {
-            Some(p) => Arc::new(Pyramid::new_in(&p.apply(image)?, self.settings.pyramid_levels, &self.level_pool)),
-            None => Arc::new(Pyramid::new_in(image, self.settings.pyramid_levels, &self.level_pool)),
+            Some(p) => Pyramid::new_in(&p.apply(image)?, self.settings.pyramid_levels, &self.level_pool),
+            None => Pyramid::new_in(image, self.settings.pyramid_levels, &self.level_pool),
         };
+        let clipping = self.photometric.as_ref().map_or(self.settings.clipping_intensity, |p| p.calibrated_clipping(self.settings.clipping_intensity));
+        let pyramid = Arc::new(pyramid.with_clipping(clipping));
         // Nothing below fails: the frame is now recorded.
         self.timings.pyramid += t0.elapsed().as_secs_f64();
         self.timings.frames += 1;

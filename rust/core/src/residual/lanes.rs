@@ -106,6 +106,10 @@ pub unsafe fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &Ima
     };
     // Energy-only evaluations need no gradients.
     let intensity = channel(0);
+    // A clipped sample of a live lane fails the patch, as in the definition.
+    if _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(intensity, _mm256_set1_ps(target.clipping))) & live_bits != 0 {
+        return Err(ProjectionFailure::Clipped);
+    }
     let (gx, gy) = if JAC { (channel(1), channel(2)) } else { (_mm256_setzero_ps(), _mm256_setzero_ps()) };
     let tr = &pair.transfer;
     let (scale, host_b, target_b, huber) = (set(tr.scale), set(tr.host_b), set(tr.target_b), set(cost.huber));
@@ -190,7 +194,8 @@ mod tests {
 
     /// Bit-identical to the definition (the `PatchMoments` compared with `==` field by field)
     /// over poses that keep the patches inside, push some out of the image and put some behind
-    /// the target, for the 8-pixel and the 1-pixel pattern, with and without Jacobian terms.
+    /// the target, for the 8-pixel and the 1-pixel pattern, with and without Jacobian terms, and
+    /// in a target whose brighter pixels count as clipped.
     #[test]
     fn lanes_give_the_definition_bit_for_bit() {
         if !crate::cpu::has_avx2_fma() {
@@ -201,9 +206,11 @@ mod tests {
         let intensity: Vec<f32> = (0..w * h).map(|i| (40.0 * ((i % w) as f64 * 0.31).sin() * ((i / w) as f64 * 0.17).cos() + 120.0 + rng.range(-25.0, 25.0)) as f32).collect();
         let level = ImageLevel::from_intensities(w, h, &intensity);
         assert!(supports(&level));
+        let mut clipped_level = level.clone();
+        clipped_level.clipping = 150.0;
         let cam = PinholeCamera::new(80.0, 80.0, 48.0, 30.0, w, h).unwrap();
         let cost = RobustCost::default();
-        let (mut compared, mut failures) = (0usize, 0usize);
+        let (mut compared, mut failures, mut clipped) = (0usize, 0usize, 0usize);
         for case in 0..60 {
             let rot = So3::exp(&(rng.vec3(1.0) * if case % 10 == 9 { 2.5 } else { 0.08 }));
             let t_th = Se3::new(rot, rng.vec3(if case % 7 == 6 { 1.5 } else { 0.2 }));
@@ -215,9 +222,10 @@ mod tests {
                 let pattern: &[[i32; 2]] = if case % 4 == 3 { &PATTERN1 } else { &PATTERN8 };
                 let Some(patch) = HostPatch::new(&level, u, v, pattern, &cost) else { continue };
                 let idepth = rng.range(-0.2, 2.0);
+                let level = if case % 5 == 4 { &clipped_level } else { &level };
                 // SAFETY: the CPU has AVX2 and FMA (checked above) and `supports` holds.
-                let (lanes_e, lanes_j) = unsafe { (patch_moments::<false>(&pair, &level, &patch, idepth, &cost), patch_moments::<true>(&pair, &level, &patch, idepth, &cost)) };
-                let (def_e, def_j) = (patch_moments_per_pixel::<false>(&pair, &level, &patch, idepth, &cost), patch_moments_per_pixel::<true>(&pair, &level, &patch, idepth, &cost));
+                let (lanes_e, lanes_j) = unsafe { (patch_moments::<false>(&pair, level, &patch, idepth, &cost), patch_moments::<true>(&pair, level, &patch, idepth, &cost)) };
+                let (def_e, def_j) = (patch_moments_per_pixel::<false>(&pair, level, &patch, idepth, &cost), patch_moments_per_pixel::<true>(&pair, level, &patch, idepth, &cost));
                 assert_eq!(lanes_e, def_e, "energy-only, case {case}");
                 assert_eq!(lanes_j, def_j, "with Jacobian terms, case {case}");
                 if let Ok(m) = def_j {
@@ -225,9 +233,10 @@ mod tests {
                     compared += 1;
                 } else {
                     failures += 1;
+                    clipped += (def_j == Err(ProjectionFailure::Clipped)) as usize;
                 }
             }
         }
-        assert!(compared > 1000 && failures > 100, "{compared} evaluated, {failures} failed to project");
+        assert!(compared > 1000 && failures > 100 && clipped > 30, "{compared} evaluated, {failures} failed ({clipped} clipped)");
     }
 }

@@ -37,12 +37,32 @@ pub const MAX_PATTERN: usize = 8;
 /// Anything that returns `[I, ∂I/∂u, ∂I/∂v]` at a continuous pixel position.
 pub trait IntensitySampler {
     fn sample(&self, u: f64, v: f64) -> Option<[f64; 3]>;
+    /// True when an intensity is clipped by the sensor (overexposed, see
+    /// [`ImageLevel::clipping`]): such a sample carries no brightness to compare.
+    fn is_clipped(&self, _intensity: f64) -> bool {
+        false
+    }
 }
 
 impl IntensitySampler for ImageLevel {
     #[inline]
     fn sample(&self, u: f64, v: f64) -> Option<[f64; 3]> {
         ImageLevel::sample(self, u, v)
+    }
+    #[inline]
+    fn is_clipped(&self, intensity: f64) -> bool {
+        ImageLevel::is_clipped(self, intensity)
+    }
+}
+
+/// A level read without its clipping ([`ImageLevel::clipping`]): the initializer's view of its
+/// first frame.
+pub struct Unclipped<'a>(pub &'a ImageLevel);
+
+impl IntensitySampler for Unclipped<'_> {
+    #[inline]
+    fn sample(&self, u: f64, v: f64) -> Option<[f64; 3]> {
+        self.0.sample(u, v)
     }
 }
 
@@ -160,7 +180,8 @@ impl HostPatch {
         };
         for (k, o) in pattern.iter().enumerate() {
             let (du, dv) = (o[0] as f64, o[1] as f64);
-            let s = host.sample(u + du, v + dv)?;
+            // A clipped host pixel: the pattern could not be compared under a brightness change.
+            let s = host.sample(u + du, v + dv).filter(|s| !host.is_clipped(s[0]))?;
             patch.offsets[k] = [du, dv];
             patch.intensity[k] = s[0];
             patch.weight[k] = cost.gradient_weight(s[1] * s[1] + s[2] * s[2]);
@@ -239,6 +260,8 @@ pub struct PixelJacobian {
 pub enum ProjectionFailure {
     BehindCamera,
     OutOfImage,
+    /// A pattern pixel's target sample is clipped ([`ImageLevel::clipping`]).
+    Clipped,
 }
 
 /// The residuals (and optionally Jacobians) of a whole pattern.
@@ -281,6 +304,9 @@ pub fn evaluate_patch<S: IntensitySampler, const JAC: bool>(
 /// space of the energy intact across marginalization (DSO paper, section 2.3). Without
 /// `INTRINSICS` the intrinsics' Jacobians stay zero and their share of the work is skipped (the
 /// initializer, which does not estimate intrinsics, evaluates so).
+///
+/// Clipped target samples are kept here, unlike in [`patch_moments`]: this is the initializer's
+/// evaluation, which ignores clipping (see `Initializer::new`).
 #[inline]
 pub fn evaluate_patch_fej<S: IntensitySampler, const JAC: bool, const INTRINSICS: bool>(
     geometry: &PairGeometry,
@@ -465,8 +491,8 @@ impl PairProjection {
 }
 
 /// Evaluate a patch in a target through a prepared pair: the energy and, with `JAC`, the
-/// [`PatchMoments`]. Fails when the point is behind the target or a pattern pixel leaves the
-/// bounds.
+/// [`PatchMoments`]. Fails when the point is behind the target, a pattern pixel leaves the
+/// bounds, or a pattern pixel's sample is clipped ([`ImageLevel::clipping`]).
 ///
 /// Where the CPU has AVX2 this runs [`lanes::patch_moments`], which gives the same result bit
 /// for bit; [`patch_moments_per_pixel`] is the definition.
@@ -511,8 +537,13 @@ pub fn patch_moments_per_pixel<const JAC: bool>(pair: &PairProjection, target: &
         return Err(ProjectionFailure::OutOfImage);
     }
     let mut samples = [[0.0f64; 3]; MAX_PATTERN];
+    let mut clipped = false;
     for k in 0..n {
         samples[k] = target.sample_unchecked(us[k], vs[k]);
+        clipped |= target.is_clipped(samples[k][0]);
+    }
+    if clipped {
+        return Err(ProjectionFailure::Clipped);
     }
     let mut m = PatchMoments { scale: tr.scale, ..PatchMoments::default() };
     for k in 0..MAX_PATTERN {

@@ -129,6 +129,7 @@ unsafe fn accumulate_avx2(lanes: &ReferenceLanes, range: std::ops::Range<usize>,
     let (lo, hi_u, hi_v) = (splat(q.lo), splat(q.hi_u), splat(q.hi_v));
     let (scale, host_b, offset) = (splat(q.scale), splat(q.host_b), splat(q.target_b - q.scale * q.host_b));
     let (cutoff, cap, huber) = (splat(q.cutoff), splat(q.cap_energy), splat(q.huber));
+    let clipping = _mm256_set1_ps(target.clipping);
     let s: [__m256; 8] = std::array::from_fn(|k| splat(q.scales[k]));
     let (one, two, zero, min_z) = (_mm256_set1_ps(1.0), _mm256_set1_ps(2.0), _mm256_setzero_ps(), _mm256_set1_ps(1e-9));
     let sign = _mm256_set1_ps(-0.0);
@@ -186,6 +187,9 @@ unsafe fn accumulate_avx2(lanes: &ReferenceLanes, range: std::ops::Range<usize>,
             _mm256_fmadd_ps(w11, d, _mm256_fmadd_ps(w01, cc, _mm256_fmadd_ps(w10, b, _mm256_mul_ps(w00, a))))
         };
         let (intensity, gx, gy) = (channel(0), channel(1), channel(2));
+        // Clipped samples are left out like projections outside the image.
+        let inside = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(intensity, clipping), inside);
+        let live = _mm256_movemask_ps(inside);
         let residual = _mm256_sub_ps(intensity, _mm256_fmadd_ps(scale, ir, offset));
         let abs_r = _mm256_andnot_ps(sign, residual);
         let over = _mm256_and_ps(inside, _mm256_cmp_ps::<_CMP_GT_OQ>(abs_r, cutoff));

@@ -142,7 +142,8 @@ impl TrackingReference {
             let mut points = Vec::with_capacity(cells.len() + dilated.len());
             let mut push = |&(i, id, wt): &(usize, f64, f64)| {
                 let (x, y) = (i % w, i / w);
-                if wt > 0.0 && x >= margin && y >= margin && x + margin < w && y + margin < h {
+                // A clipped reference pixel carries no brightness to compare.
+                if wt > 0.0 && x >= margin && y >= margin && x + margin < w && y + margin < h && !lvl.is_clipped(lvl.data[i][0] as f64) {
                     let d = lvl.data[i];
                     let weight = cost.gradient_weight((d[1] * d[1] + d[2] * d[2]) as f64);
                     points.push(ReferencePoint { u: x as f64, v: y as f64, idepth: id / wt, intensity: d[0] as f64, weight });
@@ -371,6 +372,9 @@ impl FrameTracker {
                     return;
                 }
                 let s = target.sample_unchecked(u, v);
+                if target.is_clipped(s[0]) {
+                    return; // left out like a projection outside the image
+                }
                 let residual = s[0] - transfer.scale * (p.intensity - transfer.host_b) - transfer.target_b;
                 acc.terms += 1;
                 if residual.abs() > cutoff {
@@ -772,7 +776,7 @@ mod tests {
 
     /// The eight-lane single-precision accumulation against the per-point double-precision
     /// definition, at several poses (points leaving the image, saturated residuals, a brightness
-    /// change) and on every level: same terms and saturation counts, and H, g and the energy
+    /// change, clipped target pixels) and on every level: same terms and saturation counts, and H, g and the energy
     /// within single-precision rounding.
     #[test]
     fn lane_accumulation_matches_the_per_point_definition() {
@@ -784,11 +788,13 @@ mod tests {
         let tracker = FrameTracker::new(&settings, reference);
         let moved = pose_at(Vector3::new(0.15, -0.05, 0.4), 2.0);
         let (img, _) = render_corridor(&cam, &moved, 1.2);
-        let frame = Pyramid::new(&img, settings.pyramid_levels);
+        let plain = Pyramid::new(&img, settings.pyramid_levels);
+        // The same frame with its brighter pixels taken as clipped (left out).
+        let clipped = plain.clone().with_clipping(150.0);
         // (Not the identity: there the reference points on the margin project exactly onto it,
         // and rounding decides on which side.)
         let poses = [pose_at(Vector3::new(0.01, 0.0, 0.02), 0.3), moved, pose_at(Vector3::new(-0.3, 0.1, 0.2), -6.0)];
-        for (i, pose) in poses.iter().enumerate() {
+        for (i, (pose, frame)) in poses.iter().flat_map(|p| [(p, &plain), (p, &clipped)]).enumerate() {
             for level in 0..tracker.reference.level_count() {
                 // Without saturation the sums agree to single-precision rounding; with a low
                 // cutoff a residual at the cutoff may round to either side of it, which moves
@@ -857,6 +863,41 @@ mod tests {
         let mid = 80.0;
         let predicted = a.exp() * mid + b;
         assert!((predicted - 1.6 * mid).abs() < 2.0, "transfer of {mid}: {predicted}");
+    }
+
+    /// An exposure jump that clips a large part of the target (the gain carries many pixels
+    /// past 255): with clipped samples left out, the gain and the pose come out right; taking the
+    /// clipped values as they are biases the gain (the brightest pixels look darker than the
+    /// affine model predicts) and with it the pose.
+    #[test]
+    fn clipped_pixels_do_not_bias_an_exposure_jump() {
+        let settings = Settings::default();
+        let cam = camera();
+        let (img0, depth) = render_corridor(&cam, &Se3::identity(), 1.0);
+        let gt = pose_at(Vector3::new(0.0, 0.0, 0.3), 1.0);
+        let gain = 2.2;
+        let (img1, _) = render_corridor(&cam, &gt, gain);
+        let clipped = img1.data.iter().filter(|&&v| v >= 250.0).count() as f64 / img1.data.len() as f64;
+        assert!(clipped > 0.1, "only {:.1} % of the target is clipped", 100.0 * clipped);
+        let run = |clipping: f64| {
+            let pyr0 = Pyramid::new(&img0, settings.pyramid_levels).with_clipping(clipping);
+            let sel = select_pixels(&pyr0, 0, 2000, SelectionSettings::default(), 1);
+            let samples: Vec<DepthSample> = sel.iter().map(|p| DepthSample { u: p.x as f64, v: p.y as f64, idepth: 1.0 / depth[p.y * cam.width + p.x], weight: 1.0 }).collect();
+            let reference = TrackingReference::new(&pyr0, &cam, &samples, AffineBrightness::default(), 1.0, &RobustCost::default()).unwrap();
+            let tracker = FrameTracker::new(&settings, reference);
+            let pyr1 = Pyramid::new(&img1, 5).with_clipping(clipping);
+            let res = tracker.track(&pyr1, &[Se3::identity()], AffineBrightness::default(), 1.0, None).unwrap();
+            assert!(!res.lost);
+            let (rot, trans) = errors(&res.alignment.pose, &gt);
+            (rot, trans, (res.alignment.affine.a.exp() / gain - 1.0).abs())
+        };
+        let (rot, trans, gain_error) = run(250.0);
+        let (rot_kept, trans_kept, gain_error_kept) = run(f64::INFINITY);
+        assert!(rot < 0.1 && trans < 0.003, "rotation {rot}°, translation {trans} m");
+        // Bilinear interpolation softens the target's contrast a little (see above).
+        assert!(gain_error < 0.08, "gain off by {:.1} %", 100.0 * gain_error);
+        // (Measured: gain 82 % off, translation 15 mm against 0.4 mm.)
+        assert!(gain_error_kept > 0.3 && trans_kept > 5.0 * trans, "clipped samples kept: gain off by {:.1} %, translation {trans_kept} m ({rot_kept}°)", 100.0 * gain_error_kept);
     }
 
     #[test]
