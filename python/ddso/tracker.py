@@ -41,6 +41,11 @@ class TrackResult:
     ``pose`` is the camera-to-world pose (4×4 float64) at the time the frame was tracked (later
     window refinements show up in :meth:`Tracker.trajectory`), or ``None`` while the tracker
     is initializing or when tracking was lost on this frame.
+
+    ``is_keyframe`` is true when the frame became a keyframe or, with concurrent mapping, was
+    handed to the mapping thread as one. The mapper may still decline such a candidate: of
+    several queued at once it makes only the newest, and it drops one that the keyframe it has
+    just made already covers. :meth:`Tracker.trajectory`'s ``is_keyframe`` says what it became.
     """
 
     index: int

@@ -90,6 +90,8 @@ pub struct KeyframeEntry {
 pub struct FrameResult {
     pub index: usize,
     pub status: FrameStatus,
+    /// Made a keyframe, or (concurrent mapping) queued for the mapping thread as one, which
+    /// may still decline it; the store's record says what it became.
     pub is_keyframe: bool,
     /// Camera-to-world pose `T_wc` of this frame (None while initializing or when lost).
     pub pose: Option<Se3>,
