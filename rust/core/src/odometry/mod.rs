@@ -199,8 +199,8 @@ pub struct Odometry {
     timings: StageTimings,
     cost: RobustCost,
     photometric: Option<PhotometricCalibration>,
-    /// Rotation-only poses of the frames before the segment's map has matured (`None` from
-    /// then on, or when a frame broke the chain; see `pose_by_rotation`).
+    /// Rotation-only poses of the frames before the segment has a map (`None` once it has one,
+    /// or when a frame broke the chain).
     rotation_chain: Option<RotationChain>,
 }
 
