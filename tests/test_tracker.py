@@ -117,7 +117,8 @@ def test_tracker_results_and_point_cloud(tmp_path) -> None:
     tracker = track_all(seq)
     results = tracker.results()
     assert [r.index for r in results] == list(range(40))
-    assert results[0].status == "initializing" and results[0].pose is None
+    # The first frame, before any map, already has its pose: the origin (rotation-only poses).
+    assert results[0].status == "initializing" and np.allclose(results[0].pose, np.eye(4))
     tracked = [r for r in results if r.tracked]
     assert tracked and all(r.pose.shape == (4, 4) for r in tracked)
     cloud = tracker.point_cloud()

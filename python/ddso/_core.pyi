@@ -174,6 +174,13 @@ class Settings:
     """Weight of the prior pulling the tracker's affine a toward its initial value (0 = none)."""
     tracker_affine_prior_b: float
     """Weight of the prior pulling the tracker's affine b toward its initial value."""
+    rotation_only_max_rmse: float
+    """Frames before the map exists are posed by a rotation-only alignment to the frame before
+    when its robust RMSE is at most this (intensity units): a camera turning on the spot still
+    gets rotation-correct poses. 0 switches it off."""
+    rotation_only_refuse_ratio: float
+    """No map is made while a rotation alone explains the current frame from the initializer's
+    first one within this factor of the initializer's RMSE (0: no such check)."""
     init_points: int
     """Points of the initializer's first frame (level 0; coarser levels get fewer)."""
     init_iterations: list[int]

@@ -212,6 +212,14 @@ define_settings! {
     tracker_affine_prior_b: f64 = 0.0,
 
     // --- initialization ---
+    /// Frames that arrive before the map exists are posed by a rotation-only alignment to the
+    /// frame before when its robust RMSE (intensity units) is at most this: the camera turned
+    /// with too little translation to measure (0 = never; such frames then get poses only when
+    /// the map is made).
+    rotation_only_max_rmse: f64 = 8.0,
+    /// The initializer makes no map while a rotation alone explains the current frame from its
+    /// first one with an RMSE within this factor of its own (0 = no such check).
+    rotation_only_refuse_ratio: f64 = 1.25,
     /// Points of the initializer's first frame (level 0; coarser levels get fewer).
     init_points: usize = 2000,
     /// Gauss-Newton iterations per level of the initializer (finest → coarsest).
@@ -437,6 +445,8 @@ impl Settings {
             ("init_depth_prior", self.init_depth_prior),
             ("init_affine_prior_a", self.init_affine_prior_a),
             ("init_affine_prior_b", self.init_affine_prior_b),
+            ("rotation_only_max_rmse", self.rotation_only_max_rmse),
+            ("rotation_only_refuse_ratio", self.rotation_only_refuse_ratio),
             ("keyframe_translation_weight", self.keyframe_translation_weight),
             ("keyframe_flow_weight", self.keyframe_flow_weight),
             ("keyframe_affine_weight", self.keyframe_affine_weight),

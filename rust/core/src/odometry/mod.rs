@@ -18,9 +18,11 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
 
+use nalgebra::Vector3;
+
 use crate::camera::PinholeCamera;
 use crate::error::{Error, Result};
-use crate::geometry::Se3;
+use crate::geometry::{Se3, So3};
 use crate::image::{Image, LevelPool, Pyramid};
 use crate::init::{InitFrame, InitStatus, Initializer};
 use crate::map::MapPoint;
@@ -30,6 +32,7 @@ use crate::prior::PriorScale;
 use crate::refine::{FrameLink, GlobalRefinement, Reassociation, RefinementKeyframe};
 use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, RobustCost, PATTERN8};
 use crate::settings::Settings;
+use crate::track::rotation::RotationReference;
 use crate::track::{DepthSample, FlowIndicators, FrameTracker, TrackingReference};
 use crate::window::{Keyframe, WindowPoint};
 
@@ -196,6 +199,18 @@ pub struct Odometry {
     timings: StageTimings,
     cost: RobustCost,
     photometric: Option<PhotometricCalibration>,
+    /// Rotation-only poses of the frames before the segment's map has matured (`None` from
+    /// then on, or when a frame broke the chain; see `pose_by_rotation`).
+    rotation_chain: Option<RotationChain>,
+}
+
+/// The last frame posed by rotation-only alignment, for the next one.
+struct RotationChain {
+    reference: RotationReference,
+    /// World-to-camera pose of that frame.
+    pose_cw: Se3,
+    /// Its rotation relative to the frame before (the next frame's start).
+    velocity: So3,
 }
 
 /// The worker pool of sequential odometries with `threads = 0`: one thread per core, started on
@@ -277,6 +292,7 @@ impl Odometry {
             reinit_pending: false,
             timings: StageTimings::default(),
             photometric: None,
+            rotation_chain: None,
         })
     }
 
@@ -449,12 +465,20 @@ impl Odometry {
                 segment: self.segment,
                 link: PoseLink::None,
                 from_initializer: false,
+                rotation_pose: None,
             });
             index
         };
         // Keyframes the mapping thread finished meanwhile: track against the newest map.
         let outcomes = self.mapping.poll();
         self.apply_outcomes(outcomes);
+        if !matches!(self.phase, Phase::Tracking) || self.map_young {
+            let t0 = Instant::now();
+            self.pose_by_rotation(index, &pyramid, prior.as_ref());
+            self.timings.initialization += t0.elapsed().as_secs_f64();
+        } else {
+            self.rotation_chain = None;
+        }
         Ok(match std::mem::replace(&mut self.phase, Phase::Empty) {
             Phase::Empty => {
                 self.start_initializer(index, timestamp, pyramid, exposure);
@@ -484,6 +508,86 @@ impl Odometry {
             active_points: self.window_size.0,
             keyframes_in_window: self.window_size.1,
         }
+    }
+
+    /// Give a frame that arrives before its segment has a map a rotation-only pose: the first
+    /// frame of a segment sits at its origin, each next one is aligned to the one before by
+    /// rotation alone (from the prior's rotation when there is one, else from the last
+    /// rotation) and posed when that model explains it (RMSE at most
+    /// `rotation_only_max_rmse`): the camera turned with too little translation to matter. A
+    /// frame it does not explain ends the chain until the next segment. The chain runs on
+    /// while the map is young, so that frames keep a pose when a young map is dropped.
+    fn pose_by_rotation(&mut self, index: usize, pyramid: &Pyramid, prior: Option<&Se3>) {
+        if self.settings.rotation_only_max_rmse <= 0.0 {
+            return;
+        }
+        let posed = match self.rotation_chain.take() {
+            None if matches!(self.phase, Phase::Empty) && self.store().frames.iter().rev().nth(1).is_none_or(|r| r.segment != self.segment) => {
+                Some((self.segment_origin, So3::identity()))
+            }
+            None => None,
+            Some(chain) => {
+                let start = prior.map_or(chain.velocity, |p| p.rotation);
+                let max_rmse = self.settings.rotation_only_max_rmse;
+                let align = |r: So3| chain.reference.align(pyramid, r, AffineBrightness::default(), &self.cost).filter(|a| a.in_view >= 0.5);
+                let mut best = align(start);
+                if best.is_none_or(|a| a.rmse > max_rmse) {
+                    // A start far from the truth (no rotation rate known yet, a sudden turn):
+                    // DSO's way out, starts turned by a few degrees about each axis.
+                    let delta = 3f64.to_radians();
+                    for axis in 0..6 {
+                        let mut w = Vector3::zeros();
+                        w[axis % 3] = if axis < 3 { delta } else { -delta };
+                        if let Some(a) = align(So3::exp(&w) * start) {
+                            if best.is_none_or(|b| a.rmse < b.rmse) {
+                                best = Some(a);
+                            }
+                        }
+                    }
+                }
+                best.and_then(|a| {
+                    if crate::diagnostics::enabled() {
+                        eprintln!("rotation-only frame {index}: {:.2}° rmse {:.2} in view {:.2}", a.rotation.angle().to_degrees(), a.rmse, a.in_view);
+                    }
+                    (a.rmse <= max_rmse).then(|| (Se3::new(a.rotation, Vector3::zeros()) * chain.pose_cw, a.rotation))
+                })
+            }
+        };
+        let Some((pose_cw, velocity)) = posed else { return };
+        let reference = RotationReference::new(pyramid, &self.camera, &self.cost);
+        if reference.len() < 100 {
+            return; // too little texture to go on from
+        }
+        self.rotation_chain = Some(RotationChain { reference, pose_cw, velocity });
+        let mut store = self.store_mut();
+        let rec = &mut store.frames[index];
+        rec.rotation_pose = Some(pose_cw);
+        if rec.link == PoseLink::None {
+            rec.link = PoseLink::World { t_cw: pose_cw };
+        }
+    }
+
+    /// Whether a rotation alone explains the current frame from the initializer's first one
+    /// about as well as the initializer's depths and pose do (RMSE within
+    /// `rotation_only_refuse_ratio` of the initializer's): then the "parallax" the initializer
+    /// found is noise fitted by depths (a camera turning on the spot), and no map is made.
+    /// Both frames need rotation-only poses (the chain gives the start).
+    fn rotation_explains(&self, init: &Initializer, index: usize, pyramid: &Pyramid) -> bool {
+        if self.settings.rotation_only_refuse_ratio <= 0.0 {
+            return false;
+        }
+        let (first, current) = {
+            let store = self.store();
+            (store.frames[init.first.index].rotation_pose, store.frames[index].rotation_pose)
+        };
+        let (Some(first), Some(current)) = (first, current) else { return false };
+        let start = (current * first.inverse()).rotation;
+        let reference = RotationReference::new(&init.first.pyramid, &self.camera, &self.cost);
+        let Some(a) = reference.align(pyramid, start, AffineBrightness::default(), &self.cost) else { return false };
+        if crate::diagnostics::enabled() {
+            eprintln!("  initialization vs rotation alone: rmse {:.2} vs {:.2} ({:.2}°, in view {:.2})", init.last_rmse, a.rmse, a.rotation.angle().to_degrees(), a.in_view);
+        }
+        a.in_view >= 0.5 && a.rmse <= self.settings.rotation_only_refuse_ratio * init.last_rmse
     }
 
     fn start_initializer(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64) {
@@ -520,6 +624,12 @@ impl Odometry {
                 self.start_initializer(index, timestamp, pyramid, exposure);
                 self.result(index, f64::NAN, 0, 0, false)
             }
+            InitStatus::Done if self.rotation_explains(&init, index, &pyramid) => {
+                // No parallax that depths explain better than a rotation: a map now would be
+                // a guess. Keep initializing (the frames keep their rotation-only poses).
+                self.phase = Phase::Initializing(init);
+                self.result(index, init_rmse(&self.phase), 0, 0, false)
+            }
             InitStatus::Done => {
                 self.initialize_map(&init, index, timestamp, pyramid, exposure);
                 self.result(index, init.last_rmse, 0, 0, false)
@@ -538,8 +648,22 @@ impl Odometry {
         keyframe.anchored = true;
         {
             // The first frame's record becomes the keyframe; frames consumed by the initializer
-            // get its estimates.
+            // get its estimates. Earlier frames of the segment posed by rotation alone are
+            // re-expressed relative to the first keyframe (which sits at the origin, where the
+            // rotation chain may have put the frame elsewhere).
             let mut store = self.store_mut();
+            let first_cw = store.frames[first.index].rotation_pose;
+            let segment = self.segment;
+            for rec in store.frames.iter_mut().filter(|r| r.segment == segment && r.index < first.index) {
+                if let PoseLink::World { t_cw } = rec.link {
+                    // A segment has one rotation chain, from its first frame on. When it broke
+                    // before the first keyframe, its poses have no known relation to the map.
+                    rec.link = match first_cw {
+                        Some(first_cw) => PoseLink::Keyframe { kf: kf0, t_frame_kf: t_cw * first_cw.inverse() },
+                        None => PoseLink::None,
+                    };
+                }
+            }
             let rec = &mut store.frames[first.index];
             rec.is_keyframe = true;
             rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: Se3::identity() };
@@ -807,6 +931,7 @@ impl Odometry {
     }
 
     fn end_segment(&mut self) {
+        self.rotation_chain = None;
         // Frames still queued belong to this map; then the mapper closes it.
         let _ = self.mapping.drain();
         self.keyframe_in_flight = None;
@@ -835,7 +960,8 @@ impl Odometry {
             let mut store = self.store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
             let segment = self.segment;
             for rec in store.frames.iter_mut().filter(|r| r.segment == segment) {
-                rec.link = PoseLink::None;
+                // Rotation-only poses survive the map (see `pose_by_rotation`).
+                rec.link = rec.rotation_pose.map_or(PoseLink::None, |t_cw| PoseLink::World { t_cw });
                 rec.is_keyframe = false;
                 rec.status = FrameStatus::Initializing;
                 rec.from_initializer = false;

@@ -17,6 +17,9 @@ pub(crate) enum PoseLink {
     None,
     /// `T_frame_kf` relative to keyframe `kf`.
     Keyframe { kf: usize, t_frame_kf: Se3 },
+    /// A world-to-camera pose of its own: a rotation-only estimate of a frame that arrived
+    /// before its segment had a map (see [`crate::track::rotation`]).
+    World { t_cw: Se3 },
 }
 
 #[derive(Debug, Clone)]
@@ -29,6 +32,9 @@ pub(crate) struct FrameRecord {
     pub link: PoseLink,
     /// The pose came from the initializer's estimates (frames before the map existed).
     pub from_initializer: bool,
+    /// World-to-camera rotation-only estimate, for frames before the segment's map had
+    /// matured (kept when a young map is dropped).
+    pub rotation_pose: Option<Se3>,
 }
 
 /// Frame records and keyframe poses.
@@ -62,6 +68,7 @@ impl TrajectoryStore {
         match rec.link {
             PoseLink::None => None,
             PoseLink::Keyframe { kf, t_frame_kf } => self.keyframe_poses.get(kf).map(|t_kw| t_frame_kf * *t_kw),
+            PoseLink::World { t_cw } => Some(t_cw),
         }
     }
 
@@ -74,6 +81,7 @@ impl TrajectoryStore {
     pub fn reported_pose(&self, rec: &FrameRecord) -> Option<Se3> {
         match rec.link {
             PoseLink::None => None,
+            PoseLink::World { t_cw } => Some(t_cw.inverse()),
             PoseLink::Keyframe { kf, .. } => {
                 let t_cw = self.frame_pose(rec)?;
                 Some(match self.keyframe_corrections.get(kf) {

@@ -264,6 +264,7 @@ fn a_queued_keyframe_request_is_aligned_and_asked_again_on_the_newest_keyframe()
                 segment: 0,
                 link: PoseLink::Keyframe { kf: older, t_frame_kf: t_frame_kf * to_older },
                 from_initializer: false,
+                rotation_pose: None,
             });
         }
     }

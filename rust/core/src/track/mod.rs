@@ -22,6 +22,7 @@ use crate::settings::Settings;
 const PROJECTION_MARGIN: f64 = 2.0;
 
 pub mod lanes;
+pub mod rotation;
 use lanes::{LevelProblem, ReferenceLanes};
 
 /// One reference pixel on one level: its position, inverse depth, intensity and gradient weight
