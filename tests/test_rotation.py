@@ -2,8 +2,8 @@
 every frame gets a rotation-correct pose (the core's rotation-only alignment), none is lost, and
 no map is made from parallax that a rotation alone explains.
 
-The rooms are rendered at seeds used nowhere else: 0.3 mm and 0.2 mm per frame of translation
-against 2° and 1.5° of rotation per frame at 30 Hz."""
+The rooms are rendered at seeds used nowhere else: 0.3, 0.7 and 0.2 mm per frame of translation
+against 2°, 3° and 1.5° of rotation per frame at 30 Hz."""
 
 from __future__ import annotations
 
@@ -17,15 +17,16 @@ from tests.conftest import rendered
 
 ROOMS = {
     991: dict(speed=0.01, rotation_speed=60.0, n_frames=200),
+    992: dict(speed=0.02, rotation_speed=90.0, n_frames=200),
     993: dict(speed=0.005, rotation_speed=45.0, n_frames=200),
 }
 
 
 @pytest.mark.slow
-# Room 993 in TrajNet mode is not here: the prior lets the initializer triangulate a map from
-# the few centimetres the camera has moved by frame 82, and the poses tracked on it turn 1.1°
-# wrong per 10 frames (room 992, not here either, loses such a map; issue 13's note).
-@pytest.mark.parametrize(("seed", "mode"), [(991, "plain"), (991, "trajnet"), (993, "plain")])
+# In TrajNet mode the prior's translation once let the initializer triangulate a map from the
+# few centimetres moved by frame 53 (room 992: lost, 38° wrong) or 82 (room 993: 1.1° wrong per
+# 10 frames), after the camera had turned its first frame mostly out of view.
+@pytest.mark.parametrize(("seed", "mode"), [(991, "plain"), (991, "trajnet"), (992, "trajnet"), (993, "plain"), (993, "trajnet")])
 def test_a_camera_turning_on_the_spot_keeps_rotation_correct_poses(seed: int, mode: str) -> None:
     spec = dict(ROOMS[seed])
     seq = rendered("room", spec.pop("n_frames"), seed, **spec)

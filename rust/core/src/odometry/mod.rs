@@ -32,7 +32,7 @@ use crate::prior::PriorScale;
 use crate::refine::{FrameLink, GlobalRefinement, Reassociation, RefinementKeyframe};
 use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, RobustCost, PATTERN8};
 use crate::settings::Settings;
-use crate::track::rotation::RotationReference;
+use crate::track::rotation::{RotationAlignment, RotationReference};
 use crate::track::{DepthSample, FlowIndicators, FrameTracker, TrackingReference};
 use crate::window::{Keyframe, WindowPoint};
 
@@ -202,6 +202,17 @@ pub struct Odometry {
     /// Rotation-only poses of the frames before the segment's map has matured (`None` from
     /// then on, or when a frame broke the chain; see `pose_by_rotation`).
     rotation_chain: Option<RotationChain>,
+}
+
+/// What a rotation-only alignment of the initializer's current frame to its first one says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RotationVerdict {
+    /// A rotation alone explains the frame about as well as the initializer's depths and pose
+    /// do (RMSE within `rotation_only_refuse_ratio` of the initializer's): the "parallax" it
+    /// found is noise fitted by depths, as for a camera turning on the spot.
+    Explains,
+    /// Less than half of the first frame is still in view after the rotation.
+    FirstLeftView,
 }
 
 /// The last frame posed by rotation-only alignment, for the next one.
@@ -530,7 +541,17 @@ impl Odometry {
                 let start = prior.map_or(chain.velocity, |p| p.rotation);
                 let max_rmse = self.settings.rotation_only_max_rmse;
                 let align = |r: So3| chain.reference.align(pyramid, r, AffineBrightness::default(), &self.cost).filter(|a| a.in_view >= 0.5);
+                let better = |a: &RotationAlignment, b: &Option<RotationAlignment>| b.is_none_or(|b| a.rmse < b.rmse);
                 let mut best = align(start);
+                let mut base = start;
+                if prior.is_some() && best.is_none_or(|a| a.rmse > max_rmse) {
+                    // The prior's rotation can be wrong where the last rotation rate is right
+                    // (a learned prior on an unusual motion): try that too.
+                    if let Some(a) = align(chain.velocity).filter(|a| better(a, &best)) {
+                        best = Some(a);
+                        base = chain.velocity;
+                    }
+                }
                 if best.is_none_or(|a| a.rmse > max_rmse) {
                     // A start far from the truth (no rotation rate known yet, a sudden turn):
                     // DSO's way out, starts turned by a few degrees about each axis.
@@ -538,10 +559,8 @@ impl Odometry {
                     for axis in 0..6 {
                         let mut w = Vector3::zeros();
                         w[axis % 3] = if axis < 3 { delta } else { -delta };
-                        if let Some(a) = align(So3::exp(&w) * start) {
-                            if best.is_none_or(|b| a.rmse < b.rmse) {
-                                best = Some(a);
-                            }
+                        if let Some(a) = align(So3::exp(&w) * base).filter(|a| better(a, &best)) {
+                            best = Some(a);
                         }
                     }
                 }
@@ -567,27 +586,33 @@ impl Odometry {
         }
     }
 
-    /// Whether a rotation alone explains the current frame from the initializer's first one
-    /// about as well as the initializer's depths and pose do (RMSE within
-    /// `rotation_only_refuse_ratio` of the initializer's): then the "parallax" the initializer
-    /// found is noise fitted by depths (a camera turning on the spot), and no map is made.
-    /// Both frames need rotation-only poses (the chain gives the start).
-    fn rotation_explains(&self, init: &Initializer, index: usize, pyramid: &Pyramid) -> bool {
+    /// What a rotation alone says of the initializer's result, when the rotation chain posed
+    /// both the initializer's first frame and the current one (see [`RotationVerdict`]).
+    fn rotation_verdict(&self, init: &Initializer, index: usize, pyramid: &Pyramid) -> Option<RotationVerdict> {
         if self.settings.rotation_only_refuse_ratio <= 0.0 {
-            return false;
+            return None;
         }
         let (first, current) = {
             let store = self.store();
             (store.frames[init.first.index].rotation_pose, store.frames[index].rotation_pose)
         };
-        let (Some(first), Some(current)) = (first, current) else { return false };
+        // A segment has one chain: both poses known means it explained every frame between.
+        let (first, current) = (first?, current?);
         let start = (current * first.inverse()).rotation;
         let reference = RotationReference::new(&init.first.pyramid, &self.camera, &self.cost);
-        let Some(a) = reference.align(pyramid, start, AffineBrightness::default(), &self.cost) else { return false };
+        let Some(a) = reference.align(pyramid, start, AffineBrightness::default(), &self.cost) else {
+            return Some(RotationVerdict::FirstLeftView);
+        };
         if crate::diagnostics::enabled() {
             eprintln!("  initialization vs rotation alone: rmse {:.2} vs {:.2} ({:.2}°, in view {:.2})", init.last_rmse, a.rmse, a.rotation.angle().to_degrees(), a.in_view);
         }
-        a.in_view >= 0.5 && a.rmse <= self.settings.rotation_only_refuse_ratio * init.last_rmse
+        if a.in_view < 0.5 {
+            Some(RotationVerdict::FirstLeftView)
+        } else if a.rmse <= self.settings.rotation_only_refuse_ratio * init.last_rmse {
+            Some(RotationVerdict::Explains)
+        } else {
+            None
+        }
     }
 
     fn start_initializer(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64) {
@@ -624,16 +649,27 @@ impl Odometry {
                 self.start_initializer(index, timestamp, pyramid, exposure);
                 self.result(index, f64::NAN, 0, 0, false)
             }
-            InitStatus::Done if self.rotation_explains(&init, index, &pyramid) => {
-                // No parallax that depths explain better than a rotation: a map now would be
-                // a guess. Keep initializing (the frames keep their rotation-only poses).
-                self.phase = Phase::Initializing(init);
-                self.result(index, init_rmse(&self.phase), 0, 0, false)
-            }
-            InitStatus::Done => {
-                self.initialize_map(&init, index, timestamp, pyramid, exposure);
-                self.result(index, init.last_rmse, 0, 0, false)
-            }
+            InitStatus::Done => match self.rotation_verdict(&init, index, &pyramid) {
+                Some(RotationVerdict::Explains) => {
+                    // No parallax that depths explain better than a rotation: a map now would
+                    // be a guess. Keep initializing (the frames keep their rotation-only poses).
+                    self.phase = Phase::Initializing(init);
+                    self.result(index, init_rmse(&self.phase), 0, 0, false)
+                }
+                Some(RotationVerdict::FirstLeftView) => {
+                    // The camera turned the initializer's first frame mostly out of view: its
+                    // "parallax" was found on the little that is left and on turning alone
+                    // (a learned prior's translation then easily leads it to a wrong map).
+                    // Start over from this frame, which the next ones overlap.
+                    self.prior_scale.clear();
+                    self.start_initializer(index, timestamp, pyramid, exposure);
+                    self.result(index, f64::NAN, 0, 0, false)
+                }
+                None => {
+                    self.initialize_map(&init, index, timestamp, pyramid, exposure);
+                    self.result(index, init.last_rmse, 0, 0, false)
+                }
+            },
         }
     }
 
