@@ -4,7 +4,8 @@ A sliding-window odometry is chaotic: starting a few frames later, or changing o
 by 10 %, moves a sequence's APE by 10-20 % and sometimes turns a right map into a wrong one. A
 single run per sequence (``ddso bench``) cannot tell a better setting from a lucky one. This
 benchmark tracks each sequence from frames 0, 2, 4, 6, 8 (``--offsets``) to its end, in
-sequential mode, and prints per sequence the median, mean and largest Sim(3)-aligned APE RMSE
+sequential mode (or ``--mapping concurrent``: not repeatable run to run, so a spread is the only
+fair way to judge it), and prints per sequence the median, mean and largest Sim(3)-aligned APE RMSE
 over the offsets and how many runs went wrong (APE above 5 % of the path).
 
 With ``--compare KEY=VALUE`` (repeatable) each sequence is also run with those settings, in the
@@ -12,7 +13,8 @@ same process, and the two are printed side by side: an A/B test of a setting.
 
     python benchmarks/bench_spread.py [--sequences kitti00 7scenes synthetic] [--synthetic 6]
                                       [--modes plain trajnet] [--offsets 0 2 4 6 8]
-                                      [--set KEY=VALUE] [--compare KEY=VALUE] [--out DIR]
+                                      [--set KEY=VALUE] [--compare KEY=VALUE] [--mapping MODE]
+                                      [--out DIR]
 
 Sequences: the shared real ones (``../shared/data``) and the rendered drives and rooms of
 ``ddso bench --synthetic N`` (seeds 301+). Writes ``DIR/bench_spread.md`` and ``.json``.
@@ -57,16 +59,17 @@ def load_sequences(names: list[str], synthetic: int):
             raise SystemExit(f"unknown sequence {name!r}")
 
 
-def run(camera, frames, groundtruth, prior, settings: dict) -> dict:
-    """One sequential run over ``frames``: APE RMSE (m and % of the path), map frame, losses."""
+def run(camera, frames, groundtruth, prior, settings: dict, mapping: str = "sequential") -> dict:
+    """One run over ``frames``: APE RMSE (m and % of the path), map frame, losses."""
     import ddso
     from ddso.evaluation import evaluate
 
     if prior is not None:
         prior.reset()
-    tracker = ddso.Tracker(camera, prior=prior, mapping="sequential", settings=settings)
+    tracker = ddso.Tracker(camera, prior=prior, mapping=mapping, settings=settings)
     for image, stamp in frames:
         tracker.track(image, stamp)
+    tracker.flush()
     trajectory = tracker.trajectory()
     posed = trajectory.subset(trajectory.valid)
     if len(posed.timestamps) < 3:
@@ -109,6 +112,7 @@ def main() -> None:
     parser.add_argument("--offsets", nargs="+", type=int, default=[0, 2, 4, 6, 8], help="start frames (default 0 2 4 6 8)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a tracker setting for every run (repeatable)")
     parser.add_argument("--compare", action="append", default=[], metavar="KEY=VALUE", help="also run with this setting changed, side by side (repeatable)")
+    parser.add_argument("--mapping", default="sequential", choices=["sequential", "concurrent"], help="where the window work runs (default: sequential, deterministic)")
     parser.add_argument("--out", default="bench", help="folder for bench_spread.md / .json (default: bench)")
     args = parser.parse_args()
 
@@ -128,7 +132,7 @@ def main() -> None:
         for (name, camera, frames, gt), mode, variant in jobs:
             runs = []
             for offset in args.offsets:
-                r = run(camera, frames[offset:], gt, priors[mode], variants[variant])
+                r = run(camera, frames[offset:], gt, priors[mode], variants[variant], args.mapping)
                 runs.append({"offset": offset, **r})
                 bar.update()
             rows.append({"sequence": name, "mode": mode, "variant": variant, "settings": variants[variant], "summary": summary(runs), "runs": runs})
@@ -140,7 +144,7 @@ def main() -> None:
     lines = [
         f"# APE spread over start offsets {args.offsets} (m; wrong: APE > {WRONG_PERCENT:g} % of the path)",
         "",
-        "Settings: " + ", ".join(f"{v} {variants[v] or 'defaults'}" for v in variants),
+        "Settings: " + ", ".join(f"{v} {variants[v] or 'defaults'}" for v in variants) + f"; {args.mapping} mapping",
         "",
         header,
         "|" + "---|" * (2 + len(variants)),
