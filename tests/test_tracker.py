@@ -383,6 +383,29 @@ def test_concurrent_mapping_is_as_accurate_as_sequential(kind) -> None:
         ddso.Tracker(seq.camera, mapping="parallel")
 
 
+@pytest.mark.slow
+def test_concurrent_mapping_on_a_drive_with_a_keyframe_every_frame() -> None:
+    """Drive 305 of ``ddso bench`` (1.3 m per frame: every frame asks to be a keyframe, so the
+    tracking side waits for the mapper on each) from frame 8, DDSO. A frame tracked against the
+    keyframe before the newest is tracked again on the newest before it becomes a keyframe:
+    without that the window started each keyframe from a pose estimated across twice the motion,
+    and this run drifted to 7.5 m APE against 0.034 m sequentially."""
+    from ddso.bench import benchmark_sequence
+    from ddso.priors import TrajNetPrior
+
+    seq = benchmark_sequence(4, progress=False)
+    apes = {}
+    for mapping in ("sequential", "concurrent"):
+        tracker = ddso.Tracker(seq.camera, prior=TrajNetPrior(), mapping=mapping)
+        for frame in list(seq)[8:]:
+            tracker.track(frame.image, frame.timestamp)
+        tracker.flush()
+        assert tracker.lost_events == 0, mapping
+        trajectory = tracker.trajectory()
+        apes[mapping] = evaluate(trajectory.subset(trajectory.valid), seq.groundtruth, align="sim3")["ape"]["rmse"]
+    assert apes["concurrent"] <= 0.2 and apes["concurrent"] <= 2.0 * apes["sequential"] + 0.05, apes
+
+
 def test_queued_keyframe_candidates_keep_tracking_accurate() -> None:
     """With ``mapping_wait_score`` above 1 the tracking side queues keyframe requests while the
     mapping thread is busy instead of waiting: every frame still gets a pose, nothing is lost,

@@ -35,30 +35,32 @@ def synthetic_benchmark(count: int = 6, frames: int = 150, progress: bool = True
     """The synthetic benchmark: ``count`` sequences alternating hard driving starts (a turn
     right away, 1.2-1.4 m per frame, an exposure jump during initialization and another later)
     and hand-held rooms with an exposure jump. Deterministic."""
+    return [benchmark_sequence(k, frames, progress) for k in range(count)]
+
+
+def benchmark_sequence(k: int, frames: int = 150, progress: bool = True) -> Dataset:
+    """The ``k``-th sequence of :func:`synthetic_benchmark` (seed ``301 + k``) alone."""
     from ddso.datasets.synthetic import render_sequence
 
-    out = []
-    for k in range(count):
-        seed = BENCHMARK_SEEDS[k]
-        rng = np.random.default_rng(seed)
-        if k % 3 == 2:
-            seq = render_sequence(
-                kind="room", n_frames=frames, seed=seed,
-                exposure_jumps=((int(rng.integers(5, 15)), float(rng.uniform(1.5, 1.8))),),
-                progress=progress,
-            )
-        else:
-            seq = render_sequence(
-                kind="driving", n_frames=frames, seed=seed, winding=True,
-                turn_angle_deg=float(rng.uniform(70, 110)), speed=float(rng.uniform(12, 14)),
-                jitter_deg=float(rng.uniform(0.6, 1.0)),
-                exposure_jumps=((int(rng.integers(2, 8)), float(rng.uniform(1.4, 1.7))),
-                                (int(rng.integers(40, 80)), float(rng.uniform(0.6, 0.75)))),
-                progress=progress,
-            )
-        seq.name = f"synthetic-{'room' if k % 3 == 2 else 'driving'}-{seed}"
-        out.append(seq)
-    return out
+    seed = BENCHMARK_SEEDS[k]
+    rng = np.random.default_rng(seed)
+    if k % 3 == 2:
+        seq = render_sequence(
+            kind="room", n_frames=frames, seed=seed,
+            exposure_jumps=((int(rng.integers(5, 15)), float(rng.uniform(1.5, 1.8))),),
+            progress=progress,
+        )
+    else:
+        seq = render_sequence(
+            kind="driving", n_frames=frames, seed=seed, winding=True,
+            turn_angle_deg=float(rng.uniform(70, 110)), speed=float(rng.uniform(12, 14)),
+            jitter_deg=float(rng.uniform(0.6, 1.0)),
+            exposure_jumps=((int(rng.integers(2, 8)), float(rng.uniform(1.4, 1.7))),
+                            (int(rng.integers(40, 80)), float(rng.uniform(0.6, 0.75)))),
+            progress=progress,
+        )
+    seq.name = f"synthetic-{'room' if k % 3 == 2 else 'driving'}-{seed}"
+    return seq
 
 
 def trajnet_trajectory(dataset: Dataset, prior: Any, n: int) -> tuple[Trajectory, float]:

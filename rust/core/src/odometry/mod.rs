@@ -834,6 +834,7 @@ impl Odometry {
             return self.result(index, a.rmse[0], result.hypothesis, result.tried, false);
         }
         let t_frame_ref = a.pose;
+        let (previous_motion, previous_reference, previous_rmse) = (self.motion, self.reference, self.last_rmse);
         let motion = t_frame_ref * self.motion.last_to_ref.inverse();
         if let Some(p) = &prior {
             self.prior_scale.observe(motion.translation.norm(), p.translation.norm());
@@ -858,6 +859,11 @@ impl Odometry {
         let next_score = 2.0 * score - self.last_score;
         self.last_score = score;
         let mut wants_keyframe = score > 1.0;
+        let mut affine = a.affine;
+        let (mut rmse, hypothesis, tried) = (a.rmse[0], result.hypothesis, result.tried);
+        // The keyframe the frame's pose was tracked against (the mapper aligns a keyframe
+        // request again when that is no longer the newest: `Mapper::requeued_keyframe`).
+        let mut tracked_against = self.reference;
         if wants_keyframe && self.keyframe_in_flight.is_some() && score.max(next_score) > self.settings.mapping_wait_score {
             // The mapper is still on a keyframe and the next frame would move too far from the
             // one this frame was tracked against to be tracked there too: wait for the mapper's,
@@ -867,14 +873,27 @@ impl Odometry {
             if self.tracker.is_none() {
                 return self.result(index, a.rmse[0], result.hypothesis, result.tried, false); // the map ended
             }
-            wants_keyframe = self.still_needs_keyframe(index, a.affine, exposure);
+            // The frame becomes a keyframe from the pose it has when the mapper takes it: one
+            // tracked against the older keyframe, across twice the motion, starts the window
+            // further from the truth than sequential mapping does (on fast drives, where every
+            // frame is a keyframe, that made maps drift). So track it again on the new one.
+            match self.retrack_on_new_reference(index, &pyramid, previous_motion, previous_reference, previous_rmse, motion, affine, exposure) {
+                Some(again) => {
+                    tracked_against = self.reference;
+                    affine = again.alignment.affine;
+                    rmse = again.alignment.rmse[0];
+                    // The score against the reference the next frames are tracked on.
+                    self.last_score = self.keyframe_score_of(&again, exposure);
+                    wants_keyframe = self.last_score > 1.0;
+                }
+                None => wants_keyframe = self.still_needs_keyframe(index, a.affine, exposure),
+            }
         }
         let job = if wants_keyframe {
-            Job::Keyframe(KeyframeJob { index, timestamp, pyramid, exposure, affine: a.affine, tracked_against: Some(self.reference) })
+            Job::Keyframe(KeyframeJob { index, timestamp, pyramid, exposure, affine, tracked_against: Some(tracked_against) })
         } else {
-            Job::Trace { index, pyramid, affine: a.affine, exposure }
+            Job::Trace { index, pyramid, affine, exposure }
         };
-        let (rmse, hypothesis, tried) = (a.rmse[0], result.hypothesis, result.tried);
         // A young map's keyframes are finished before the next frame; otherwise the mapping
         // thread takes the frame when it is free.
         let wait = self.map_young || !self.mapping.is_concurrent();
@@ -884,6 +903,53 @@ impl Odometry {
         let outcomes = self.mapping.submit(job, wait);
         self.apply_outcomes(outcomes);
         self.result(index, rmse, hypothesis, tried, wants_keyframe && !wait)
+    }
+
+    /// Track frame `index` again after the reference changed under it (the mapper finished a
+    /// keyframe while the frame was tracked against the one before), starting from the pose
+    /// the first tracking gave it: `previous_*` describe the frame before it as it was tracked
+    /// then, `motion` this frame's motion from it. On success the frame's pose, the motion
+    /// history and the brightness follow the new tracking; `None` (the new tracking lost the
+    /// frame, which the first did not) keeps the first.
+    #[allow(clippy::too_many_arguments)]
+    fn retrack_on_new_reference(
+        &mut self,
+        index: usize,
+        pyramid: &Pyramid,
+        previous_motion: MotionHistory,
+        previous_reference: usize,
+        previous_rmse: Option<f64>,
+        motion: Se3,
+        affine: AffineBrightness,
+        exposure: f64,
+    ) -> Option<crate::track::TrackResult> {
+        if self.reference == previous_reference {
+            return None;
+        }
+        let t0 = Instant::now();
+        let (old_ref, new_ref) = {
+            let store = self.store();
+            (store.keyframe_poses[previous_reference], store.keyframe_poses[self.reference])
+        };
+        // The frame before, relative to the new reference; this frame from its motion as
+        // tracked (close to the new solution: the finest levels refine it).
+        let before = MotionHistory { last_to_ref: previous_motion.last_to_ref * old_ref * new_ref.inverse(), last_motion: motion };
+        let start = motion * before.last_to_ref;
+        let again = self.tracker.as_ref()?.refine(pyramid, &start, affine, exposure, previous_rmse).ok();
+        self.timings.tracking += t0.elapsed().as_secs_f64();
+        let again = again.filter(|r| !r.lost)?;
+        let t_frame_ref = again.alignment.pose;
+        self.motion = MotionHistory { last_to_ref: t_frame_ref, last_motion: t_frame_ref * before.last_to_ref.inverse() };
+        self.last_affine = again.alignment.affine;
+        self.last_rmse = Some(again.alignment.rmse[0]);
+        self.first_rmse = Some(again.alignment.rmse[0]);
+        let pose_cw = t_frame_ref * new_ref;
+        {
+            let mut store = self.store_mut();
+            store.frames[index].link = PoseLink::Keyframe { kf: self.reference, t_frame_kf: t_frame_ref };
+        }
+        self.last_pose_cw = Some(pose_cw);
+        Some(again)
     }
 
     /// The keyframe criterion for an already tracked frame against the reference that replaced

@@ -411,8 +411,14 @@ impl FrameTracker {
     /// Align the frame starting from `initial` (`T_frame_ref`) and `affine`. A level whose RMSE
     /// exceeds `abort_rmse[level]` abandons the hypothesis.
     pub fn align(&self, frame: &Pyramid, initial: &Se3, affine: AffineBrightness, exposure: f64, abort_rmse: &[f64; 5]) -> Alignment {
+        self.align_levels(frame, initial, affine, exposure, abort_rmse, usize::MAX)
+    }
+
+    /// [`Self::align`] on the `top` finest levels only (all when `top` is larger): for a start
+    /// already close to the solution, whose coarse levels would only repeat it.
+    fn align_levels(&self, frame: &Pyramid, initial: &Se3, affine: AffineBrightness, exposure: f64, abort_rmse: &[f64; 5], top: usize) -> Alignment {
         let s = &self.settings;
-        let levels = self.reference.level_count().min(frame.len()).min(s.pyramid_levels);
+        let levels = self.reference.level_count().min(frame.len()).min(s.pyramid_levels).min(top.max(1));
         let scales = self.scales();
         let mut pose = *initial;
         let mut aff = affine;
@@ -571,14 +577,31 @@ impl FrameTracker {
             let a = self.align(frame, &hypotheses[0], affine, exposure, &[f64::INFINITY; 5]);
             return Ok(TrackResult { alignment: a, hypothesis: 0, tried, lost: true });
         };
+        let lost = self.is_lost(&alignment, reference_rmse);
+        Ok(TrackResult { alignment, hypothesis, tried, lost })
+    }
+
+    /// Whether an alignment lost the frame: too few points, mostly saturated, or an RMSE far
+    /// above the reference's.
+    fn is_lost(&self, alignment: &Alignment, reference_rmse: Option<f64>) -> bool {
+        let s = &self.settings;
         let too_few = alignment.points[0] < s.lost_min_points;
         let saturated = alignment.saturated_fraction > s.lost_saturated_fraction;
         let diverged = match reference_rmse {
             Some(r) => alignment.rmse[0] > s.lost_rmse_factor * r && alignment.rmse[0] > s.lost_rmse_floor,
             None => false,
         };
-        let lost = too_few || saturated || diverged || !alignment.rmse[0].is_finite();
-        Ok(TrackResult { alignment, hypothesis, tried, lost })
+        too_few || saturated || diverged || !alignment.rmse[0].is_finite()
+    }
+
+    /// Track a frame whose pose is already known roughly (`start`, `T_frame_ref`, e.g. from
+    /// tracking it against the keyframe before): the two finest levels only, one hypothesis.
+    pub fn refine(&self, frame: &Pyramid, start: &Se3, affine: AffineBrightness, exposure: f64, reference_rmse: Option<f64>) -> Result<TrackResult> {
+        let l0 = frame.level(0);
+        self.reference.camera.check_image_size(l0.width, l0.height)?;
+        let alignment = self.align_levels(frame, start, affine, exposure, &[f64::INFINITY; 5], 2);
+        let lost = self.is_lost(&alignment, reference_rmse);
+        Ok(TrackResult { alignment, hypothesis: 0, tried: 1, lost })
     }
 }
 
