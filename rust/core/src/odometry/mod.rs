@@ -909,8 +909,11 @@ impl Odometry {
     /// keyframe while the frame was tracked against the one before), starting from the pose
     /// the first tracking gave it: `previous_*` describe the frame before it as it was tracked
     /// then, `motion` this frame's motion from it. On success the frame's pose, the motion
-    /// history and the brightness follow the new tracking; `None` (the new tracking lost the
-    /// frame, which the first did not) keeps the first.
+    /// history and the brightness follow the new tracking; `None` (the reference did not
+    /// change, or the new tracking lost the frame, which the first did not) keeps the first.
+    /// Marking the request as tracked on the older keyframe and leaving the realignment to
+    /// `Mapper::requeued_keyframe` does not do it: drive 305 stayed at 7.5 m APE that way,
+    /// since the tracking side's motion history kept the first pose.
     #[allow(clippy::too_many_arguments)]
     fn retrack_on_new_reference(
         &mut self,
