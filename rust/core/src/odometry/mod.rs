@@ -912,8 +912,8 @@ impl Odometry {
     /// history and the brightness follow the new tracking; `None` (the reference did not
     /// change, or the new tracking lost the frame, which the first did not) keeps the first.
     /// Marking the request as tracked on the older keyframe and leaving the realignment to
-    /// `Mapper::requeued_keyframe` does not do it: drive 305 stayed at 7.5 m APE that way,
-    /// since the tracking side's motion history kept the first pose.
+    /// `Mapper::requeued_keyframe` did not do it: drive 305 stayed at 7.5 m APE that way (the
+    /// mapper's alignment leaves the tracking side's motion history and brightness as they were).
     #[allow(clippy::too_many_arguments)]
     fn retrack_on_new_reference(
         &mut self,
