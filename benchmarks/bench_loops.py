@@ -3,10 +3,12 @@ photometric bundle adjustment, ``Tracker.refine``, after the online run and afte
 loops), the loops found and the false ones, and what each costs, on rendered rooms the camera circles (it revisits its first views after each
 lap) and on the shared real sequences (which have no revisit: every loop found there is false).
 
-    python benchmarks/bench_loops.py [--orbits 941 942] [--frames 300] [--shared] [--no-speed] [--out DIR]
+    python benchmarks/bench_loops.py [--orbits 941 942] [--frames 360] [--streets 971 972] [--shared] [--no-speed] [--out DIR]
 
 Orbits (``render_sequence("room", orbit=True)``, 480×360, 2 cm per frame; seeds 941+ are
-reserved for this benchmark) are rendered once into ``--cache`` (default
+reserved for this benchmark) and street loops (``render_sequence("driving", block_loop=True)``,
+640×192, 1 m per frame around a city block, 1.3 laps; seeds 971+) are rendered once into
+``--cache`` (default
 ``~/.cache/ddso/bench_loops``). They are tracked twice: ``raw``, from the images as the camera
 gave them (vignetting and response not undone, as for most users' cameras: the map's scale
 drifts, which is what loop closure is for), and ``calibrated``, with the renderer's photometric
@@ -43,6 +45,21 @@ def orbit(seed: int, frames: int, cache: Path):
         seq.write_kitti(path)
     seq = open_sequence(path)
     seq.name = f"orbit-{seed}"
+    return seq
+
+
+def street(seed: int, frames: int, cache: Path):
+    """A drive around a city block (``render_sequence("driving", block_loop=True)``), 1 m per
+    frame, 640×192: it passes its first frames again after one lap (about 325 frames)."""
+    from ddso.datasets import open_sequence
+    from ddso.datasets.synthetic import render_sequence
+
+    path = cache / f"street-{seed}-{frames}"
+    if not (path / "poses.txt").exists():
+        seq = render_sequence("driving", block_loop=True, n_frames=frames, width=640, height=192, seed=seed, progress=True)
+        seq.write_kitti(path)
+    seq = open_sequence(path)
+    seq.name = f"street-{seed}"
     return seq
 
 
@@ -98,6 +115,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--orbits", type=int, nargs="*", default=[941, 942], help="seeds of the rendered orbits")
     p.add_argument("--frames", type=int, default=360, help="frames per orbit (1.5 to 2 laps)")
+    p.add_argument("--streets", type=int, nargs="*", default=[971, 972], help="seeds of the rendered street loops")
+    p.add_argument("--street-frames", type=int, default=420, help="frames per street loop (1.3 laps)")
     p.add_argument("--shared", action=argparse.BooleanOptionalAction, default=True,
                    help="also the shared real sequences (../shared/data), when present")
     p.add_argument("--speed", action=argparse.BooleanOptionalAction, default=True,
@@ -110,6 +129,9 @@ def main() -> None:
     sequences = []
     for s in args.orbits:
         seq = orbit(s, args.frames, args.cache)
+        sequences += [(seq, False, f"{seq.name} raw"), (seq, True, f"{seq.name} calibrated")]
+    for s in args.streets:
+        seq = street(s, args.street_frames, args.cache)
         sequences += [(seq, False, f"{seq.name} raw"), (seq, True, f"{seq.name} calibrated")]
     if args.shared:
         for name in ("kitti00-0000-0159", "7scenes-redkitchen-0000-0499"):

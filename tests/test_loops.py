@@ -27,10 +27,10 @@ def _orbit():
     return rendered(**ORBIT)
 
 
-def _track(seq, loops: bool, refinement: bool = False) -> Tracker:
+def _track(seq, loops: bool, refinement: bool = False, mapping: str = "sequential") -> Tracker:
     # The raw images (vignetting not undone): the map's scale drifts around the room, the
     # drift a loop must remove.
-    tracker = Tracker(seq.camera, loop_closure=loops, refinement=refinement)
+    tracker = Tracker(seq.camera, loop_closure=loops, refinement=refinement, mapping=mapping)
     for frame in seq:
         tracker.track(frame.image, frame.timestamp)
     tracker.flush()
@@ -53,9 +53,10 @@ def test_loops_on_an_orbit_are_true_and_remove_the_drift() -> None:
     loops = closed.loops()
     assert len(loops) >= 3, loops
     for loop in loops:
-        # A revisit: the keyframes are a lap apart and the measured rotation is the true one.
+        # A revisit: the keyframes are a lap apart and the measured rotation is the true one
+        # (within a degree: the photometric refinement of the loop measures it to 0.01-0.5°).
         assert loop.query_frame - loop.candidate_frame > 60
-        assert _rotation_error_deg(loop, seq.poses) < 2.0, loop
+        assert _rotation_error_deg(loop, seq.poses) < 1.0, loop
         assert loop.inliers >= 30 and loop.photometric_ratio <= 0.5
     before = ape(online.trajectory(), seq.groundtruth)["rmse"]
     after = ape(closed.trajectory(), seq.groundtruth)["rmse"]
@@ -70,6 +71,22 @@ def test_loops_on_an_orbit_are_true_and_remove_the_drift() -> None:
     refined = closed.refine()
     assert refined.final_energy < 0.8 * refined.initial_energy
     assert ape(refined.trajectory, seq.groundtruth)["rmse"] <= after, (after, ape(refined.trajectory, seq.groundtruth))
+
+
+@pytest.mark.slow
+def test_loops_on_their_own_thread_with_concurrent_mapping() -> None:
+    # Concurrent mapping closes loops on a thread of their own; `flush` waits for it, after
+    # which the loops and the corrected trajectory are there as in sequential mapping.
+    seq = _orbit()
+    online = _track(seq, False)
+    closed = _track(seq, True, mapping="concurrent")
+    loops = closed.loops()
+    assert len(loops) >= 3, loops
+    assert all(_rotation_error_deg(loop, seq.poses) < 1.0 for loop in loops), loops
+    before = ape(online.trajectory(), seq.groundtruth)["rmse"]
+    after = ape(closed.trajectory(), seq.groundtruth)["rmse"]
+    assert after <= 0.5 * before, (before, after)
+    assert closed.stats()["seconds"]["loop_closure"] > 0.0
 
 
 def _map_error(tracker: Tracker, seq) -> float:

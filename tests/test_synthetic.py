@@ -250,6 +250,30 @@ def test_driving_speed_and_turns():
     assert np.all(np.abs(heights) < 0.2)
 
 
+def test_block_loop_comes_back_to_its_start_and_the_ground_has_no_seam():
+    # 3.4 m per frame, a little more than one lap (the lane's lap is 315 m ± 10 m: the right lane
+    # is outside left corners and inside right ones).
+    seq = render_sequence("driving", block_loop=True, n_frames=100, speed=34.0, width=160, height=48, seed=13,
+                          samples=1, **CLEAN)
+    centres = seq.poses[:, :3, 3]
+    extent = centres.max(0) - centres.min(0)
+    # Flat (the first camera's pitch jitter tilts the frame by a few tenths of a degree).
+    assert 60.0 < extent[0] < 110.0 and 60.0 < extent[2] < 110.0 and extent[1] < 1.0
+    # The path closes: a frame of the second lap passes the start within half a step.
+    back = 80 + int(np.argmin(np.linalg.norm(centres[80:] - centres[0], axis=1)))
+    assert np.linalg.norm(centres[back] - centres[0]) < 1.7
+    # Four corners of 90°: the heading has turned a full circle by then.
+    forward = seq.poses[:, :3, 2]
+    turned = np.unwrap(np.arctan2(forward[:, 0], forward[:, 2]))
+    assert abs(abs(turned[back] - turned[0]) - 2 * np.pi) < 0.05
+    # Back at the start, the camera sees the same street, far more alike than a view elsewhere.
+    same = np.median(np.abs(seq.images[back].astype(float) - seq.images[0]))
+    other = np.median(np.abs(seq.images[back - 40].astype(float) - seq.images[0]))
+    assert same < 0.5 * other, (same, other)
+    with pytest.raises(InvalidInput):
+        render_sequence("room", block_loop=True, n_frames=2, width=32, height=16)
+
+
 def test_room_motion_matches_request():
     seq = render_sequence("room", n_frames=40, width=48, height=24, seed=2, speed=0.9, fps=30.0,
                           rotation_speed=45.0, samples=1)

@@ -458,23 +458,26 @@ class Road:
     _REACH = 24.0      # metres from the centreline covered by the lookup
     _FAR = 1000.0      # lateral offset reported far from the road
 
-    def __init__(self, s: np.ndarray, x: np.ndarray, z: np.ndarray, heading: np.ndarray):
+    def __init__(self, s: np.ndarray, x: np.ndarray, z: np.ndarray, heading: np.ndarray, period: float | None = None):
         self.s = np.asarray(s, dtype=np.float64)
         self.x = np.asarray(x, dtype=np.float64)
         self.z = np.asarray(z, dtype=np.float64)
         self.heading = np.asarray(heading, dtype=np.float64)
+        #: Arc length of one lap of a closed road (``None``: open). A closed road's centreline
+        #: repeats itself every ``period``; road coordinates ``s`` are then given in ``[0, period)``.
+        self.period = period
         self._build_lookup()
 
     @classmethod
-    def from_heading(cls, s: np.ndarray, heading: np.ndarray) -> "Road":
+    def from_heading(cls, s: np.ndarray, heading: np.ndarray, period: float | None = None) -> "Road":
         """Integrate a heading profile ``θ(s)`` (radians, sampled on a uniform ``s`` grid) into a
-        centreline through the origin at ``s = 0``."""
+        centreline through the origin at ``s = 0`` (``period``: see :attr:`period`)."""
         mid = 0.5 * (heading[1:] + heading[:-1])
         ds = np.diff(s)
         x = np.concatenate([[0.0], np.cumsum(np.sin(mid) * ds)])
         z = np.concatenate([[0.0], np.cumsum(np.cos(mid) * ds)])
         i0 = int(np.argmin(np.abs(s)))
-        return cls(s, x - x[i0], z - z[i0], heading)
+        return cls(s, x - x[i0], z - z[i0], heading, period)
 
     def at(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Centreline ``x, z`` and heading at arc lengths ``s``."""
@@ -489,9 +492,13 @@ class Road:
         from scipy.spatial import cKDTree
 
         tile_m = self._CELL * self._TILE
-        tree = cKDTree(np.column_stack([self.x, self.z]))
-        step = max(1, int(round(2.0 / max(np.median(np.diff(self.s)), 1e-3))))
-        px, pz = self.x[::step], self.z[::step]
+        # A closed road is looked up on one lap (its other laps are the same ground).
+        lap = (self.s >= 0.0) & (self.s < self.period) if self.period else np.ones(len(self.s), dtype=bool)
+        lx, lz = self.x[lap], self.z[lap]
+        ls, lh = self.s[lap], self.heading[lap]
+        tree = cKDTree(np.column_stack([lx, lz]))
+        step = max(1, int(round(2.0 / max(np.median(np.diff(ls)), 1e-3))))
+        px, pz = lx[::step], lz[::step]
         r = int(math.ceil(self._REACH / tile_m))
         tx = np.floor(px / tile_m).astype(np.int64)
         tz = np.floor(pz / tile_m).astype(np.int64)
@@ -509,10 +516,10 @@ class Road:
         gx, gz = np.broadcast_arrays(gx, gz)
         pts = np.column_stack([gx.ravel(), gz.ravel()])
         _, idx = tree.query(pts)
-        th = self.heading[idx]
-        rx, rz = pts[:, 0] - self.x[idx], pts[:, 1] - self.z[idx]
+        th = lh[idx]
+        rx, rz = pts[:, 0] - lx[idx], pts[:, 1] - lz[idx]
         lateral = rx * np.cos(th) - rz * np.sin(th)
-        along = self.s[idx] + rx * np.sin(th) + rz * np.cos(th)
+        along = ls[idx] + rx * np.sin(th) + rz * np.cos(th)
         self._grid = np.stack([along, lateral, th], axis=1).astype(np.float64)
 
     def coords(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -542,6 +549,12 @@ class Road:
             i00 = slot[ok] * n * n + c0z * n + c0x
             g = self._grid
             g00, g01, g10, g11 = g[i00], g[i00 + 1], g[i00 + n], g[i00 + n + 1]
+            if self.period:
+                # Across the lap's seam (s = 0 ≡ period) the corners' s differ by a lap: unwrap
+                # them to g00's before interpolating, and heading likewise by a full turn.
+                for c in (g01, g10, g11):
+                    c[:, 0] += self.period * np.round((g00[:, 0] - c[:, 0]) / self.period)
+                    c[:, 2] += 2 * np.pi * np.round((g00[:, 2] - c[:, 2]) / (2 * np.pi))
             val = (g00 * (1 - wx) + g01 * wx) * (1 - wz) + (g10 * (1 - wx) + g11 * wx) * wz
             # Where the nearest centreline vertex jumps between two far-apart parts of the road the
             # interpolated offset is meaningless; such points are far from any road: verge.
@@ -549,6 +562,8 @@ class Road:
             seam = (np.abs(lat).min(1) > 9.0) & (lat.min(1) * lat.max(1) < 0)
             val[seam, 1] = self._FAR
             s[ok], lateral[ok], heading[ok] = val[:, 0], val[:, 1], val[:, 2]
+            if self.period:
+                s[ok] = np.mod(s[ok], self.period)
         return s, lateral, heading
 
 
@@ -914,6 +929,30 @@ def _make_road(rng: np.random.Generator, s_end: float, winding: bool, turn_angle
             angle, length = np.radians(rng.uniform(20.0, 90.0)), rng.uniform(25.0, 50.0)
             sign = -sign if rng.random() < 0.8 else sign
     return Road.from_heading(s, heading)
+
+
+def _block_road(rng: np.random.Generator, s_end: float) -> Road:
+    """A closed road around a city block: four straights joined by four circular corners of
+    radius 16 m, all turning the same way (left or right, by seed), one lap 315 m long. The lap is
+    a multiple of the road markings' and the pavement texture's periods (9 m and 5 m), so the
+    ground is seamless where a lap ends. ``s = 0`` is the middle of the first straight; the
+    centreline is sampled from ``s = −60`` to ``s_end`` (more laps repeat the first)."""
+    period, radius = 315.0, 16.0
+    corner = 0.5 * np.pi * radius
+    first = rng.uniform(50.0, 70.0)  # the straights along the first direction
+    second = 0.5 * (period - 4 * corner) - first  # closes the lap: 2·(first + second) + 4·corner = period
+    sign = rng.choice([-1.0, 1.0])
+    # One lap's heading, from the middle of the first straight.
+    pieces = [(first / 2, 0.0), (corner, 1.0), (second, 0.0), (corner, 1.0), (first, 0.0), (corner, 1.0), (second, 0.0),
+              (corner, 1.0), (first / 2, 0.0)]
+    knots_s, knots_h = [0.0], [0.0]
+    for length, turning in pieces:
+        knots_s.append(knots_s[-1] + length)
+        knots_h.append(knots_h[-1] + sign * turning * length / radius)
+    s = np.arange(-60.0, s_end + 0.125, 0.25)
+    laps = np.floor(s / period)
+    heading = np.interp(s - laps * period, knots_s, knots_h) + laps * sign * 2 * np.pi
+    return Road.from_heading(s, heading, period)
 
 
 def _driving_scene(rng: np.random.Generator, road: Road, s_min: float, s_max: float, sky: bool) -> Scene:
@@ -1539,6 +1578,7 @@ def render_sequence(
     speed: float | None = None,
     rotation_speed: float | None = None,
     winding: bool = False,
+    block_loop: bool = False,
     orbit: bool = False,
     turn_angle_deg: float = 60.0,
     ramp_frames: int = 0,
@@ -1578,6 +1618,9 @@ def render_sequence(
         winding: driving only: the road makes a ``turn_angle_deg`` turn (left or right, by seed)
             starting 8–15 m ahead and further random turns every 60–140 m; otherwise it is
             nearly straight.
+        block_loop: driving only: the road goes around a city block (four corners of 16 m
+            radius, a 315 m lap; ``winding`` is then ignored) and the car comes back to where it
+            started after each lap — the street loop of the loop-closure benchmark.
         orbit: room only: the camera circles the room looking outward (ahead by 30°) instead of
             wandering; after one lap (about 2π·1.5 m) it revisits its first views — the loop
             closure benchmark's scene. ``rotation_speed`` is then ignored.
@@ -1635,6 +1678,7 @@ def render_sequence(
         (0.0 <= blur_sigma <= 10.0, f"blur_sigma must be in [0, 10], got {blur_sigma}"),
         (0.0 <= abs(turn_angle_deg) <= 120.0, f"turn_angle_deg must be within ±120, got {turn_angle_deg}"),
         (0.0 <= jitter_deg <= 10.0, f"jitter_deg must be in [0, 10], got {jitter_deg}"),
+        (not block_loop or kind == "driving", f"block_loop is a driving scene's, not {kind!r}"),
     ]
     for ok, message in checks:
         if not ok:
@@ -1664,8 +1708,13 @@ def render_sequence(
     step = speed / fps
     if kind == "driving":
         travel = (n_frames - 1) * step
-        road = _make_road(scene_rng, travel + 200.0, winding, turn_angle_deg)
-        scene = _driving_scene(scene_rng, road, -40.0, travel + 160.0, sky)
+        if block_loop:
+            road = _block_road(scene_rng, travel + 200.0)
+            # One lap of buildings, with a gap before the lap's end so none overlaps the first.
+            scene = _driving_scene(scene_rng, road, 0.0, road.period - 20.0, sky)
+        else:
+            road = _make_road(scene_rng, travel + 200.0, winding, turn_angle_deg)
+            scene = _driving_scene(scene_rng, road, -40.0, travel + 160.0, sky)
         rot_sc, centres = _driving_trajectory(path_rng, road, n_frames, step, fps, jitter_deg, ramp_frames)
     else:
         scene, region = _room_scene(scene_rng)
@@ -1718,7 +1767,7 @@ def render_sequence(
     metadata = {
         "kind": kind, "seed": seed, "n_frames": n_frames, "width": width, "height": height,
         "fx": fx, "fy": fy, "cx": cx, "cy": cy, "fps": fps, "speed": speed, "step": step,
-        "rotation_speed": rotation_speed, "winding": winding, "orbit": orbit, "turn_angle_deg": turn_angle_deg, "ramp_frames": int(ramp_frames),
+        "rotation_speed": rotation_speed, "winding": winding, "block_loop": block_loop, "orbit": orbit, "turn_angle_deg": turn_angle_deg, "ramp_frames": int(ramp_frames),
         "jitter_deg": jitter_deg, "sky": sky, "exposure_drift": exposure_drift, "exposure_jumps": jumps,
         "vignetting": vignetting, "gamma": gamma, "noise_sigma": noise_sigma, "quantize": quantize, "blur_sigma": blur_sigma,
         "samples": samples, "anisotropy": anisotropy,

@@ -13,6 +13,7 @@
 //! reported through. Keyframes still in the window, and those made later, share the correction
 //! of the keyframe that closed the loop, so the odometry continues from the corrected place.
 
+pub mod align;
 pub mod descriptor;
 pub mod place;
 pub mod pose_graph;
@@ -119,9 +120,13 @@ impl LoopCloser {
         let mut lengths: Vec<f64> = steps.iter().map(|z| z.translation.norm()).collect();
         lengths.sort_by(f64::total_cmp);
         let typical = lengths.get(lengths.len() / 2).copied().unwrap_or(1.0).max(1e-6);
-        // Per consecutive edge: σ = 10 % of a typical keyframe step in translation, 0.01 rad in
-        // rotation, 1 % in scale (the window's estimates are good locally; the drift is their sum).
-        let sigma = [0.1 * typical, 0.1 * typical, 0.1 * typical, 0.01, 0.01, 0.01, 0.01];
+        // Per consecutive edge: σ = 10 % of a typical keyframe step in translation, 0.001 rad
+        // in rotation and 0.1 % in scale. The window's estimates are good locally (the drift is
+        // their sum, a few degrees and per cent over hundreds of keyframes); with a looser scale
+        // the chain's scale bends to every loop's own scale error (about 1 %, the weakest part of
+        // a loop's measurement: it rests on both maps' depths), which on the street loops of
+        // `benchmarks/bench_loops.py` left the trajectory worse than without loops.
+        let sigma = [0.1 * typical, 0.1 * typical, 0.1 * typical, 0.001, 0.001, 0.001, 0.001];
         let information = Matrix7::from_diagonal(&crate::geometry::Vector7::from_fn(|k, _| 1.0 / (sigma[k] * sigma[k])));
         for (k, z) in steps.iter().enumerate() {
             graph.add(k, k + 1, *z, information);
@@ -129,11 +134,13 @@ impl LoopCloser {
         let loop_edges: Vec<VerifiedLoop> = self.verified.iter().copied().chain(std::iter::once(candidate)).collect();
         for l in &loop_edges {
             if let (Some(c), Some(q)) = (slot(l.candidate), slot(l.query)) {
-                graph.add(c, q, l.s_qc, information);
+                graph.add(c, q, l.s_qc, l.edge_information().unwrap_or(information));
             }
         }
         let before = graph.cost();
-        let report = graph.optimize(&PoseGraphOptions::default())?;
+        // The graph starts from the last solution, which the new edge moves a little: a relative
+        // decrease of 1e-6 is converged for poses (a tighter one only spends iterations).
+        let report = graph.optimize(&PoseGraphOptions { tolerance: 1e-6, ..PoseGraphOptions::default() })?;
         // Consistency: after the solve, the new loop edge and every odometry edge must be
         // explained within a few σ (a wrong loop that slipped through verification cannot be
         // met without tearing the chain somewhere).
@@ -211,10 +218,12 @@ mod tests {
         assert!(found.inliers >= 60, "{found:?}");
         // S_qc maps the candidate camera's (scaled) points into the query camera.
         let truth = Sim3::from_se3(&(t_q * t_c.inverse())) * Sim3::new(1.0 / 1.25, So3::identity(), Vector3::zeros());
+        // The photometric refinement takes it to a small fraction of the matches' pixel error.
+        assert!(found.information.is_some(), "the photometric refinement ran");
         let err = (found.s_qc.inverse() * truth).log();
-        assert!(err.fixed_rows::<3>(3).norm() < 0.01, "rotation off by {} rad", err.fixed_rows::<3>(3).norm());
-        assert!((found.s_qc.scale - 0.8).abs() < 0.02, "scale {}", found.s_qc.scale);
-        assert!((found.s_qc.translation - truth.translation).norm() < 0.05, "{:?} vs {:?}", found.s_qc.translation, truth.translation);
+        assert!(err.fixed_rows::<3>(3).norm() < 0.002, "rotation off by {} rad", err.fixed_rows::<3>(3).norm());
+        assert!((found.s_qc.scale - 0.8).abs() < 0.005, "scale {}", found.s_qc.scale);
+        assert!((found.s_qc.translation - truth.translation).norm() < 0.01, "{:?} vs {:?}", found.s_qc.translation, truth.translation);
 
         // Far down the corridor, turned: another place with the same kind of texture.
         let elsewhere = place(0, &pose(14.0, -10.0, -0.8), 1.0);

@@ -18,9 +18,10 @@
 
 use nalgebra::{Matrix3, Vector3};
 
+use super::align::align;
 use super::place::Place;
 use crate::camera::PinholeCamera;
-use crate::geometry::{Sim3, So3, Vector7};
+use crate::geometry::{Matrix7, Sim3, So3, Vector7};
 
 /// Thresholds of [`verify`].
 #[derive(Debug, Clone, Copy)]
@@ -66,6 +67,20 @@ pub struct VerifiedLoop {
     pub matches: usize,
     pub inliers: usize,
     pub photometric_ratio: f64,
+    /// Information of a left increment of `s_qc` from the photometric refinement
+    /// ([`super::align`]); `None` when it did not run.
+    pub information: Option<Matrix7>,
+}
+
+impl VerifiedLoop {
+    /// The information of the pose graph's loop residual `log(S_qc⁻¹ S_q S_c⁻¹)`: a left error
+    /// `ε` of the measurement appears in it as `−Ad(S_qc⁻¹) ε`, so `Λ_r = Ad(S_qc)ᵀ Λ_ε Ad(S_qc)`.
+    pub fn edge_information(&self) -> Option<Matrix7> {
+        self.information.map(|lambda| {
+            let ad = self.s_qc.adjoint();
+            ad.transpose() * lambda * ad
+        })
+    }
 }
 
 /// Why a candidate was refused (for diagnostics and tests).
@@ -324,9 +339,18 @@ pub fn verify(query: &Place, candidate: &Place, camera: &PinholeCamera, options:
     if spread < options.min_spread {
         return Err(Refusal::Clustered { spread });
     }
+    // Photometric refinement: kept only while the matches still agree with it (an alignment
+    // that slid into another minimum loses them).
+    let mut information = None;
+    if let Some(aligned) = align(query, candidate, &s, camera) {
+        if data.inliers(&aligned.s_qc, camera, options.inlier_pixels).len() as f64 >= 0.8 * inliers.len() as f64 {
+            s = aligned.s_qc;
+            information = Some(aligned.information);
+        }
+    }
     let ratio = photometric_ratio(query, candidate, &s, camera).unwrap_or(f64::INFINITY);
     if !(ratio <= options.max_photometric_ratio) {
         return Err(Refusal::Photometry { ratio });
     }
-    Ok(VerifiedLoop { query: query.keyframe, candidate: candidate.keyframe, s_qc: s, matches: n, inliers: inliers.len(), photometric_ratio: ratio })
+    Ok(VerifiedLoop { query: query.keyframe, candidate: candidate.keyframe, s_qc: s, matches: n, inliers: inliers.len(), photometric_ratio: ratio, information })
 }

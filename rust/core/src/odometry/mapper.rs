@@ -25,8 +25,9 @@ use crate::window::marginalize::{marginalize_keyframe, marginalize_points, remov
 use crate::window::solve::{ConditioningScales, ReducedSolver, SolverChoice};
 use crate::window::{optimize, Keyframe, PointResidual, ResidualState, Window, WindowOptions, WindowPoint};
 
+use super::closing::{LeftWindow, LoopClosing};
 use super::store::{PoseLink, TrajectoryStore};
-use crate::loops::{LoopCloser, Place};
+use crate::loops::{LoopCloser, LoopEvent};
 use crate::refine::{KeptKeyframe, RefinementPoint, StoredImage};
 use super::StageTimings;
 
@@ -94,8 +95,9 @@ pub(crate) struct Mapper {
     /// The pixel selector's block size at the last keyframe: where the next search starts.
     selection_block: Option<usize>,
     pub timings: StageTimings,
-    /// Place recognition and loop correction (with `Settings::loop_closure`).
-    pub loops: Option<LoopCloser>,
+    /// Place recognition and loop correction (with `Settings::loop_closure`), inline or on its
+    /// own thread (see [`LoopClosing`]).
+    loops: Option<LoopClosing>,
     /// Map points of keyframes still in the window (level-0 pixel, inverse depth), gathered as
     /// they are marginalized, to describe the keyframe when it leaves.
     loop_points: HashMap<usize, Vec<([f64; 2], f64)>>,
@@ -120,7 +122,6 @@ impl Mapper {
             solver: ReducedSolver::new(SolverChoice::Auto, settings.sparse_min_keyframes),
             settings: settings.clone(),
             camera,
-            store,
             candidates: Vec::new(),
             keyframe_stats: Vec::new(),
             segment: 0,
@@ -128,13 +129,43 @@ impl Mapper {
             min_activation_distance: 2.0,
             selection_block: None,
             timings: StageTimings::default(),
-            loops: settings.loop_closure.then(|| LoopCloser::new(settings.loop_min_keyframe_gap, settings.loop_min_inliers)),
+            loops: settings
+                .loop_closure
+                .then(|| LoopClosing::inline(LoopCloser::new(settings.loop_min_keyframe_gap, settings.loop_min_inliers), Arc::clone(&store), camera)),
             loop_points: HashMap::new(),
             kept_keyframes: Vec::new(),
             newest_tracker: None,
+            store,
             #[cfg(test)]
             fail_next_reference: false,
         }
+    }
+
+    /// Close loops on a thread of their own (concurrent mapping), not on the mapper's.
+    pub fn close_loops_on_a_thread(&mut self) {
+        if let Some(LoopClosing::Inline { .. }) = &self.loops {
+            let closer = LoopCloser::new(self.settings.loop_min_keyframe_gap, self.settings.loop_min_inliers);
+            self.loops = Some(LoopClosing::threaded(closer, self.store.clone(), self.camera));
+        }
+    }
+
+    /// Wait until loop closure has handled every keyframe that left the window.
+    pub fn wait_for_loops(&self) {
+        if let Some(l) = &self.loops {
+            l.wait();
+        }
+    }
+
+    /// The loops closed so far and the candidates refused (empty without loop closure).
+    pub fn loop_events(&self) -> (Vec<LoopEvent>, usize) {
+        self.loops.as_ref().map(LoopClosing::events).unwrap_or_default()
+    }
+
+    /// The mapper's stage timings, loop closure's included.
+    pub fn timings(&self) -> StageTimings {
+        let mut t = self.timings;
+        t.loop_closure += self.loops.as_ref().map_or(0.0, LoopClosing::seconds);
+        t
     }
 
     fn empty_window(settings: &Settings, camera: PinholeCamera) -> Window {
@@ -647,20 +678,14 @@ impl Mapper {
             }
             store.keyframe_poses[id]
         };
-        // Describe the keyframe while its image is at hand: its points that went to the map
-        // earlier and those that go now (the well-constrained ones).
-        let place = self.loops.as_ref().and_then(|_| {
-            let t = Instant::now();
+        // Hand the keyframe to loop closure while its image is at hand, with its points that
+        // went to the map earlier and those that go now (the well-constrained ones).
+        let left = self.loops.as_ref().and_then(|_| {
             let kf = self.window.keyframe(id)?;
             let mut points = self.loop_points.remove(&id).unwrap_or_default();
             let min_h = self.settings.map_min_idepth_hessian;
             points.extend(self.window.points.iter().filter(|p| p.host == id && p.idepth_hessian >= min_h).map(|p| ([p.patch.u, p.patch.v], p.idepth)));
-            let place = Place::new(id, self.segment, &kf.pyramid, &points);
-            self.timings.loop_closure += t.elapsed().as_secs_f64();
-            if crate::diagnostics::enabled() {
-                eprintln!("place kf {id}: {} points, {} features, {:.2} ms", points.len(), place.features.len(), 1e3 * t.elapsed().as_secs_f64());
-            }
-            Some(place)
+            Some(LeftWindow { id, segment: self.segment, pyramid: kf.pyramid.clone(), points })
         });
         if let Some(kept) = self.window.keyframe(id).and_then(|kf| self.kept(kf)) {
             self.kept_keyframes.push(kept);
@@ -672,40 +697,9 @@ impl Mapper {
             }
         }
         self.candidates.retain(|c| c.host != id);
-        if let Some(place) = place {
-            let t = Instant::now();
-            self.close_loop(place);
-            self.timings.loop_closure += t.elapsed().as_secs_f64();
-            if crate::diagnostics::enabled() {
-                eprintln!("close_loop kf {id}: {:.2} ms", 1e3 * t.elapsed().as_secs_f64());
-            }
+        if let (Some(loops), Some(left)) = (&mut self.loops, left) {
+            loops.add(left);
         }
-    }
-
-    /// Add a keyframe that left the window to the place database; when it revisits an earlier
-    /// one, solve the pose graph and store the corrections (see [`crate::loops`]).
-    fn close_loop(&mut self, place: Place) {
-        let Some(loops) = &mut self.loops else { return };
-        let Some(found) = loops.add(place, &self.camera) else { return };
-        let mut store = self.store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
-        let mut ids: Vec<usize> = loops.database.places.iter().map(|p| p.keyframe).collect();
-        ids.sort_unstable();
-        let nodes: Vec<(usize, Se3, Sim3)> =
-            ids.iter().map(|&id| (id, store.keyframe_poses[id], store.keyframe_corrections[id])).collect();
-        let Ok(Some(corrections)) = loops.correct(found, &nodes) else { return };
-        if let Some(event) = loops.loops.last_mut() {
-            event.query_frame = store.keyframe_frames[event.query];
-            event.candidate_frame = store.keyframe_frames[event.candidate];
-        }
-        for (&id, w) in ids.iter().zip(&corrections) {
-            store.keyframe_corrections[id] = *w;
-        }
-        // The window's keyframes (and the ones to come) follow the keyframe that closed it.
-        let at_query = corrections[ids.binary_search(&found.query).expect("the query is a node")];
-        for kf in &self.window.keyframes {
-            store.keyframe_corrections[kf.id] = at_query;
-        }
-        store.current_correction = at_query;
     }
 
     /// What the new candidates of keyframe `id` are selected from (see [`CandidateInput`]).

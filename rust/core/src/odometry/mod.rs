@@ -10,6 +10,7 @@
 //! reference keyframe — so when the window refines a keyframe, the frames attached to it move
 //! with it, and [`Odometry::trajectory`] always reports the latest estimates.
 
+mod closing;
 mod mapper;
 mod mapping;
 mod store;
@@ -38,7 +39,7 @@ use crate::window::{Keyframe, WindowPoint};
 
 use mapper::{KeyframeJob, Mapper, Outcome, ReferenceUpdate};
 use mapping::{Job, Mapping};
-use store::{FrameRecord, PoseLink, TrajectoryStore};
+use store::{FrameRecord, InitialPair, PoseLink, TrajectoryStore};
 
 /// What happened to a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -266,8 +267,9 @@ impl Odometry {
     /// A fresh odometry from validated settings, on the given worker pool.
     fn with_pool(camera: PinholeCamera, settings: Settings, pool: Option<Arc<rayon::ThreadPool>>) -> Result<Self> {
         let store = Arc::new(RwLock::new(TrajectoryStore::default()));
-        let mapper = Mapper::new(&settings, camera, store.clone());
+        let mut mapper = Mapper::new(&settings, camera, store.clone());
         let mapping = if settings.concurrent_mapping {
+            mapper.close_loops_on_a_thread();
             Mapping::concurrent(mapper, pool.clone()).map_err(|e| Error::state(format!("could not start the mapping thread: {e}")))?
         } else {
             Mapping::sequential(mapper)
@@ -357,7 +359,7 @@ impl Odometry {
     /// Cumulative time per stage, both sides together (in concurrent mapping, the mapping
     /// thread's stages overlap with tracking).
     pub fn timings(&self) -> StageTimings {
-        let mapper = self.mapping.read(|m| m.timings);
+        let mapper = self.mapping.read(|m| m.timings());
         self.timings.plus(&mapper)
     }
 
@@ -394,6 +396,7 @@ impl Odometry {
     /// [`Self::trajectory`] and the map include them (no effect in sequential mapping).
     pub fn flush(&mut self) {
         self.drain_mapping();
+        self.mapping.read(|m| m.wait_for_loops());
     }
 
     /// Wait until the mapper has done every queued job and take its outcomes: no keyframe is in
@@ -792,6 +795,7 @@ impl Odometry {
             let rec = &mut store.frames[index];
             rec.status = status;
             rec.link = PoseLink::Keyframe { kf: kf0, t_frame_kf: last_pose };
+            store.initial_pairs.push(InitialPair { first_keyframe: kf0, first_frame: first.index, second_frame: index, second_from_first: last_pose });
         }
         self.reference = kf0;
         self.motion = MotionHistory {
@@ -1122,7 +1126,7 @@ impl Odometry {
     /// The loops closed so far (empty without `Settings::loop_closure`), and how many candidates
     /// were refused.
     pub fn loops(&self) -> (Vec<crate::loops::LoopEvent>, usize) {
-        self.mapping.read(|m| m.loops.as_ref().map(|l| (l.loops.clone(), l.refused)).unwrap_or_default())
+        self.mapping.read(|m| m.loop_events())
     }
 
     /// The offline global refinement over every keyframe of the run so far and the points the
@@ -1164,7 +1168,7 @@ impl Odometry {
             })
             .collect();
         drop(store);
-        let loops = self.mapping.read(|m| m.loops.as_ref().map(|l| l.loops.iter().map(|e| (e.query, e.candidate)).collect()).unwrap_or_default());
+        let loops = self.mapping.read(|m| m.loop_events().0.iter().map(|e| (e.query, e.candidate)).collect());
         let reassociation = Reassociation { span: self.settings.refinement_reassociation_span, loops };
         GlobalRefinement::new(self.camera, &options, keyframes, points, frames, &reassociation)
     }

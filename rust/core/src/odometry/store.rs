@@ -51,6 +51,21 @@ pub(crate) struct TrajectoryStore {
     pub keyframe_corrections: Vec<Sim3>,
     /// The correction new keyframes get: the latest loop's, until the map segment ends.
     pub current_correction: Sim3,
+    /// Every map's first two keyframes as the initializer left them (see [`InitialPair`]).
+    pub initial_pairs: Vec<InitialPair>,
+}
+
+/// A map's first two keyframes when it was made: the frames in between were tracked against the
+/// first keyframe's initial depths, which the first window optimizations then move (scale
+/// included), together with the second keyframe. Reported poses of those frames follow the
+/// second keyframe's change (see [`TrajectoryStore::reported_pose`]).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct InitialPair {
+    pub first_keyframe: usize,
+    pub first_frame: usize,
+    pub second_frame: usize,
+    /// `T_second_first` when the map was made.
+    pub second_from_first: Se3,
 }
 
 impl TrajectoryStore {
@@ -82,14 +97,58 @@ impl TrajectoryStore {
         match rec.link {
             PoseLink::None => None,
             PoseLink::World { t_cw } => Some(t_cw.inverse()),
-            PoseLink::Keyframe { kf, .. } => {
-                let t_cw = self.frame_pose(rec)?;
-                Some(match self.keyframe_corrections.get(kf) {
-                    Some(w) if *w != Sim3::identity() => corrected_camera_to_world(&t_cw, w),
+            PoseLink::Keyframe { kf, t_frame_kf } => {
+                let t_cw = match self.initial_blend(rec, kf) {
+                    Some(update) => update * t_frame_kf * *self.keyframe_poses.get(kf)?,
+                    None => self.frame_pose(rec)?,
+                };
+                Some(match self.frame_correction(rec, kf) {
+                    Some(w) if w != Sim3::identity() => corrected_camera_to_world(&t_cw, &w),
                     _ => t_cw.inverse(),
                 })
             }
         }
+    }
+
+    /// For a frame the initializer posed between a map's first two keyframes: the part of the
+    /// second keyframe's change since the map was made that the frame shares. With `Δ` the
+    /// left update that carries `T_second_first` then to now, the frame at fraction `α` of the
+    /// way gets `exp(α · log Δ)` (a map the window rescaled by `k` moves the second keyframe by
+    /// `(k − 1) t` and a frame halfway by half of it, as tracking it again would).
+    fn initial_blend(&self, rec: &FrameRecord, kf: usize) -> Option<Se3> {
+        if !rec.from_initializer {
+            return None;
+        }
+        let pair = self.initial_pairs.iter().rev().find(|p| p.first_keyframe == kf && p.first_frame < rec.index && rec.index < p.second_frame)?;
+        let second = kf + 1;
+        if self.keyframe_frames.get(second) != Some(&pair.second_frame) || !self.frames.get(pair.second_frame)?.is_keyframe {
+            return None;
+        }
+        let now = self.keyframe_poses[second] * self.keyframe_poses[kf].inverse();
+        let update = now * pair.second_from_first.inverse();
+        let alpha = (rec.index - pair.first_frame) as f64 / (pair.second_frame - pair.first_frame) as f64;
+        Some(Se3::exp(&(update.log() * alpha)))
+    }
+
+    /// The loop correction of a frame linked to keyframe `kf`. A frame made between `kf` and
+    /// the next keyframe lies on the stretch of the chain between them, whose correction the pose
+    /// graph spread from `W_kf` to `W_next`: it gets the geodesic blend
+    /// `W_kf · exp(α · log(W_kf⁻¹ W_next))` at its place in time `α`. Taking `W_kf` alone would
+    /// leave it behind when that stretch was bent (the initializer's frames before the second
+    /// keyframe, which a loop to the first keyframe moves most).
+    fn frame_correction(&self, rec: &FrameRecord, kf: usize) -> Option<Sim3> {
+        let w = *self.keyframe_corrections.get(kf)?;
+        let next = kf + 1;
+        if let (Some(&w_next), Some(&f_next), Some(&f_kf)) =
+            (self.keyframe_corrections.get(next), self.keyframe_frames.get(next), self.keyframe_frames.get(kf))
+        {
+            let same_stretch = self.frames.get(f_next).is_some_and(|n| n.is_keyframe && n.segment == rec.segment);
+            if w_next != w && same_stretch && f_kf < rec.index && rec.index < f_next {
+                let alpha = (rec.index - f_kf) as f64 / (f_next - f_kf) as f64;
+                return Some(w * Sim3::exp(&((w.inverse() * w_next).log() * alpha)));
+            }
+        }
+        Some(w)
     }
 
     pub fn trajectory(&self) -> Vec<TrajectoryEntry> {

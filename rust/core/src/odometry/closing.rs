@@ -1,0 +1,228 @@
+//! Where loop closure runs: inline in the mapper (sequential mapping: deterministic) or on a
+//! thread of its own (concurrent mapping), so that describing each keyframe that leaves the
+//! window, verifying its candidates and solving the pose graph do not hold up the mapping
+//! thread, which is what tracking waits for when keyframes come every other frame.
+//!
+//! The mapper hands over each marginalized keyframe (its pyramid and map points) in order; the
+//! loop side describes it, looks for a revisit and, when one is accepted, writes the new
+//! corrections into the trajectory store (see [`crate::loops`]). Keyframes of the segment that
+//! are not in the pose graph yet (the window's, and those the loop thread has not reached)
+//! take the correction of the keyframe that closed the loop, as do the keyframes to come.
+//! [`LoopClosing::wait`] waits until everything handed over is done (`flush`, refinement).
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, RwLock};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use crate::camera::PinholeCamera;
+use crate::geometry::{Se3, Sim3};
+use crate::image::Pyramid;
+use crate::loops::{LoopCloser, LoopEvent, Place};
+
+use super::store::TrajectoryStore;
+
+/// A keyframe that left the window, to be described and checked for a revisit.
+pub(crate) struct LeftWindow {
+    pub id: usize,
+    pub segment: usize,
+    pub pyramid: Arc<Pyramid>,
+    /// Its map points: level-0 pixel and inverse depth.
+    pub points: Vec<([f64; 2], f64)>,
+}
+
+enum LoopJob {
+    Add(LeftWindow),
+    /// A new map segment starts: forget the places of the last one.
+    Clear,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Describe the keyframe, look for a revisit and apply the correction it brings.
+fn close(closer: &mut LoopCloser, store: &RwLock<TrajectoryStore>, camera: &PinholeCamera, kf: LeftWindow) {
+    let place = Place::new(kf.id, kf.segment, &kf.pyramid, &kf.points);
+    if crate::diagnostics::enabled() {
+        eprintln!("place kf {}: {} points, {} features", kf.id, kf.points.len(), place.features.len());
+    }
+    let Some(found) = closer.add(place, camera) else { return };
+    let mut store = store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
+    let mut ids: Vec<usize> = closer.database.places.iter().map(|p| p.keyframe).collect();
+    ids.sort_unstable();
+    let nodes: Vec<(usize, Se3, Sim3)> = ids.iter().map(|&id| (id, store.keyframe_poses[id], store.keyframe_corrections[id])).collect();
+    let Ok(Some(corrections)) = closer.correct(found, &nodes) else { return };
+    if let Some(event) = closer.loops.last_mut() {
+        event.query_frame = store.keyframe_frames[event.query];
+        event.candidate_frame = store.keyframe_frames[event.candidate];
+    }
+    for (&id, w) in ids.iter().zip(&corrections) {
+        store.keyframe_corrections[id] = *w;
+    }
+    // The segment's other keyframes (in the window, or not described yet) and the ones to come
+    // follow the keyframe that closed the loop.
+    let at_query = corrections[ids.binary_search(&found.query).expect("the query is a node")];
+    for id in 0..store.keyframe_corrections.len() {
+        let segment = store.frames.get(store.keyframe_frames[id]).map(|r| r.segment);
+        if segment == Some(kf.segment) && ids.binary_search(&id).is_err() {
+            store.keyframe_corrections[id] = at_query;
+        }
+    }
+    store.current_correction = at_query;
+}
+
+#[derive(Default)]
+struct Queue {
+    jobs: VecDeque<LoopJob>,
+    busy: bool,
+    shutdown: bool,
+    failure: Option<String>,
+    seconds: f64,
+}
+
+pub(crate) struct Shared {
+    closer: Mutex<LoopCloser>,
+    queue: Mutex<Queue>,
+    work: Condvar,
+    idle: Condvar,
+    store: Arc<RwLock<TrajectoryStore>>,
+    camera: PinholeCamera,
+}
+
+fn run(shared: Arc<Shared>) {
+    loop {
+        let job = {
+            let mut q = lock(&shared.queue);
+            while q.jobs.is_empty() && !q.shutdown {
+                q = shared.work.wait(q).unwrap_or_else(|p| p.into_inner());
+            }
+            let Some(job) = q.jobs.pop_front() else { return };
+            q.busy = true;
+            job
+        };
+        let t0 = Instant::now();
+        let done = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            let mut closer = lock(&shared.closer);
+            match job {
+                LoopJob::Add(kf) => close(&mut closer, &shared.store, &shared.camera, kf),
+                LoopJob::Clear => closer.clear(),
+            }
+        }));
+        let mut q = lock(&shared.queue);
+        if let Err(payload) = done {
+            let msg = payload.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| payload.downcast_ref::<String>().cloned());
+            q.failure = Some(msg.unwrap_or_else(|| "unknown panic".into()));
+            q.jobs.clear();
+        }
+        q.seconds += t0.elapsed().as_secs_f64();
+        q.busy = false;
+        shared.idle.notify_all();
+    }
+}
+
+/// Loop closure, inline or on its thread.
+pub(crate) enum LoopClosing {
+    Inline { closer: Box<LoopCloser>, store: Arc<RwLock<TrajectoryStore>>, camera: PinholeCamera, seconds: f64 },
+    Threaded { shared: Arc<Shared>, thread: Option<JoinHandle<()>> },
+}
+
+impl LoopClosing {
+    pub fn inline(closer: LoopCloser, store: Arc<RwLock<TrajectoryStore>>, camera: PinholeCamera) -> Self {
+        LoopClosing::Inline { closer: Box::new(closer), store, camera, seconds: 0.0 }
+    }
+
+    /// A loop thread; falls back to inline work when the thread cannot be started.
+    pub fn threaded(closer: LoopCloser, store: Arc<RwLock<TrajectoryStore>>, camera: PinholeCamera) -> Self {
+        let shared = Arc::new(Shared {
+            closer: Mutex::new(closer),
+            queue: Mutex::new(Queue::default()),
+            work: Condvar::new(),
+            idle: Condvar::new(),
+            store,
+            camera,
+        });
+        let worker = shared.clone();
+        match std::thread::Builder::new().name("ddso-loops".into()).spawn(move || run(worker)) {
+            Ok(thread) => LoopClosing::Threaded { shared, thread: Some(thread) },
+            Err(_) => {
+                let shared = Arc::try_unwrap(shared).unwrap_or_else(|_| unreachable!("the thread did not start"));
+                LoopClosing::inline(shared.closer.into_inner().unwrap_or_else(|p| p.into_inner()), shared.store, shared.camera)
+            }
+        }
+    }
+
+    fn submit(&mut self, job: LoopJob) {
+        match self {
+            LoopClosing::Inline { closer, store, camera, seconds } => {
+                let t0 = Instant::now();
+                match job {
+                    LoopJob::Add(kf) => close(closer, store, camera, kf),
+                    LoopJob::Clear => closer.clear(),
+                }
+                *seconds += t0.elapsed().as_secs_f64();
+            }
+            LoopClosing::Threaded { shared, .. } => {
+                lock(&shared.queue).jobs.push_back(job);
+                shared.work.notify_one();
+            }
+        }
+    }
+
+    /// A keyframe left the window.
+    pub fn add(&mut self, keyframe: LeftWindow) {
+        self.submit(LoopJob::Add(keyframe));
+    }
+
+    /// A new map segment starts.
+    pub fn clear(&mut self) {
+        self.submit(LoopJob::Clear);
+    }
+
+    /// Wait until every keyframe handed over is done. A panic of the loop thread (a bug) is
+    /// raised here, on the caller's thread.
+    pub fn wait(&self) {
+        if let LoopClosing::Threaded { shared, .. } = self {
+            let mut q = lock(&shared.queue);
+            while (!q.jobs.is_empty() || q.busy) && q.failure.is_none() {
+                q = shared.idle.wait(q).unwrap_or_else(|p| p.into_inner());
+            }
+            if let Some(msg) = q.failure.take() {
+                panic!("the loop-closure thread failed: {msg}");
+            }
+        }
+    }
+
+    /// The loops closed so far and the candidates refused (after the work in progress).
+    pub fn events(&self) -> (Vec<LoopEvent>, usize) {
+        let read = |c: &LoopCloser| (c.loops.clone(), c.refused);
+        match self {
+            LoopClosing::Inline { closer, .. } => read(closer),
+            LoopClosing::Threaded { shared, .. } => read(&lock(&shared.closer)),
+        }
+    }
+
+    /// Seconds spent on loop closure.
+    pub fn seconds(&self) -> f64 {
+        match self {
+            LoopClosing::Inline { seconds, .. } => *seconds,
+            LoopClosing::Threaded { shared, .. } => lock(&shared.queue).seconds,
+        }
+    }
+}
+
+impl Drop for LoopClosing {
+    fn drop(&mut self) {
+        if let LoopClosing::Threaded { shared, thread } = self {
+            {
+                let mut q = lock(&shared.queue);
+                q.shutdown = true;
+                q.jobs.clear();
+                shared.work.notify_all();
+            }
+            if let Some(t) = thread.take() {
+                let _ = t.join();
+            }
+        }
+    }
+}
