@@ -429,7 +429,7 @@ class Odometry:
     def reset(self) -> None:
         """Forget everything."""
     def flush(self) -> None:
-        """Wait until the mapping thread has finished every queued frame (concurrent mapping)."""
+        """Wait until the mapping thread (and the loop-closure thread) have finished every queued frame (concurrent mapping)."""
     def trajectory(self) -> dict[str, Any]:
         """Every frame: ``index``, ``timestamp``, ``pose`` (N, 4, 4 camera-to-world, NaN where unknown),
         ``status``, ``is_keyframe``, ``segment``, ``from_initializer``."""

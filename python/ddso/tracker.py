@@ -247,6 +247,8 @@ class Tracker:
         loop_closure: recognize revisited places among the keyframes that left the window and
             correct the trajectory, the keyframes and the point cloud with a Sim(3) pose graph
             (``settings.loop_closure``; off by default). :meth:`loops` lists the loops closed.
+            With concurrent mapping, loops are closed on a thread of their own (:meth:`flush`
+            waits for it too).
         refinement: keep what :meth:`refine` needs, each keyframe's image at 2 bytes per pixel
             (``settings.keep_keyframe_images``; off by default: 0.9 MB per keyframe at KITTI
             size).
@@ -324,9 +326,9 @@ class Tracker:
         return "concurrent" if self.settings.concurrent_mapping else "sequential"
 
     def flush(self) -> None:
-        """Wait until the mapping thread has finished every frame given so far, so that
-        :meth:`trajectory` and :meth:`point_cloud` include its latest refinements (no effect in
-        sequential mapping). The trajectory is always complete; without a flush the last
+        """Wait until the mapping thread (and the loop-closure thread) have finished every frame
+        given so far, so that :meth:`trajectory`, :meth:`point_cloud` and :meth:`loops` include
+        their latest work (no effect in sequential mapping). The trajectory is always complete; without a flush the last
         keyframes may still be refined."""
         with self._lock:
             self._odometry.flush()

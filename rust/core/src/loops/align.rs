@@ -242,8 +242,10 @@ pub fn align(query: &Place, candidate: &Place, s_qc: &Sim3, camera: &PinholeCame
             let next = Sim3::exp(&step) * s;
             let trial = evaluate(&sets, &next, camera, true);
             // Compare costs per residual: the set of points inside the image may change.
-            if trial.count >= 40 && trial.cost / trial.count as f64 <= eval.cost / eval.count as f64 {
-                let small = step.norm() < 1e-7;
+            let (mean, trial_mean) = (eval.cost / eval.count as f64, trial.cost / trial.count.max(1) as f64);
+            if trial.count >= 40 && trial_mean <= mean {
+                // Converged at this level when a step gains less than 0.1 % of the cost.
+                let small = mean - trial_mean < 1e-3 * mean;
                 s = next;
                 eval = trial;
                 lambda = (lambda * 0.25).max(1e-6);
@@ -269,31 +271,8 @@ mod tests {
     use nalgebra::Vector3;
 
     use super::*;
-    use crate::geometry::{Se3, So3};
-    use crate::image::Pyramid;
-    use crate::select::{select_pixels, SelectionSettings};
-    use crate::testing::render_corridor;
-
-    fn camera() -> PinholeCamera {
-        PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap()
-    }
-
-    /// The corridor seen from `t_cw` as a place whose map has `depth_scale` times the true depths,
-    /// the image's brightness scaled by `gain`.
-    fn place(id: usize, t_cw: &Se3, depth_scale: f64, gain: f64) -> Place {
-        let cam = camera();
-        let (img, depth) = render_corridor(&cam, t_cw, gain);
-        let pyramid = Pyramid::new(&img, 4);
-        let points: Vec<([f64; 2], f64)> = select_pixels(&pyramid, 0, 1500, SelectionSettings::default(), 1)
-            .iter()
-            .map(|p| ([p.x as f64, p.y as f64], 1.0 / (depth[p.y * cam.width + p.x] * depth_scale)))
-            .collect();
-        Place::new(id, 0, &pyramid, &points)
-    }
-
-    fn pose(z: f64, yaw_deg: f64, x: f64) -> Se3 {
-        Se3::new(So3::exp(&Vector3::new(0.0, yaw_deg.to_radians(), 0.0)), Vector3::new(x, 0.0, z)).inverse()
-    }
+    use crate::geometry::So3;
+    use crate::loops::tests::{camera, place, pose};
 
     /// The query and candidate of a revisit, the candidate's map 1.25× larger and its image
     /// brighter, with the true `S_qc`.

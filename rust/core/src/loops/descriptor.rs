@@ -100,12 +100,17 @@ fn test_pairs() -> &'static [[f64; 4]; 256] {
     })
 }
 
-/// An image level's intensities averaged over 5×5 boxes (separable running sums), so that each
-/// test of a descriptor reads two values.
+/// What describing a keyframe's points reads, computed once per keyframe: its intensities
+/// averaged over 5×5 boxes (separable running sums), so that each test of a descriptor reads two
+/// values, and per row the prefix sums of `I` and `x·I`, so that a row of the orientation's disc
+/// costs two differences instead of a pass over its pixels.
 pub struct BoxFiltered {
     width: usize,
     height: usize,
     values: Vec<f32>,
+    /// `(width + 1)` entries per row: `Σ_{x' < x} I(x', y)` and `Σ_{x' < x} x'·I(x', y)`.
+    row_sums: Vec<f64>,
+    row_moments: Vec<f64>,
 }
 
 impl BoxFiltered {
@@ -144,7 +149,27 @@ impl BoxFiltered {
                 values[y * w..(y + 1) * w].copy_from_slice(&acc);
             }
         }
-        BoxFiltered { width: w, height: h, values }
+        let mut row_sums = vec![0.0f64; (w + 1) * h];
+        let mut row_moments = vec![0.0f64; (w + 1) * h];
+        for y in 0..h {
+            let (mut sum, mut moment) = (0.0f64, 0.0f64);
+            for (x, p) in level.data[y * w..(y + 1) * w].iter().enumerate() {
+                let i = p[0] as f64;
+                sum += i;
+                moment += x as f64 * i;
+                row_sums[y * (w + 1) + x + 1] = sum;
+                row_moments[y * (w + 1) + x + 1] = moment;
+            }
+        }
+        BoxFiltered { width: w, height: h, values, row_sums, row_moments }
+    }
+
+    /// `Σ I` and `Σ (x' − x)·I` over the pixels `x − span ..= x + span` of row `y`.
+    fn row_span(&self, x: i64, y: i64, span: i64) -> (f64, f64) {
+        let row = y as usize * (self.width + 1);
+        let (a, b) = (row + (x - span) as usize, row + (x + span + 1) as usize);
+        let sum = self.row_sums[b] - self.row_sums[a];
+        (sum, self.row_moments[b] - self.row_moments[a] - x as f64 * sum)
     }
 
     fn at(&self, x: i64, y: i64) -> f32 {
@@ -186,17 +211,12 @@ pub fn describe(level: &ImageLevel, boxes: &BoxFiltered, u: f64, v: f64) -> Opti
         return None;
     }
     let (x, y) = (u.round() as i64, v.round() as i64);
-    // Orientation: the intensity centroid over the disc.
+    // Orientation: the intensity centroid over the disc, row by row from the prefix sums.
+    debug_assert!(boxes.width == level.width && boxes.height == level.height);
     let (mut m10, mut m01) = (0.0f64, 0.0f64);
     for dy in -PATCH_RADIUS..=PATCH_RADIUS {
         let span = ((PATCH_RADIUS * PATCH_RADIUS - dy * dy) as f64).sqrt() as i64;
-        let row = &level.data[(y + dy) as usize * level.width + (x - span) as usize..=(y + dy) as usize * level.width + (x + span) as usize];
-        let (mut sum, mut moment) = (0.0f64, 0.0f64);
-        for (k, px) in row.iter().enumerate() {
-            let i = px[0] as f64;
-            sum += i;
-            moment += (k as i64 - span) as f64 * i;
-        }
+        let (sum, moment) = boxes.row_span(x, y + dy, span);
         m10 += moment;
         m01 += dy as f64 * sum;
     }
@@ -205,7 +225,6 @@ pub fn describe(level: &ImageLevel, boxes: &BoxFiltered, u: f64, v: f64) -> Opti
     }
     let angle = m01.atan2(m10).rem_euclid(2.0 * std::f64::consts::PI);
     let bin = ((angle / (2.0 * std::f64::consts::PI) * ANGLE_BINS as f64).round() as usize) % ANGLE_BINS;
-    debug_assert!(boxes.width == level.width && boxes.height == level.height);
     let mut bits = [0u64; 4];
     for (k, p) in turned_pairs()[bin].iter().enumerate() {
         if boxes.at(x + p[0] as i64, y + p[1] as i64) < boxes.at(x + p[2] as i64, y + p[3] as i64) {

@@ -89,9 +89,10 @@ impl LoopCloser {
             // Only candidates about as similar as the best one are worth the geometric check.
             let best = ranked.first().map_or(0.0, |r| r.1);
             for (slot, score) in ranked.into_iter().filter(|r| r.1 >= 0.8 * best) {
+                let t0 = std::time::Instant::now();
                 let verdict = verify(&place, &self.database.places[slot], camera, &self.options);
                 if crate::diagnostics::enabled() {
-                    eprintln!("loop kf {} vs kf {}: score {score:.3}, {} features: {verdict:?}", place.keyframe, self.database.places[slot].keyframe, place.features.len());
+                    eprintln!("loop kf {} vs kf {}: score {score:.3}, {} features, {:.2} ms: {verdict:?}", place.keyframe, self.database.places[slot].keyframe, place.features.len(), 1e3 * t0.elapsed().as_secs_f64());
                 }
                 match verdict {
                     Ok(v) => {
@@ -186,15 +187,15 @@ mod tests {
     use crate::select::{select_pixels, SelectionSettings};
     use crate::testing::render_corridor;
 
-    fn camera() -> PinholeCamera {
+    pub(super) fn camera() -> PinholeCamera {
         PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap()
     }
 
     /// The corridor seen from `t_cw`, described as a keyframe whose map has `depth_scale` times
-    /// the true depths (a map of another scale).
-    fn place(id: usize, t_cw: &Se3, depth_scale: f64) -> Place {
+    /// the true depths (a map of another scale), its image's brightness scaled by `gain`.
+    pub(super) fn place(id: usize, t_cw: &Se3, depth_scale: f64, gain: f64) -> Place {
         let cam = camera();
-        let (img, depth) = render_corridor(&cam, t_cw, 1.0);
+        let (img, depth) = render_corridor(&cam, t_cw, gain);
         let pyramid = Pyramid::new(&img, 4);
         let points: Vec<([f64; 2], f64)> = select_pixels(&pyramid, 0, 1500, SelectionSettings::default(), 1)
             .iter()
@@ -203,7 +204,8 @@ mod tests {
         Place::new(id, 0, &pyramid, &points)
     }
 
-    fn pose(z: f64, yaw_deg: f64, x: f64) -> Se3 {
+    /// A camera `z` metres down the corridor, `x` to the side, turned by `yaw_deg`.
+    pub(super) fn pose(z: f64, yaw_deg: f64, x: f64) -> Se3 {
         Se3::new(So3::exp(&Vector3::new(0.0, yaw_deg.to_radians(), 0.0)), Vector3::new(x, 0.0, z)).inverse()
     }
 
@@ -212,8 +214,8 @@ mod tests {
         let cam = camera();
         let (t_c, t_q) = (pose(2.0, 0.0, 0.0), pose(2.4, 6.0, 0.3));
         // The candidate's map is 1.25× larger: the similarity must carry that scale.
-        let candidate = place(0, &t_c, 1.25);
-        let query = place(40, &t_q, 1.0);
+        let candidate = place(0, &t_c, 1.25, 1.0);
+        let query = place(40, &t_q, 1.0, 1.0);
         let found = verify(&query, &candidate, &cam, &VerifyOptions::default()).expect("a true revisit");
         assert!(found.inliers >= 60, "{found:?}");
         // S_qc maps the candidate camera's (scaled) points into the query camera.
@@ -226,7 +228,7 @@ mod tests {
         assert!((found.s_qc.translation - truth.translation).norm() < 0.01, "{:?} vs {:?}", found.s_qc.translation, truth.translation);
 
         // Far down the corridor, turned: another place with the same kind of texture.
-        let elsewhere = place(0, &pose(14.0, -10.0, -0.8), 1.0);
+        let elsewhere = place(0, &pose(14.0, -10.0, -0.8), 1.0, 1.0);
         let refused = verify(&query, &elsewhere, &cam, &VerifyOptions::default());
         assert!(refused.is_err(), "a wrong place was accepted: {refused:?}");
     }
@@ -245,7 +247,7 @@ mod tests {
         let mut closer = LoopCloser::new(20, 30);
         let mut found = None;
         for (k, t) in truth.iter().enumerate() {
-            if let Some(l) = closer.add(place(k, t, 1.0), &cam) {
+            if let Some(l) = closer.add(place(k, t, 1.0, 1.0), &cam) {
                 found = Some(l);
                 break;
             }

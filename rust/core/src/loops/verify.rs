@@ -148,12 +148,13 @@ pub fn umeyama(x: &[Vector3<f64>], y: &[Vector3<f64>]) -> Option<Sim3> {
     Some(Sim3::new(s, rotation, my - rotation.rotate(&mx) * s))
 }
 
-/// Reprojection errors of a match under `s_qc` in the query and in the candidate (pixels), or
-/// `None` when either point lands behind its camera.
+/// Squared reprojection errors of a match under `s_qc` in the query and in the candidate
+/// (pixels²), or `None` when either point lands behind its camera.
 fn reprojection(s_qc: &Sim3, s_cq: &Sim3, xq: &Vector3<f64>, xc: &Vector3<f64>, pq: [f64; 2], pc: [f64; 2], camera: &PinholeCamera) -> Option<(f64, f64)> {
     let in_q = camera.project(&s_qc.transform(xc))?;
     let in_c = camera.project(&s_cq.transform(xq))?;
-    Some(((in_q.x - pq[0]).hypot(in_q.y - pq[1]), (in_c.x - pc[0]).hypot(in_c.y - pc[1])))
+    let square = |dx: f64, dy: f64| dx * dx + dy * dy;
+    Some((square(in_q.x - pq[0], in_q.y - pq[1]), square(in_c.x - pc[0], in_c.y - pc[1])))
 }
 
 struct Correspondences {
@@ -168,7 +169,7 @@ impl Correspondences {
         let s_inv = s.inverse();
         (0..self.xq.len())
             .filter(|&k| {
-                reprojection(s, &s_inv, &self.xq[k], &self.xc[k], self.pq[k], self.pc[k], camera).is_some_and(|(a, b)| a < pixels && b < pixels)
+                reprojection(s, &s_inv, &self.xq[k], &self.xc[k], self.pq[k], self.pc[k], camera).is_some_and(|(a, b)| a < pixels * pixels && b < pixels * pixels)
             })
             .collect()
     }
@@ -178,7 +179,7 @@ impl Correspondences {
         let s_inv = s.inverse();
         set.iter()
             .map(|&k| match reprojection(s, &s_inv, &self.xq[k], &self.xc[k], self.pq[k], self.pc[k], camera) {
-                Some((a, b)) => a.min(cap).powi(2) + b.min(cap).powi(2),
+                Some((a, b)) => a.min(cap * cap) + b.min(cap * cap),
                 None => 2.0 * cap * cap,
             })
             .sum()
@@ -304,7 +305,15 @@ pub fn verify(query: &Place, candidate: &Place, camera: &PinholeCamera, options:
         (state >> 33) as usize % n
     };
     let mut best: (Vec<usize>, Sim3) = (Vec::new(), Sim3::identity());
-    for _ in 0..options.ransac_iterations {
+    // Enough draws to find an all-inlier triple with 99.9 % probability at the inlier fraction
+    // the candidate needs to pass (or the best one found, when higher): more cannot change the
+    // verdict.
+    let needed = |fraction: f64| (0.001f64.ln() / (1.0 - fraction.powi(3)).ln()).ceil() as usize;
+    let least = (options.min_inliers as f64 / n as f64).max(options.min_inlier_fraction).min(1.0);
+    let mut iterations = options.ransac_iterations.min(needed(least).max(1));
+    let mut draw_count = 0;
+    while draw_count < iterations {
+        draw_count += 1;
         let (a, b, c) = (draw(), draw(), draw());
         if a == b || b == c || a == c {
             continue;
@@ -312,6 +321,7 @@ pub fn verify(query: &Place, candidate: &Place, camera: &PinholeCamera, options:
         let Some(s) = umeyama(&[data.xc[a], data.xc[b], data.xc[c]], &[data.xq[a], data.xq[b], data.xq[c]]) else { continue };
         let inl = data.inliers(&s, camera, options.inlier_pixels);
         if inl.len() > best.0.len() {
+            iterations = iterations.min(needed((inl.len() as f64 / n as f64).max(least)).max(1));
             best = (inl, s);
         }
     }

@@ -43,11 +43,14 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 /// Describe the keyframe, look for a revisit and apply the correction it brings.
 fn close(closer: &mut LoopCloser, store: &RwLock<TrajectoryStore>, camera: &PinholeCamera, kf: LeftWindow) {
+    let t0 = Instant::now();
     let place = Place::new(kf.id, kf.segment, &kf.pyramid, &kf.points);
+    let described = t0.elapsed().as_secs_f64();
+    let found = closer.add(place, camera);
     if crate::diagnostics::enabled() {
-        eprintln!("place kf {}: {} points, {} features", kf.id, kf.points.len(), place.features.len());
+        eprintln!("place kf {}: {} points, described in {:.2} ms, candidates checked in {:.2} ms", kf.id, kf.points.len(), 1e3 * described, 1e3 * (t0.elapsed().as_secs_f64() - described));
     }
-    let Some(found) = closer.add(place, camera) else { return };
+    let Some(found) = found else { return };
     let mut store = store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
     let mut ids: Vec<usize> = closer.database.places.iter().map(|p| p.keyframe).collect();
     ids.sort_unstable();
