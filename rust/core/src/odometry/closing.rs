@@ -51,11 +51,16 @@ fn close(closer: &mut LoopCloser, store: &RwLock<TrajectoryStore>, camera: &Pinh
         eprintln!("place kf {}: {} points, described in {:.2} ms, candidates checked in {:.2} ms", kf.id, kf.points.len(), 1e3 * described, 1e3 * (t0.elapsed().as_secs_f64() - described));
     }
     let Some(found) = found else { return };
-    let mut store = store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
     let mut ids: Vec<usize> = closer.database.places.iter().map(|p| p.keyframe).collect();
     ids.sort_unstable();
-    let nodes: Vec<(usize, Se3, Sim3)> = ids.iter().map(|&id| (id, store.keyframe_poses[id], store.keyframe_corrections[id])).collect();
+    // The nodes are keyframes that left the window: their poses no longer change, so the graph
+    // is solved without holding the store (tracking reads it meanwhile).
+    let nodes: Vec<(usize, Se3, Sim3)> = {
+        let store = store.read().unwrap_or_else(|poisoned| poisoned.into_inner());
+        ids.iter().map(|&id| (id, store.keyframe_poses[id], store.keyframe_corrections[id])).collect()
+    };
     let Ok(Some(corrections)) = closer.correct(found, &nodes) else { return };
+    let mut store = store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
     if let Some(event) = closer.loops.last_mut() {
         event.query_frame = store.keyframe_frames[event.query];
         event.candidate_frame = store.keyframe_frames[event.candidate];

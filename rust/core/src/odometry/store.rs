@@ -134,8 +134,7 @@ impl TrajectoryStore {
     /// the next keyframe lies on the stretch of the chain between them, whose correction the pose
     /// graph spread from `W_kf` to `W_next`: it gets the geodesic blend
     /// `W_kf · exp(α · log(W_kf⁻¹ W_next))` at its place in time `α`. Taking `W_kf` alone would
-    /// leave it behind when that stretch was bent (the initializer's frames before the second
-    /// keyframe, which a loop to the first keyframe moves most).
+    /// leave it behind where that stretch was bent.
     fn frame_correction(&self, rec: &FrameRecord, kf: usize) -> Option<Sim3> {
         let w = *self.keyframe_corrections.get(kf)?;
         let next = kf + 1;
