@@ -178,14 +178,13 @@ pub struct AlignedLoop {
     /// Information (inverse covariance) of a left increment of `s_qc`: the Gauss–Newton Hessian
     /// over the residuals' variance.
     pub information: Matrix7,
-    /// Residuals used at the finest level, and their robust RMS in grey levels.
-    pub residuals: usize,
+    /// The residuals' robust RMS at the finest level, in grey levels.
     pub rms: f64,
 }
 
-/// Both directions' state at one pose: affine fits, cost and (optionally) the normal equations.
+/// Both directions' state at one pose (each with its own affine fit): cost and (optionally) the
+/// normal equations.
 struct Evaluation {
-    affine: [(f64, f64); 2],
     cost: f64,
     count: usize,
     hessian: Matrix7,
@@ -194,14 +193,13 @@ struct Evaluation {
 }
 
 fn evaluate(sets: &[Carried; 2], s_qc: &Sim3, camera: &PinholeCamera, jacobians: bool) -> Evaluation {
-    let mut eval = Evaluation { affine: [(1.0, 0.0); 2], cost: 0.0, count: 0, hessian: Matrix7::zeros(), gradient: Vector7::zeros(), weighted_square: 0.0 };
+    let mut eval = Evaluation { cost: 0.0, count: 0, hessian: Matrix7::zeros(), gradient: Vector7::zeros(), weighted_square: 0.0 };
     let mut rows = Vec::new();
-    for (k, set) in sets.iter().enumerate() {
+    for set in sets {
         rows.clear();
         set.sample(s_qc, camera, jacobians, &mut rows);
         let pairs: Vec<(f64, f64)> = rows.iter().map(|&(target, reference, _)| (reference, target)).collect();
         let (a, b) = fit_affine(&pairs);
-        eval.affine[k] = (a, b);
         for &(target, reference, j) in &rows {
             let r = target - (a * reference + b);
             let w = huber_weight(r);
@@ -263,7 +261,7 @@ pub fn align(query: &Place, candidate: &Place, s_qc: &Sim3, camera: &PinholeCame
     }
     let eval = last?;
     let variance = (eval.weighted_square / (eval.count.saturating_sub(7).max(1)) as f64).max(1e-6);
-    Some(AlignedLoop { s_qc: s, information: eval.hessian / variance, residuals: eval.count, rms: variance.sqrt() })
+    Some(AlignedLoop { s_qc: s, information: eval.hessian / variance, rms: variance.sqrt() })
 }
 
 #[cfg(test)]

@@ -140,8 +140,8 @@ impl LoopClosing {
         LoopClosing::Inline { closer: Box::new(closer), store, camera, seconds: 0.0 }
     }
 
-    /// A loop thread; falls back to inline work when the thread cannot be started.
-    pub fn threaded(closer: LoopCloser, store: Arc<RwLock<TrajectoryStore>>, camera: PinholeCamera) -> Self {
+    /// A loop thread.
+    pub fn threaded(closer: LoopCloser, store: Arc<RwLock<TrajectoryStore>>, camera: PinholeCamera) -> std::io::Result<Self> {
         let shared = Arc::new(Shared {
             closer: Mutex::new(closer),
             queue: Mutex::new(Queue::default()),
@@ -151,13 +151,8 @@ impl LoopClosing {
             camera,
         });
         let worker = shared.clone();
-        match std::thread::Builder::new().name("ddso-loops".into()).spawn(move || run(worker)) {
-            Ok(thread) => LoopClosing::Threaded { shared, thread: Some(thread) },
-            Err(_) => {
-                let shared = Arc::try_unwrap(shared).unwrap_or_else(|_| unreachable!("the thread did not start"));
-                LoopClosing::inline(shared.closer.into_inner().unwrap_or_else(|p| p.into_inner()), shared.store, shared.camera)
-            }
-        }
+        let thread = std::thread::Builder::new().name("ddso-loops".into()).spawn(move || run(worker))?;
+        Ok(LoopClosing::Threaded { shared, thread: Some(thread) })
     }
 
     fn submit(&mut self, job: LoopJob) {

@@ -141,11 +141,14 @@ impl Mapper {
         }
     }
 
-    /// Close loops on a thread of their own (concurrent mapping), not on the mapper's.
+    /// Close loops on a thread of their own (concurrent mapping), not on the mapper's; where
+    /// that thread cannot be started they stay inline.
     pub fn close_loops_on_a_thread(&mut self) {
         if let Some(LoopClosing::Inline { .. }) = &self.loops {
             let closer = LoopCloser::new(self.settings.loop_min_keyframe_gap, self.settings.loop_min_inliers);
-            self.loops = Some(LoopClosing::threaded(closer, self.store.clone(), self.camera));
+            if let Ok(threaded) = LoopClosing::threaded(closer, self.store.clone(), self.camera) {
+                self.loops = Some(threaded);
+            }
         }
     }
 
