@@ -1,6 +1,7 @@
 """The offline global refinement (Tracker.refine, ddso run --refine): every iteration lowers the
 energy, the photometric energy ends lower than it started, the refined outputs are written
-beside the online ones, and misuse is a named error. Its accuracy on a loop is checked in
+beside the online ones, frames without a calibrated vignette get one estimated from the map,
+and misuse is a named error. Its accuracy on a loop is checked in
 test_loops.py; its effect on whole sequences is a row of benchmarks/bench_loops.py."""
 
 from __future__ import annotations
@@ -13,11 +14,15 @@ import pytest
 from ddso import InvalidInput, Tracker, TrackerStateError
 from ddso.evaluation import ape
 from ddso.io import load_trajectory
+from ddso.photometric import PhotometricCalibration
 
 from .conftest import rendered
 
 #: A short drive (shared with test_loops.py's command-line test: rendered once).
 DRIVE = dict(kind="driving", n_frames=40, seed=952, width=480, height=160)
+#: A room orbit (seed reserved for this test) under the renderer's vignetting: 20 % darker at
+#: the farthest corner, the camera response linear.
+VIGNETTED = dict(kind="room", n_frames=150, seed=955, orbit=True, width=320, height=240, speed=0.6)
 
 
 def test_refinement_lowers_the_energy_and_moves_every_frame_with_its_keyframe() -> None:
@@ -39,6 +44,27 @@ def test_refinement_lowers_the_energy_and_moves_every_frame_with_its_keyframe() 
     # accurate (the refinement cannot remove drift that no observation contradicts).
     assert ape(refined.trajectory, seq.groundtruth)["rmse"] <= 1.5 * ape(online, seq.groundtruth)["rmse"] + 1e-3
     assert len(refined.point_cloud.points) >= refined.point_count
+
+
+def test_the_vignetting_of_uncalibrated_frames_is_estimated_and_divided_out() -> None:
+    seq = rendered(**VIGNETTED)
+    truth = float(seq.vignette.min() / seq.vignette.max())
+    calibration = PhotometricCalibration(255.0 * (np.arange(256) / 255.0) ** seq.gamma, seq.vignette)
+    found = {}
+    for name, photometric in (("raw", None), ("calibrated", calibration)):
+        tracker = Tracker(seq.camera, photometric=photometric, refinement=True)
+        for frame in seq:
+            tracker.track(frame.image, frame.timestamp)
+        refined = tracker.refine()
+        found[name] = (refined, ape(tracker.trajectory(), seq.groundtruth)["rmse"], ape(refined.trajectory, seq.groundtruth)["rmse"])
+    raw, online, after = found["raw"]
+    # Estimated to a few per cent of the fall-off (0.809 for 0.800 here), and the refinement
+    # under it more accurate than the online trajectory (0.0076 against 0.020).
+    assert raw.vignetting_at_corner is not None and abs(raw.vignetting_at_corner - truth) < 0.04, (raw.vignetting_at_corner, truth)
+    assert after < 0.8 * online, (after, online)
+    assert raw.final_energy < raw.initial_energy and raw.reverted_segments == 0
+    # A calibrated vignette is not estimated again.
+    assert found["calibrated"][0].vignetting_at_corner is None
 
 
 def test_refine_needs_the_images_and_checks_its_arguments() -> None:

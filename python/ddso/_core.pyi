@@ -300,6 +300,7 @@ class Settings:
     keep_keyframe_images: bool
     """Keep each keyframe's level-0 image (2 bytes per pixel) for the offline global refinement."""
     refinement_reassociation_span: int
+    refinement_vignetting: bool
     """The refinement offers each point the keyframes within this many of its host as new observations (0: off)."""
     threads: int
     """Worker threads for residual and Hessian accumulation (0 = one per core)."""
@@ -469,7 +470,8 @@ class Refinement:
     def finish(self) -> dict[str, Any]:
         """End it (a segment whose photometric energy would rise is put back): ``iterations``,
         ``segments``, ``keyframes``, ``points``, ``residuals``, ``rejected_residuals``,
-        ``initial_photometric_energy``, ``final_photometric_energy``, ``reverted_segments``."""
+        ``initial_photometric_energy``, ``final_photometric_energy``, ``reverted_segments``,
+        ``vignetting_at_corner`` (float or None)."""
     def trajectory(self) -> dict[str, Any]:
         """Every frame with its keyframe refined, as :meth:`Odometry.trajectory`."""
     def keyframes(self) -> dict[str, Any]:

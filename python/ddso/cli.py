@@ -470,7 +470,8 @@ def add_run_parser(subparsers: Any) -> None:
         help="after the run, a global photometric bundle adjustment over every keyframe and the map's points "
         "(sparse reduced camera system); writes trajectory_refined.txt, keyframes_refined.txt and "
         "points_refined.ply beside the online outputs, the energy per iteration in run.json. Keeps each "
-        "keyframe's image during the run (2 bytes per pixel)",
+        "keyframe's image during the run (2 bytes per pixel). Without a calibrated vignette (the sequence's vignette.png), "
+        "a radial vignetting is first estimated from the map and divided out",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_run)
@@ -549,7 +550,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         ref = run["refinement"]
         print(f"refinement: {ref['iterations']} iterations over {ref['keyframes']} keyframes and {ref['points']} points "
               f"in {ref['seconds']:.1f} s, photometric energy {ref['initial_photometric_energy']:.4g} -> "
-              f"{ref['final_photometric_energy']:.4g}")
+              f"{ref['final_photometric_energy']:.4g}"
+              + ("" if ref.get("vignetting_at_corner") is None else f", estimated vignetting {ref['vignetting_at_corner']:.3f} at the corner"))
     print(f"outputs in {args.out}")
     return 0
 

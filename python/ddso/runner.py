@@ -319,6 +319,7 @@ def run_sequence(
                 "initial_photometric_energy": refined.initial_energy,
                 "final_photometric_energy": refined.final_energy,
                 "reverted_segments": refined.reverted_segments,
+                "vignetting_at_corner": refined.vignetting_at_corner,
                 "energy_per_iteration": [list(e) for e in refined.energies],
             }
         metrics = None

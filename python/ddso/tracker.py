@@ -198,7 +198,10 @@ class RefinedMap:
     ``energies``: per iteration the total energy (photometric and frame priors) before and
     after it; ``initial_energy`` / ``final_energy``: the photometric energy over the same
     residuals at the start and the end (the refinement never raises it: a map segment whose
-    energy would rise is left as it was, counted in ``reverted_segments``)."""
+    energy would rise is left as it was, counted in ``reverted_segments``).
+    ``vignetting_at_corner``: without a calibrated vignette, the refinement estimates a radial
+    one from the map and divides it out first; its attenuation at the farthest image corner
+    (e.g. 0.8), or None when the map showed none."""
 
     trajectory: Trajectory
     keyframes: Trajectory
@@ -213,6 +216,7 @@ class RefinedMap:
     rejected_residuals: int
     reverted_segments: int
     seconds: float
+    vignetting_at_corner: float | None = None
 
 
 #: Below this brightest pixel (in 0..255 units) the first frames are taken as a units mistake.
@@ -496,6 +500,11 @@ class Tracker:
         thread). Needs ``Tracker(..., refinement=True)`` from the start. The online estimates
         stay as they are; the refined ones are returned.
 
+        Without a calibrated vignette (``photometric=`` with one), a radial vignetting is first
+        estimated from the map in a few short trial refinements and divided out of the
+        keyframes' images when it predicts the points' brightness clearly better
+        (``settings.refinement_vignetting``; the result's ``vignetting_at_corner``).
+
         Args:
             iterations: at most this many Levenberg-Marquardt iterations (fewer when converged).
             progress: show a progress bar with the energy per iteration.
@@ -555,6 +564,7 @@ class Tracker:
             rejected_residuals=int(summary["rejected_residuals"]),
             reverted_segments=int(summary["reverted_segments"]),
             seconds=time.perf_counter() - start,
+            vignetting_at_corner=None if summary["vignetting_at_corner"] is None else float(summary["vignetting_at_corner"]),
         )
 
     def point_cloud(self, include_active: bool = True) -> PointCloud:

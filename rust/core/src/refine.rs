@@ -22,6 +22,7 @@ use crate::error::{Error, Result};
 use crate::geometry::Se3;
 use crate::image::{ImageLevel, Pyramid};
 use crate::map::MapPoint;
+use crate::photometric::vignetting::{self, BrightnessPair, RadialVignetting, VignettingEstimate};
 use crate::residual::{AffineBrightness, HostPatch, RobustCost, PATTERN8};
 use crate::window::hessian::{photometric_energy, residual_energies};
 use crate::window::solve::{ReducedSolver, SolverChoice};
@@ -46,9 +47,12 @@ impl StoredImage {
         StoredImage { width: level.width, height: level.height, scale, data }
     }
 
-    /// The level back, with its gradients.
-    pub fn level(&self) -> ImageLevel {
-        let intensity: Vec<f32> = self.data.iter().map(|&v| v as f32 / self.scale).collect();
+    /// The level back, with its gradients, with a vignetting divided out if one is given.
+    pub fn level(&self, vignetting: Option<&RadialVignetting>) -> ImageLevel {
+        let mut intensity: Vec<f32> = self.data.iter().map(|&v| v as f32 / self.scale).collect();
+        if let Some(v) = vignetting {
+            v.remove(self.width, self.height, &mut intensity);
+        }
         ImageLevel::from_intensities(self.width, self.height, &intensity)
     }
 
@@ -136,6 +140,9 @@ pub struct RefinementSummary {
     pub final_photometric_energy: f64,
     /// Segments whose photometric energy would have risen: left as they were.
     pub reverted_segments: usize,
+    /// The vignetting estimated from the map and divided out of the keyframes' images before
+    /// the refinement (its attenuation at the farthest corner), if one was found.
+    pub vignetting_at_corner: Option<f64>,
 }
 
 /// Observations the refinement offers the points beyond the window's own (see
@@ -183,12 +190,23 @@ pub struct GlobalRefinement {
     frames: Vec<(crate::odometry::TrajectoryEntry, Option<FrameLink>)>,
     iterations: usize,
     summary: Option<RefinementSummary>,
+    vignetting: Option<VignettingEstimate>,
 }
 
 impl GlobalRefinement {
     /// The problem over `keyframes` (grouped by segment; a segment needs two keyframes) and
     /// `points` (hosted in them). `options` are the window's; the refinement runs one
     /// iteration per [`step`](Self::step) and solves sparsely.
+    ///
+    /// With `estimate_vignetting` (frames without a calibrated vignette), a radial vignetting
+    /// is first estimated from the map and divided out of the keyframes' images (see
+    /// [`crate::photometric::vignetting`]). The online geometry has partly absorbed the
+    /// vignetting (the window moved points to where their brightness matched), so an estimate
+    /// at that geometry falls short of the true fall-off, and a half-corrected refinement ends
+    /// worse than none. The estimate is therefore refined in rounds: refine a trial problem
+    /// under the current vignetting for a few iterations, estimate what is left of it at the
+    /// refined geometry, multiply it in; until what is left is negligible or not predictive.
+    /// The returned problem starts from the online state again, under the final vignetting.
     pub fn new(
         camera: PinholeCamera,
         options: &WindowOptions,
@@ -196,6 +214,46 @@ impl GlobalRefinement {
         points: Vec<RefinementPoint>,
         frames: Vec<(crate::odometry::TrajectoryEntry, Option<FrameLink>)>,
         reassociation: &Reassociation,
+        estimate_vignetting: bool,
+    ) -> Result<Self> {
+        let mut found: Option<VignettingEstimate> = None;
+        if estimate_vignetting {
+            for round in 0..VIGNETTING_ROUNDS {
+                let mut trial = Self::build(camera, options, keyframes.clone(), points.clone(), Vec::new(), reassociation, found)?;
+                if round > 0 {
+                    for _ in 0..VIGNETTING_ROUND_ITERATIONS {
+                        if trial.step()?.done {
+                            break;
+                        }
+                    }
+                }
+                let (pairs, count) = trial.brightness_pairs();
+                let left = vignetting::estimate(&camera, &pairs, count);
+                if crate::diagnostics::enabled() {
+                    eprintln!("refinement vignetting round {round}, {} pairs: {left:?}", pairs.len());
+                }
+                let Ok(left) = left else { break };
+                let small = left.vignetting.at_corner().ln().abs() < VIGNETTING_NEGLIGIBLE;
+                found = Some(match found {
+                    None => left,
+                    Some(f) => VignettingEstimate { vignetting: f.vignetting.times(&left.vignetting), ..left },
+                });
+                if small {
+                    break;
+                }
+            }
+        }
+        Self::build(camera, options, keyframes, points, frames, reassociation, found)
+    }
+
+    fn build(
+        camera: PinholeCamera,
+        options: &WindowOptions,
+        keyframes: Vec<RefinementKeyframe>,
+        points: Vec<RefinementPoint>,
+        frames: Vec<(crate::odometry::TrajectoryEntry, Option<FrameLink>)>,
+        reassociation: &Reassociation,
+        vignetting: Option<VignettingEstimate>,
     ) -> Result<Self> {
         let mut options = options.clone();
         options.iterations = 1;
@@ -219,7 +277,7 @@ impl GlobalRefinement {
             kfs.sort_by_key(|k| k.kept.id);
             let mut window = Window::new(camera);
             for (n, k) in kfs.iter().enumerate() {
-                let level = k.kept.image.level();
+                let level = k.kept.image.level(vignetting.as_ref().map(|v| &v.vignetting));
                 if level.width != camera.width || level.height != camera.height {
                     return Err(Error::input(format!("keyframe {}: image {}×{} does not match the camera", k.kept.id, level.width, level.height)));
                 }
@@ -342,7 +400,48 @@ impl GlobalRefinement {
             seg.done = seg.window.points.is_empty();
             seg.energy = crate::window::optimize::total_energy(&seg.window, &options);
         }
-        Ok(GlobalRefinement { camera, options, segments, frames, iterations: 0, summary: None })
+        Ok(GlobalRefinement { camera, options, segments, frames, iterations: 0, summary: None, vignetting })
+    }
+
+    /// Every point's mean pattern brightness in its host and in each keyframe where it is an
+    /// inlier, at the current geometry (for the vignetting estimate), and the keyframe count.
+    fn brightness_pairs(&self) -> (Vec<BrightnessPair>, usize) {
+        let camera = &self.camera;
+        let mut pairs = Vec::new();
+        let mut offset = 0;
+        let mut point = 0;
+        for seg in &self.segments {
+            let w = &seg.window;
+            let lookup = w.index_by_id();
+            let index = |id: usize| lookup.get(id).copied().flatten();
+            for p in &w.points {
+                point += 1;
+                let Some(hi) = index(p.host) else { continue };
+                let patch = &p.patch;
+                let offsets = &patch.offsets[..patch.len];
+                let host_intensity = patch.intensity[..patch.len].iter().sum::<f64>() / patch.len as f64;
+                let in_world = w.keyframes[hi].pose.inverse().transform(&camera.back_project(patch.u, patch.v, 1.0 / p.idepth));
+                for r in p.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
+                    let Some(ti) = index(r.target) else { continue };
+                    let target = &w.keyframes[ti];
+                    let Some(x) = camera.project(&target.pose.transform(&in_world)) else { continue };
+                    let level = target.pyramid.level(0);
+                    let samples: Option<Vec<f64>> = offsets.iter().map(|o| level.sample_intensity(x.x + o[0], x.y + o[1])).collect();
+                    let Some(samples) = samples else { continue };
+                    pairs.push(BrightnessPair {
+                        host: offset + hi,
+                        target: offset + ti,
+                        host_pixel: [patch.u, patch.v],
+                        target_pixel: [x.x, x.y],
+                        host_intensity,
+                        target_intensity: samples.iter().sum::<f64>() / samples.len() as f64,
+                        point,
+                    });
+                }
+            }
+            offset += w.keyframes.len();
+        }
+        (pairs, offset)
     }
 
     /// Keyframes and points in the problem.
@@ -388,7 +487,12 @@ impl GlobalRefinement {
         if let Some(s) = &self.summary {
             return s.clone();
         }
-        let mut summary = RefinementSummary { iterations: self.iterations, segments: self.segments.len(), ..RefinementSummary::default() };
+        let mut summary = RefinementSummary {
+            iterations: self.iterations,
+            segments: self.segments.len(),
+            vignetting_at_corner: self.vignetting.map(|v| v.vignetting.at_corner()),
+            ..RefinementSummary::default()
+        };
         for seg in &mut self.segments {
             let mut e = photometric_energy(&seg.window, &self.options);
             if e > seg.initial_photometric {
@@ -452,3 +556,9 @@ impl GlobalRefinement {
         out
     }
 }
+
+/// Rounds of the vignetting estimate (see [`GlobalRefinement::new`]), the refinement iterations
+/// of each, and the corner attenuation left (in log) below which the estimate stops.
+const VIGNETTING_ROUNDS: usize = 5;
+const VIGNETTING_ROUND_ITERATIONS: usize = 8;
+const VIGNETTING_NEGLIGIBLE: f64 = 0.005;

@@ -362,9 +362,16 @@ define_settings! {
     /// leaves the window, for the offline global refinement (`Odometry::refinement`).
     keep_keyframe_images: bool = false,
     /// The refinement offers each point every keyframe of its segment within this many
-    /// keyframes of its host as a new observation (0: only the window's own). Off by default:
-    /// on the shared sequences a span of 4 moved APE by -0.7 % (7-Scenes) and +1.6 % (kitti00).
-    refinement_reassociation_span: usize = 0,
+    /// keyframes of its host as a new observation (0: only the window's own). With the
+    /// estimated vignetting divided out, refined APE for spans 0 / 1 / 2 / 4: kitti00 0.5409 /
+    /// 0.5402 / 0.5480 / 0.5532 m (online 0.5409), 7-Scenes 0.3011 / 0.3035 / 0.3035 / 0.3018
+    /// (online 0.3098): beyond the neighbours, fast forward motion offers views too different.
+    refinement_reassociation_span: usize = 1,
+    /// Without a calibrated vignette, the refinement first estimates a radial one from how the
+    /// map points' brightness changes across the image, and divides it out of the keyframes'
+    /// images when it predicts held-out points clearly better (see
+    /// `photometric::vignetting`). The online tracking is not affected.
+    refinement_vignetting: bool = true,
 
     // --- parallelism / determinism ---
     /// Worker threads for residual and Hessian accumulation (0 = one per core).

@@ -58,7 +58,8 @@ impl PyRefinement {
     /// End the refinement (a map segment whose photometric energy would have risen is put
     /// back): a dict with ``iterations``, ``segments``, ``keyframes``, ``points``,
     /// ``residuals``, ``rejected_residuals``, ``initial_photometric_energy``,
-    /// ``final_photometric_energy`` and ``reverted_segments``.
+    /// ``final_photometric_energy``, ``reverted_segments`` and ``vignetting_at_corner`` (the
+    /// estimated vignetting's attenuation at the farthest corner, or None).
     fn finish<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         boundary(|| {
             let s = self.with(py, |r| Ok(r.finish()))?;
@@ -72,6 +73,7 @@ impl PyRefinement {
             d.set_item("initial_photometric_energy", s.initial_photometric_energy)?;
             d.set_item("final_photometric_energy", s.final_photometric_energy)?;
             d.set_item("reverted_segments", s.reverted_segments)?;
+            d.set_item("vignetting_at_corner", s.vignetting_at_corner)?;
             Ok(d)
         })
     }

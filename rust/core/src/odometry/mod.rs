@@ -1170,7 +1170,9 @@ impl Odometry {
         drop(store);
         let loops = self.mapping.read(|m| m.loop_events().0.iter().map(|e| (e.query, e.candidate)).collect());
         let reassociation = Reassociation { span: self.settings.refinement_reassociation_span, loops };
-        GlobalRefinement::new(self.camera, &options, keyframes, points, frames, &reassociation)
+        let calibrated_vignette = self.photometric.as_ref().is_some_and(|p| p.vignette_size().is_some());
+        let estimate_vignetting = self.settings.refinement_vignetting && !calibrated_vignette;
+        GlobalRefinement::new(self.camera, &options, keyframes, points, frames, &reassociation, estimate_vignetting)
     }
 
     pub fn candidate_count(&self) -> usize {
