@@ -11,10 +11,9 @@ import json
 import numpy as np
 import pytest
 
-from ddso import InvalidInput, Tracker, TrackerStateError
+from ddso import CalibrationError, InvalidInput, Tracker, TrackerStateError
 from ddso.evaluation import ape
 from ddso.io import load_trajectory
-from ddso.photometric import PhotometricCalibration
 
 from .conftest import rendered
 
@@ -46,25 +45,26 @@ def test_refinement_lowers_the_energy_and_moves_every_frame_with_its_keyframe() 
     assert len(refined.point_cloud.points) >= refined.point_count
 
 
-def test_the_vignetting_of_uncalibrated_frames_is_estimated_and_divided_out() -> None:
+def test_the_vignetting_of_uncalibrated_frames_is_estimated_written_and_tracked_under(tmp_path) -> None:
+    from ddso.runner import run_sequence
+
     seq = rendered(**VIGNETTED)
     truth = float(seq.vignette.min() / seq.vignette.max())
-    calibration = PhotometricCalibration(255.0 * (np.arange(256) / 255.0) ** seq.gamma, seq.vignette)
-    found = {}
-    for name, photometric in (("raw", None), ("calibrated", calibration)):
-        tracker = Tracker(seq.camera, photometric=photometric, refinement=True)
-        for frame in seq:
-            tracker.track(frame.image, frame.timestamp)
-        refined = tracker.refine()
-        found[name] = (refined, ape(tracker.trajectory(), seq.groundtruth)["rmse"], ape(refined.trajectory, seq.groundtruth)["rmse"])
-    raw, online, after = found["raw"]
+    first = run_sequence(seq, tmp_path / "raw", photometric=False, refine=True, plot=False, progress=False)
+    refinement, metrics = first.run["refinement"], first.metrics
     # Estimated to a few per cent of the fall-off (0.809 for 0.800 here), and the refinement
     # under it more accurate than the online trajectory (0.0076 against 0.020).
-    assert raw.vignetting_at_corner is not None and abs(raw.vignetting_at_corner - truth) < 0.04, (raw.vignetting_at_corner, truth)
-    assert after < 0.8 * online, (after, online)
-    assert raw.final_energy < raw.initial_energy and raw.reverted_segments == 0
-    # A calibrated vignette is not estimated again.
-    assert found["calibrated"][0].vignetting_at_corner is None
+    assert refinement["vignetting_at_corner"] is not None and abs(refinement["vignetting_at_corner"] - truth) < 0.04, (refinement, truth)
+    assert metrics["refined"]["ape"]["rmse"] < 0.8 * metrics["ape"]["rmse"], metrics
+    assert refinement["final_photometric_energy"] < refinement["initial_photometric_energy"] and refinement["reverted_segments"] == 0
+    # A second run tracks under the estimate written by the first: as if calibrated. Its
+    # vignette is not estimated again.
+    estimated = tmp_path / "raw" / "vignette_estimated.png"
+    second = run_sequence(seq, tmp_path / "second", photometric=False, vignette=estimated, refine=True, plot=False, progress=False)
+    assert second.metrics["ape"]["rmse"] < 0.5 * metrics["ape"]["rmse"], (second.metrics["ape"], metrics["ape"])
+    assert second.run["refinement"]["vignetting_at_corner"] is None and not (tmp_path / "second" / "vignette_estimated.png").exists()
+    with pytest.raises(CalibrationError, match="vignette is 10×10"):
+        run_sequence(seq, None, vignette=np.ones((10, 10), np.float32), max_frames=2, progress=False)
 
 
 def test_refine_needs_the_images_and_checks_its_arguments() -> None:

@@ -472,6 +472,8 @@ class Refinement:
         ``segments``, ``keyframes``, ``points``, ``residuals``, ``rejected_residuals``,
         ``initial_photometric_energy``, ``final_photometric_energy``, ``reverted_segments``,
         ``vignetting_at_corner`` (float or None)."""
+    def vignette(self) -> np.ndarray | None:
+        """The vignetting estimated and divided out (float32, the camera's size), or None."""
     def trajectory(self) -> dict[str, Any]:
         """Every frame with its keyframe refined, as :meth:`Odometry.trajectory`."""
     def keyframes(self) -> dict[str, Any]:

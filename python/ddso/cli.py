@@ -450,6 +450,12 @@ def add_run_parser(subparsers: Any) -> None:
         help="ignore the sequence's photometric calibration (pcalib.txt, vignette.png) and exposure times",
     )
     p.add_argument(
+        "--vignette",
+        metavar="PNG",
+        help="track under this vignette instead of the sequence's (an image of the tracked frames' size, e.g. an "
+        "earlier run's vignette_estimated.png from --refine)",
+    )
+    p.add_argument(
         "--set",
         action="append",
         metavar="NAME=VALUE",
@@ -471,7 +477,7 @@ def add_run_parser(subparsers: Any) -> None:
         "(sparse reduced camera system); writes trajectory_refined.txt, keyframes_refined.txt and "
         "points_refined.ply beside the online outputs, the energy per iteration in run.json. Keeps each "
         "keyframe's image during the run (2 bytes per pixel). Without a calibrated vignette (the sequence's vignette.png), "
-        "a radial vignetting is first estimated from the map and divided out",
+        "a radial vignetting is first estimated from the map, divided out and written as vignette_estimated.png",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_run)
@@ -528,6 +534,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         view=view_factory(args),
         loops=args.loops,
         refine=args.refine,
+        vignette=args.vignette,
     )
     run = summary.run
     print(

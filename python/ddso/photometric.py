@@ -47,18 +47,7 @@ class PhotometricCalibration:
                 raise DatasetError(f"{pcalib}: not a list of numbers ({e})") from None
             if g.size != 256:
                 raise DatasetError(f"{pcalib} must hold 256 numbers (the inverse response), got {g.size}")
-        vignette = None
-        if vig.is_file():
-            from PIL import Image
-
-            try:
-                with Image.open(vig) as im:
-                    vignette = np.asarray(im).astype(np.float32)
-            except OSError as e:
-                raise DatasetError(f"cannot read the vignette {vig}: {e}") from None
-            if vignette.ndim == 3:
-                vignette = vignette.mean(axis=2)
-        return cls(g, vignette)
+        return cls(g, read_vignette(vig) if vig.is_file() else None)
 
     def cropped(self, window: tuple[int, int, int, int] | None) -> "PhotometricCalibration":
         """The same calibration for images cropped to ``(x0, y0, w, h)``."""
@@ -80,3 +69,25 @@ class PhotometricCalibration:
                 f"frames are {cam.width}×{cam.height}"
             )
         return PhotometricCalibration(self.inverse_response, undistorter(self.vignette))  # type: ignore[operator]
+
+
+def read_vignette(path: str | Path) -> np.ndarray:
+    """A vignette image (8- or 16-bit PNG, any scale; colour is averaged) as float32."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            vignette = np.asarray(im).astype(np.float32)
+    except OSError as e:
+        raise DatasetError(f"cannot read the vignette {path}: {e}") from None
+    return vignette.mean(axis=2) if vignette.ndim == 3 else vignette
+
+
+def save_vignette(path: str | Path, vignette: np.ndarray) -> None:
+    """Write ``vignette`` as DSO's ``vignette.png``: 16 bits, its maximum at 65535."""
+    from PIL import Image
+
+    v = np.asarray(vignette, dtype=np.float64)
+    if v.ndim != 2 or not np.all(np.isfinite(v)) or v.max() <= 0:
+        raise CalibrationError(f"a vignette must be a finite, positive 2-D image, got shape {v.shape}")
+    Image.fromarray(np.clip(np.rint(v / v.max() * 65535.0), 0, 65535).astype(np.uint16)).save(path)

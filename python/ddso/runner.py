@@ -21,7 +21,8 @@ atomically:
 With ``refine=True`` also ``trajectory_refined.txt``, ``keyframes_refined.txt`` and
 ``points_refined.ply`` after the offline global refinement (:meth:`ddso.Tracker.refine`);
 ``run.json`` → ``refinement`` has its energy per iteration and ``metrics.json`` → ``refined`` its
-errors.
+errors; for frames without a calibrated vignette, ``vignette_estimated.png`` is the one the
+refinement estimated (pass it back with ``vignette=`` / ``ddso run --vignette`` to track under it).
 
 and on request a COLMAP model (``colmap=DIR``) and nerfstudio's ``transforms.json``
 (``nerfstudio=DIR``) with the keyframe images. Ctrl-C ends the run after the frame in progress
@@ -46,8 +47,9 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ddso.datasets.base import Dataset
-from ddso.errors import InvalidInput
+from ddso.errors import CalibrationError, InvalidInput
 from ddso.io import atomic_write, quaternion_from_rotation, save_ply, save_trajectory
+from ddso.photometric import PhotometricCalibration, read_vignette, save_vignette
 from ddso.tracker import Tracker, TrackResult
 from ddso.trajectory import Trajectory
 
@@ -145,6 +147,7 @@ def run_sequence(
     view: Any = None,
     loops: bool = False,
     refine: bool = False,
+    vignette: str | os.PathLike | np.ndarray | None = None,
 ) -> RunSummary:
     """Track ``dataset`` and (with ``out``) write the outputs listed in the module docstring.
 
@@ -170,7 +173,11 @@ def run_sequence(
         loops: loop closure (see :class:`ddso.Tracker`); the loops closed are listed in
             ``run.json`` → ``loops``.
         refine: after the run, the offline global refinement (:meth:`ddso.Tracker.refine`);
-            its outputs are written beside the online ones.
+            its outputs are written beside the online ones, and the vignetting it estimated
+            (frames without a calibrated one) as ``vignette_estimated.png``.
+        vignette: a vignette for the frames as tracked (an image of the camera's size, or a
+            PNG such as an earlier run's ``vignette_estimated.png``), used instead of the
+            dataset's, with the dataset's inverse response if it has one.
     """
     if format not in ("tum", "kitti"):
         raise InvalidInput(f"format must be 'tum' or 'kitti', got {format!r}")
@@ -186,6 +193,8 @@ def run_sequence(
         out_dir.mkdir(parents=True, exist_ok=True)
     calibration = getattr(dataset, "photometric", None) if photometric else None
     exposures = getattr(dataset, "exposures", None) if photometric else None
+    if vignette is not None:
+        calibration = _with_vignette(calibration, vignette, dataset.camera)
     tracker = Tracker(dataset.camera, prior=prior, settings=settings, photometric=calibration, mapping=mapping,
                       loop_closure=True if loops else None, refinement=True if refine else None)
     live = _LiveTrajectory(out_dir / "trajectory.txt") if out_dir is not None else None
@@ -336,6 +345,8 @@ def run_sequence(
                 save_trajectory(refined.trajectory, out_dir / "trajectory_refined.txt", format=format)
                 save_trajectory(refined.keyframes, out_dir / "keyframes_refined.txt", format="tum")
                 save_ply(str(out_dir / "points_refined.ply"), refined.point_cloud.points, intensities=refined.point_cloud.intensities)
+                if refined.vignette is not None:
+                    save_vignette(out_dir / "vignette_estimated.png", refined.vignette)
             write_json(out_dir / "run.json", run)
             if metrics is not None:
                 write_json(out_dir / "metrics.json", metrics)
@@ -395,6 +406,15 @@ class _KeyframeImages:
             while len(self._unsettled) > self.UNSETTLED:
                 old, _ = self._unsettled.popitem(last=False)
                 self.images.pop(old, None)
+
+
+def _with_vignette(calibration: Any, vignette: str | os.PathLike | np.ndarray, camera: Any) -> PhotometricCalibration:
+    """``calibration`` (or an identity response) with ``vignette`` for the tracked frames."""
+    v = np.asarray(vignette, dtype=np.float32) if isinstance(vignette, np.ndarray) else read_vignette(vignette)
+    if v.shape != (camera.height, camera.width):
+        raise CalibrationError(f"the vignette is {v.shape[1]}×{v.shape[0]} but the tracked frames are {camera.width}×{camera.height}")
+    response = calibration.inverse_response if calibration is not None else np.arange(256, dtype=np.float64)
+    return PhotometricCalibration(response, v)
 
 
 def _evaluate(trajectory: Trajectory, groundtruth: Trajectory, run: Mapping[str, Any]) -> dict[str, Any]:

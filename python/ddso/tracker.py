@@ -201,7 +201,8 @@ class RefinedMap:
     energy would rise is left as it was, counted in ``reverted_segments``).
     ``vignetting_at_corner``: without a calibrated vignette, the refinement estimates a radial
     one from the map and divides it out first; its attenuation at the farthest image corner
-    (e.g. 0.8), or None when the map showed none."""
+    (e.g. 0.8), or None when the map showed none; ``vignette`` the same as an image of the
+    camera's size (a calibration for a second run: ``Tracker(..., photometric=...)``)."""
 
     trajectory: Trajectory
     keyframes: Trajectory
@@ -217,6 +218,7 @@ class RefinedMap:
     reverted_segments: int
     seconds: float
     vignetting_at_corner: float | None = None
+    vignette: np.ndarray | None = None
 
 
 #: Below this brightest pixel (in 0..255 units) the first frames are taken as a units mistake.
@@ -565,6 +567,7 @@ class Tracker:
             reverted_segments=int(summary["reverted_segments"]),
             seconds=time.perf_counter() - start,
             vignetting_at_corner=None if summary["vignetting_at_corner"] is None else float(summary["vignetting_at_corner"]),
+            vignette=problem.vignette(),
         )
 
     def point_cloud(self, include_active: bool = True) -> PointCloud:

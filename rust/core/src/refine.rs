@@ -10,6 +10,10 @@
 //! refined trajectory stays in the online one's frame. Loop corrections are applied first
 //! (keyframe poses through their similarity, inverse depths divided by its scale).
 //!
+//! Frames without a calibrated vignette first get one estimated from the map and divided out
+//! of the keyframes' images ([`GlobalRefinement::new`], [`crate::photometric::vignetting`]):
+//! over a whole run the uncorrected fall-off is a systematic error the window never sees.
+//!
 //! Residual states are fixed once, at the start (an observation above its target's outlier
 //! threshold is left out), so the energy of every iteration is over the same residuals; a
 //! segment whose photometric energy would end higher than it started is left as it was.
@@ -113,6 +117,9 @@ pub struct FrameLink {
     pub relative: Se3,
 }
 
+/// Every frame of the run with its link to a keyframe (frames without one keep their pose).
+pub type RefinementFrames = Vec<(crate::odometry::TrajectoryEntry, Option<FrameLink>)>;
+
 /// One Levenberg-Marquardt iteration over every segment still moving.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RefinementIteration {
@@ -187,7 +194,7 @@ pub struct GlobalRefinement {
     camera: PinholeCamera,
     options: WindowOptions,
     segments: Vec<Segment>,
-    frames: Vec<(crate::odometry::TrajectoryEntry, Option<FrameLink>)>,
+    frames: RefinementFrames,
     iterations: usize,
     summary: Option<RefinementSummary>,
     vignetting: Option<VignettingEstimate>,
@@ -212,14 +219,14 @@ impl GlobalRefinement {
         options: &WindowOptions,
         keyframes: Vec<RefinementKeyframe>,
         points: Vec<RefinementPoint>,
-        frames: Vec<(crate::odometry::TrajectoryEntry, Option<FrameLink>)>,
+        frames: RefinementFrames,
         reassociation: &Reassociation,
         estimate_vignetting: bool,
     ) -> Result<Self> {
         let mut found: Option<VignettingEstimate> = None;
         if estimate_vignetting {
             for round in 0..VIGNETTING_ROUNDS {
-                let mut trial = Self::build(camera, options, keyframes.clone(), points.clone(), Vec::new(), reassociation, found)?;
+                let mut trial = Self::build(found, camera, options, keyframes.clone(), points.clone(), Vec::new(), reassociation)?;
                 if round > 0 {
                     for _ in 0..VIGNETTING_ROUND_ITERATIONS {
                         if trial.step()?.done {
@@ -243,18 +250,11 @@ impl GlobalRefinement {
                 }
             }
         }
-        Self::build(camera, options, keyframes, points, frames, reassociation, found)
+        Self::build(found, camera, options, keyframes, points, frames, reassociation)
     }
 
-    fn build(
-        camera: PinholeCamera,
-        options: &WindowOptions,
-        keyframes: Vec<RefinementKeyframe>,
-        points: Vec<RefinementPoint>,
-        frames: Vec<(crate::odometry::TrajectoryEntry, Option<FrameLink>)>,
-        reassociation: &Reassociation,
-        vignetting: Option<VignettingEstimate>,
-    ) -> Result<Self> {
+    /// The problem with `vignetting` (if any) divided out of the keyframes' images.
+    fn build(vignetting: Option<VignettingEstimate>, camera: PinholeCamera, options: &WindowOptions, keyframes: Vec<RefinementKeyframe>, points: Vec<RefinementPoint>, frames: RefinementFrames, reassociation: &Reassociation) -> Result<Self> {
         let mut options = options.clone();
         options.iterations = 1;
         options.solver = SolverChoice::Sparse;
@@ -442,6 +442,16 @@ impl GlobalRefinement {
             offset += w.keyframes.len();
         }
         (pairs, offset)
+    }
+
+    /// The camera of the problem.
+    pub fn camera(&self) -> &PinholeCamera {
+        &self.camera
+    }
+
+    /// The vignetting estimated and divided out of the keyframes' images, if any.
+    pub fn vignetting(&self) -> Option<&RadialVignetting> {
+        self.vignetting.as_ref().map(|v| &v.vignetting)
     }
 
     /// Keyframes and points in the problem.

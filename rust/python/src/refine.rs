@@ -3,8 +3,8 @@
 use std::sync::Mutex;
 
 use ddso_core::refine::GlobalRefinement;
-use numpy::ndarray::Array1;
-use numpy::IntoPyArray;
+use numpy::ndarray::{Array1, Array2};
+use numpy::{IntoPyArray, PyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -75,6 +75,17 @@ impl PyRefinement {
             d.set_item("reverted_segments", s.reverted_segments)?;
             d.set_item("vignetting_at_corner", s.vignetting_at_corner)?;
             Ok(d)
+        })
+    }
+
+    /// The vignetting estimated from the map and divided out of the keyframes' images, as a
+    /// float32 image of the camera's size (1 at the principal point), or None.
+    fn vignette<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyArray2<f32>>>> {
+        boundary(|| {
+            let found = self.with(py, |r| Ok(r.vignetting().map(|v| (v.image(r.camera().width, r.camera().height), r.camera().width, r.camera().height))))?;
+            found
+                .map(|(data, w, h)| Array2::from_shape_vec((h, w), data).map(|a| a.into_pyarray(py)).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string())))
+                .transpose()
         })
     }
 

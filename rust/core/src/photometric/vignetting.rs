@@ -98,6 +98,12 @@ impl RadialVignetting {
         self.log_coefficients
     }
 
+    /// The attenuation at every pixel of the camera's image (row-major): a vignette image, as a
+    /// photometric calibration takes it.
+    pub fn image(&self, width: usize, height: usize) -> Vec<f32> {
+        (0..width * height).map(|i| self.at((i % width) as f64, (i / width) as f64) as f32).collect()
+    }
+
     /// Divide the vignetting out of a `width × height` image in place.
     pub fn remove(&self, width: usize, height: usize, intensity: &mut [f32]) {
         debug_assert_eq!(intensity.len(), width * height);
@@ -351,6 +357,8 @@ mod tests {
         let mut image: Vec<f32> = (0..32 * 24).map(|i| (100.0 * v.at((i % 32) as f64, (i / 32) as f64)) as f32).collect();
         v.remove(32, 24, &mut image);
         assert!(image.iter().all(|&x| (x - 100.0).abs() < 1e-3));
+        let map = v.image(32, 24);
+        assert!((map[0] as f64 - v.at(0.0, 0.0)).abs() < 1e-6 && (map[32 * 24 - 1] as f64 - v.at(31.0, 23.0)).abs() < 1e-6);
         assert!((v.at_corner() - (-0.25f64).exp()).abs() < 1e-12);
     }
 }
