@@ -308,6 +308,7 @@ def _entry_points() -> dict[str, object]:
         "Refinement.trajectory": lambda: refinement.trajectory(),
         "Refinement.keyframes": lambda: refinement.keyframes(),
         "Refinement.point_cloud": lambda: refinement.point_cloud(),
+        "Refinement.vignette": lambda: refinement.vignette(),
         "Refinement.finish": lambda: refinement.finish(),
         **{name: (lambda f=getattr(core, name), v=v: f(v)) for name, v in {
             "so3_exp": np.zeros(3), "so3_log": np.eye(3), "se3_exp": np.zeros(6), "se3_log": eye, "se3_adjoint": eye,
