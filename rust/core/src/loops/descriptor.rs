@@ -4,9 +4,9 @@
 //! The points are the ones DSO selected and the window triangulated (each has an inverse
 //! depth), so a matched pair of keyframes gives 3D–3D correspondences directly. Each bit compares
 //! the 5×5 box sums of two offsets inside a 31×31 patch, turned by the patch's orientation (the
-//! intensity centroid, ORB §3.2) so that the descriptor survives camera roll. Box sums (from a
-//! box-filtered copy of the image) instead of single pixels make the tests robust to noise, as BRIEF's smoothing
-//! does.
+//! intensity centroid, ORB §3.2) so that the descriptor survives camera roll. Box sums (from the
+//! patch's separable box filter) instead of single pixels make the tests robust to noise, as BRIEF's
+//! smoothing does.
 
 use crate::image::ImageLevel;
 
@@ -52,9 +52,14 @@ unsafe fn nearest_popcnt(d: &[u64; 4], to: &[[u64; 4]]) -> (usize, u32, u32) {
 
 #[inline(always)]
 fn nearest_portable(d: &[u64; 4], to: &[[u64; 4]]) -> (usize, u32, u32) {
+    two_nearest(to.iter().map(|f| hamming(d, f)))
+}
+
+/// The nearest and second-nearest of `distances`, with the nearest's index (the first of equals).
+#[inline(always)]
+fn two_nearest(distances: impl Iterator<Item = u32>) -> (usize, u32, u32) {
     let (mut b1, mut d1, mut d2) = (usize::MAX, u32::MAX, u32::MAX);
-    for (j, f) in to.iter().enumerate() {
-        let dist = hamming(d, f);
+    for (j, dist) in distances.enumerate() {
         if dist < d2 {
             if dist < d1 {
                 d2 = d1;
@@ -66,6 +71,80 @@ fn nearest_portable(d: &[u64; 4], to: &[[u64; 4]]) -> (usize, u32, u32) {
         }
     }
     (b1, d1, d2)
+}
+
+/// A keyframe's descriptors laid out for matching scans: as they are, and word by word
+/// (structure of arrays, padded to a multiple of eight) where the CPU counts bits in AVX-512
+/// vectors, which then gives eight distances per step instead of one.
+pub struct DescriptorSet {
+    rows: Vec<[u64; 4]>,
+    columns: Option<[Vec<u64>; 4]>,
+}
+
+impl DescriptorSet {
+    pub fn new(rows: Vec<[u64; 4]>) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        let columns = has_vector_popcount().then(|| {
+            let padded = rows.len().div_ceil(8) * 8;
+            std::array::from_fn(|w| {
+                let mut column: Vec<u64> = rows.iter().map(|r| r[w]).collect();
+                column.resize(padded, 0);
+                column
+            })
+        });
+        #[cfg(not(target_arch = "x86_64"))]
+        let columns = None;
+        DescriptorSet { rows, columns }
+    }
+
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    pub fn row(&self, i: usize) -> &[u64; 4] {
+        &self.rows[i]
+    }
+
+    /// As [`nearest`] over this set; `scratch` holds the distances between calls.
+    pub fn nearest(&self, d: &[u64; 4], scratch: &mut Vec<u32>) -> (usize, u32, u32) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(columns) = &self.columns {
+            scratch.resize(columns[0].len(), 0);
+            // SAFETY: the columns exist only where the CPU has the features.
+            unsafe { distances_avx512(d, columns, scratch) };
+            return two_nearest(scratch[..self.rows.len()].iter().copied());
+        }
+        nearest(d, &self.rows)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_vector_popcount() -> bool {
+    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVAILABLE.get_or_init(|| std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vpopcntdq"))
+}
+
+/// Hamming distances of `d` to eight descriptors at a time (`columns` padded to a multiple of
+/// eight, `out` as long).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vpopcntdq")]
+unsafe fn distances_avx512(d: &[u64; 4], columns: &[Vec<u64>; 4], out: &mut [u32]) {
+    use std::arch::x86_64::*;
+    let query: [__m512i; 4] = std::array::from_fn(|w| _mm512_set1_epi64(d[w] as i64));
+    for (j, chunk) in out.chunks_exact_mut(8).enumerate() {
+        let mut sum = _mm512_setzero_si512();
+        for (column, q) in columns.iter().zip(&query) {
+            // SAFETY: every column holds `out.len()` words.
+            let words = unsafe { _mm512_loadu_si512(column.as_ptr().add(8 * j) as *const _) };
+            sum = _mm512_add_epi64(sum, _mm512_popcnt_epi64(_mm512_xor_si512(words, *q)));
+        }
+        // SAFETY: the chunk holds eight u32.
+        unsafe { _mm256_storeu_si256(chunk.as_mut_ptr() as *mut __m256i, _mm512_cvtepi64_epi32(sum)) };
+    }
 }
 
 /// Radius of the orientation disc and margin a point needs from the border.
@@ -100,80 +179,91 @@ fn test_pairs() -> &'static [[f64; 4]; 256] {
     })
 }
 
-/// What describing a keyframe's points reads, computed once per keyframe: its intensities
-/// averaged over 5×5 boxes (separable running sums), so that each test of a descriptor reads two
-/// values, and per row the prefix sums of `I` and `x·I`, so that a row of the orientation's disc
-/// costs two differences instead of a pass over its pixels.
-pub struct BoxFiltered {
-    width: usize,
-    height: usize,
-    values: Vec<f32>,
-    /// `(width + 1)` entries per row: `Σ_{x' < x} I(x', y)` and `Σ_{x' < x} x'·I(x', y)`.
-    row_sums: Vec<f64>,
-    row_moments: Vec<f64>,
+/// Side of the square patch a descriptor reads.
+const PATCH_SIDE: usize = 2 * PATCH_RADIUS as usize + 1;
+/// Side of the patch's grid of 5×5 box sums (the boxes that fit inside it).
+const BOXED_SIDE: usize = PATCH_SIDE - 2 * BOX_RADIUS as usize;
+
+/// ORB's circular patch: 1 inside the orientation's disc, 0 outside.
+fn disc_mask() -> &'static [[f32; PATCH_SIDE]; PATCH_SIDE] {
+    static MASK: std::sync::OnceLock<[[f32; PATCH_SIDE]; PATCH_SIDE]> = std::sync::OnceLock::new();
+    MASK.get_or_init(|| {
+        let mut mask = [[0.0f32; PATCH_SIDE]; PATCH_SIDE];
+        for (r, row) in mask.iter_mut().enumerate() {
+            let dy = r as i64 - PATCH_RADIUS;
+            let span = ((PATCH_RADIUS * PATCH_RADIUS - dy * dy) as f64).sqrt() as i64;
+            for (c, m) in row.iter_mut().enumerate() {
+                *m = ((c as i64 - PATCH_RADIUS).abs() <= span) as u8 as f32;
+            }
+        }
+        mask
+    })
 }
 
-impl BoxFiltered {
-    pub fn new(level: &ImageLevel) -> Self {
-        let (w, h) = (level.width, level.height);
-        let r = BOX_RADIUS as usize;
-        // Rows first, then columns; border pixels (never read by a descriptor) are left 0.
-        let mut rows = vec![0.0f32; w * h];
-        for y in 0..h {
-            let line = &level.data[y * w..(y + 1) * w];
-            if w <= 2 * r {
-                continue;
-            }
-            let mut acc: f32 = line[..2 * r + 1].iter().map(|p| p[0]).sum();
-            rows[y * w + r] = acc;
-            for x in r + 1..w - r {
-                acc += line[x + r][0] - line[x - r - 1][0];
-                rows[y * w + x] = acc;
+/// The patch about one pixel as a descriptor reads it: every 5×5 box sum that fits inside it
+/// (separable: five-pixel row sums, then five of those down each column) and the intensity
+/// centroid's moments over the disc. Per point instead of per image: a keyframe's few hundred
+/// patches are fewer pixels than its whole image, every pass is over independent lanes (no
+/// running sum whose additions wait on each other), and a few kilobytes on the stack instead of
+/// image-sized tables leave the mapping thread's data in the caches.
+struct Patch {
+    boxes: [[f32; BOXED_SIDE]; BOXED_SIDE],
+    m10: f32,
+    m01: f32,
+}
+
+impl Patch {
+    /// The patch centred on `(x, y)`, which must be at least `PATCH_RADIUS` from the border.
+    #[inline(always)]
+    fn new(level: &ImageLevel, x: i64, y: i64) -> Self {
+        let mut pixels = [[0.0f32; PATCH_SIDE]; PATCH_SIDE];
+        for (r, row) in pixels.iter_mut().enumerate() {
+            let start = (y + r as i64 - PATCH_RADIUS) as usize * level.width + (x - PATCH_RADIUS) as usize;
+            for (out, p) in row.iter_mut().zip(&level.data[start..start + PATCH_SIDE]) {
+                *out = p[0];
             }
         }
-        // Columns as running sums of whole rows (row-major, cache friendly).
-        let mut values = vec![0.0f32; w * h];
-        if h > 2 * r {
-            let mut acc = vec![0.0f32; w];
-            for y in 0..=2 * r {
-                for (a, v) in acc.iter_mut().zip(&rows[y * w..(y + 1) * w]) {
-                    *a += v;
+        let (mut m10, mut m01) = (0.0f32, 0.0f32);
+        for (r, (row, mask)) in pixels.iter().zip(disc_mask()).enumerate() {
+            let (mut sum, mut moment) = (0.0f32, 0.0f32);
+            for (c, (p, m)) in row.iter().zip(mask).enumerate() {
+                sum += m * p;
+                moment += m * p * (c as f32 - PATCH_RADIUS as f32);
+            }
+            m10 += moment;
+            m01 += (r as f32 - PATCH_RADIUS as f32) * sum;
+        }
+        let width = 2 * BOX_RADIUS as usize + 1;
+        let mut row_sums = [[0.0f32; BOXED_SIDE]; PATCH_SIDE];
+        for (sums, row) in row_sums.iter_mut().zip(&pixels) {
+            for k in 0..width {
+                for (s, p) in sums.iter_mut().zip(&row[k..]) {
+                    *s += p;
                 }
             }
-            values[r * w..(r + 1) * w].copy_from_slice(&acc);
-            for y in r + 1..h - r {
-                let (add, sub) = (&rows[(y + r) * w..(y + r + 1) * w], &rows[(y - r - 1) * w..(y - r) * w]);
-                for ((a, p), m) in acc.iter_mut().zip(add).zip(sub) {
-                    *a += p - m;
+        }
+        let mut boxes = [[0.0f32; BOXED_SIDE]; BOXED_SIDE];
+        for (r, out) in boxes.iter_mut().enumerate() {
+            for sums in &row_sums[r..r + width] {
+                for (o, s) in out.iter_mut().zip(sums) {
+                    *o += s;
                 }
-                values[y * w..(y + 1) * w].copy_from_slice(&acc);
             }
         }
-        let mut row_sums = vec![0.0f64; (w + 1) * h];
-        let mut row_moments = vec![0.0f64; (w + 1) * h];
-        for y in 0..h {
-            let (mut sum, mut moment) = (0.0f64, 0.0f64);
-            for (x, p) in level.data[y * w..(y + 1) * w].iter().enumerate() {
-                let i = p[0] as f64;
-                sum += i;
-                moment += x as f64 * i;
-                row_sums[y * (w + 1) + x + 1] = sum;
-                row_moments[y * (w + 1) + x + 1] = moment;
+        Patch { boxes, m10, m01 }
+    }
+
+    /// The tests of one orientation bin (`turned_tests`) as 256 bits.
+    #[inline(always)]
+    fn bits(&self, tests: &[[u16; 2]; 256]) -> [u64; 4] {
+        let boxes = self.boxes.as_flattened();
+        let mut bits = [0u64; 4];
+        for (word, tests) in bits.iter_mut().zip(tests.chunks_exact(64)) {
+            for (k, &[a, b]) in tests.iter().enumerate() {
+                *word |= ((boxes[a as usize] < boxes[b as usize]) as u64) << k;
             }
         }
-        BoxFiltered { width: w, height: h, values, row_sums, row_moments }
-    }
-
-    /// `Σ I` and `Σ (x' − x)·I` over the pixels `x − span ..= x + span` of row `y`.
-    fn row_span(&self, x: i64, y: i64, span: i64) -> (f64, f64) {
-        let row = y as usize * (self.width + 1);
-        let (a, b) = (row + (x - span) as usize, row + (x + span + 1) as usize);
-        let sum = self.row_sums[b] - self.row_sums[a];
-        (sum, self.row_moments[b] - self.row_moments[a] - x as f64 * sum)
-    }
-
-    fn at(&self, x: i64, y: i64) -> f32 {
-        self.values[y as usize * self.width + x as usize]
+        bits
     }
 }
 
@@ -186,18 +276,25 @@ pub fn describable(u: f64, v: f64, width: usize, height: usize) -> bool {
 /// Orientation bins of the precomputed turned test patterns (12° each, as ORB's).
 const ANGLE_BINS: usize = 30;
 
-/// The test pairs turned to each orientation bin, as integer offsets.
-fn turned_pairs() -> &'static Vec<[[i32; 4]; 256]> {
-    static TURNED: std::sync::OnceLock<Vec<[[i32; 4]; 256]>> = std::sync::OnceLock::new();
+/// The test pairs turned to each orientation bin, as indices of the two boxes in a patch's
+/// (row-major) grid of box sums.
+fn turned_tests() -> &'static Vec<[[u16; 2]; 256]> {
+    static TURNED: std::sync::OnceLock<Vec<[[u16; 2]; 256]>> = std::sync::OnceLock::new();
     TURNED.get_or_init(|| {
         (0..ANGLE_BINS)
             .map(|bin| {
                 let (s, c) = (2.0 * std::f64::consts::PI * bin as f64 / ANGLE_BINS as f64).sin_cos();
-                let turn = |dx: f64, dy: f64| [(c * dx - s * dy).round() as i32, (s * dx + c * dy).round() as i32];
-                let mut out = [[0i32; 4]; 256];
+                // The box centred at the turned offset: inside the grid, since offsets lie within
+                // TEST_RADIUS and boxes within BOX_RADIUS of them.
+                let centre = (PATCH_RADIUS - BOX_RADIUS) as f64;
+                let index = |dx: f64, dy: f64| {
+                    let (col, row) = ((centre + c * dx - s * dy).round(), (centre + s * dx + c * dy).round());
+                    assert!((0.0..BOXED_SIDE as f64).contains(&col) && (0.0..BOXED_SIDE as f64).contains(&row));
+                    (row as usize * BOXED_SIDE + col as usize) as u16
+                };
+                let mut out = [[0u16; 2]; 256];
                 for (o, p) in out.iter_mut().zip(test_pairs().iter()) {
-                    let (a, b) = (turn(p[0], p[1]), turn(p[2], p[3]));
-                    *o = [a[0], a[1], b[0], b[1]];
+                    *o = [index(p[0], p[1]), index(p[2], p[3])];
                 }
                 out
             })
@@ -206,32 +303,24 @@ fn turned_pairs() -> &'static Vec<[[i32; 4]; 256]> {
 }
 
 /// The oriented descriptor at pixel `(u, v)`, or `None` too near the border or on a flat patch.
-pub fn describe(level: &ImageLevel, boxes: &BoxFiltered, u: f64, v: f64) -> Option<Descriptor> {
+pub fn describe(level: &ImageLevel, u: f64, v: f64) -> Option<Descriptor> {
     if !describable(u, v, level.width, level.height) {
         return None;
     }
     let (x, y) = (u.round() as i64, v.round() as i64);
-    // Orientation: the intensity centroid over the disc, row by row from the prefix sums.
-    debug_assert!(boxes.width == level.width && boxes.height == level.height);
-    let (mut m10, mut m01) = (0.0f64, 0.0f64);
-    for dy in -PATCH_RADIUS..=PATCH_RADIUS {
-        let span = ((PATCH_RADIUS * PATCH_RADIUS - dy * dy) as f64).sqrt() as i64;
-        let (sum, moment) = boxes.row_span(x, y + dy, span);
-        m10 += moment;
-        m01 += dy as f64 * sum;
-    }
-    if m10 == 0.0 && m01 == 0.0 {
+    crate::wide!(describe_at(level, x, y))
+}
+
+#[inline(always)]
+fn describe_at(level: &ImageLevel, x: i64, y: i64) -> Option<Descriptor> {
+    let patch = Patch::new(level, x, y);
+    // Orientation: the intensity centroid over the disc (ORB §3.2).
+    if patch.m10 == 0.0 && patch.m01 == 0.0 {
         return None;
     }
-    let angle = m01.atan2(m10).rem_euclid(2.0 * std::f64::consts::PI);
+    let angle = (patch.m01 as f64).atan2(patch.m10 as f64).rem_euclid(2.0 * std::f64::consts::PI);
     let bin = ((angle / (2.0 * std::f64::consts::PI) * ANGLE_BINS as f64).round() as usize) % ANGLE_BINS;
-    let mut bits = [0u64; 4];
-    for (k, p) in turned_pairs()[bin].iter().enumerate() {
-        if boxes.at(x + p[0] as i64, y + p[1] as i64) < boxes.at(x + p[2] as i64, y + p[3] as i64) {
-            bits[k / 64] |= 1 << (k % 64);
-        }
-    }
-    Some(Descriptor(bits))
+    Some(Descriptor(patch.bits(&turned_tests()[bin])))
 }
 
 #[cfg(test)]
@@ -259,23 +348,38 @@ mod tests {
     }
 
     #[test]
+    fn the_matching_scan_finds_the_same_neighbours_as_the_plain_one() {
+        let mut rng = crate::testing::TestRng::new(11);
+        let mut word = || (0..4).fold(0u64, |w, _| (w << 16) | rng.range(0.0, 65536.0) as u64);
+        for n in [1usize, 7, 8, 9, 100] {
+            let rows: Vec<[u64; 4]> = (0..n).map(|_| [word(), word(), word(), word()]).collect();
+            let set = DescriptorSet::new(rows.clone());
+            let mut scratch = Vec::new();
+            for q in 0..20 {
+                // Near copies of members (ties and close seconds) and random queries.
+                let d = if q % 2 == 0 { let mut d = rows[q % n]; d[q % 4] ^= 1 << q; d } else { [word(), word(), word(), word()] };
+                assert_eq!(set.nearest(&d, &mut scratch), nearest_portable(&d, &rows));
+            }
+        }
+    }
+
+    #[test]
     fn descriptors_match_under_rotation_and_differ_between_places() {
         let (w, h) = (200, 160);
         let a = textured(w, h, 0.0);
         let b = textured(w, h, 0.5);
-        let (ia, ib) = (BoxFiltered::new(&a), BoxFiltered::new(&b));
-        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+                let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
         let mut same = Vec::new();
         let mut other = Vec::new();
         for &(dx, dy) in &[(10.0, 5.0), (-20.0, 12.0), (25.0, -15.0), (0.0, 30.0), (-30.0, -20.0)] {
-            let da = describe(&a, &ia, cx + dx, cy + dy).unwrap();
+            let da = describe(&a, cx + dx, cy + dy).unwrap();
             // The same scene point in the turned image (rotated by −0.5 about the centre).
             let (s, c) = (0.5f64).sin_cos();
             let (ub, vb) = (cx + c * dx - s * dy, cy + s * dx + c * dy);
-            let db = describe(&b, &ib, ub, vb).unwrap();
+            let db = describe(&b, ub, vb).unwrap();
             same.push(da.distance(&db));
             // A point 45 px away: a different patch of the texture.
-            let dz = describe(&a, &ia, cx + dx + if dx > 0.0 { -45.0 } else { 45.0 }, cy + dy).unwrap();
+            let dz = describe(&a, cx + dx + if dx > 0.0 { -45.0 } else { 45.0 }, cy + dy).unwrap();
             other.push(da.distance(&dz));
         }
         let worst_same = *same.iter().max().unwrap();
@@ -285,6 +389,6 @@ mod tests {
         // as the same point turned.
         let mean_other = other.iter().sum::<u32>() as f64 / other.len() as f64;
         assert!(mean_other > 100.0 && best_other > worst_same + 20, "different points: {other:?} (same: {same:?})");
-        assert!(describe(&a, &ia, 3.0, 50.0).is_none());
+        assert!(describe(&a, 3.0, 50.0).is_none());
     }
 }

@@ -9,7 +9,7 @@
 
 use std::collections::HashMap;
 
-use super::descriptor::{describe, BoxFiltered, Descriptor};
+use super::descriptor::{describe, Descriptor};
 use crate::camera::PinholeCamera;
 use crate::image::{ImageLevel, Pyramid};
 
@@ -73,7 +73,6 @@ impl Place {
     /// Describe keyframe `keyframe`'s points (level-0 pixel, inverse depth) on its pyramid.
     pub fn new(keyframe: usize, segment: usize, pyramid: &Pyramid, points: &[([f64; 2], f64)]) -> Self {
         let level0 = pyramid.level(0);
-        let boxes = BoxFiltered::new(level0);
         // In row order: neighbouring points then read the same image rows (from cache).
         let mut order: Vec<&([f64; 2], f64)> = points.iter().collect();
         order.sort_by(|a, b| a.0[1].total_cmp(&b.0[1]).then(a.0[0].total_cmp(&b.0[0])));
@@ -81,14 +80,15 @@ impl Place {
             .into_iter()
             .filter(|(_, idepth)| *idepth > 0.0 && idepth.is_finite())
             .filter_map(|&(pixel, idepth)| {
-                describe(level0, &boxes, pixel[0], pixel[1]).map(|descriptor| PlaceFeature { pixel, idepth, descriptor })
+                describe(level0, pixel[0], pixel[1]).map(|descriptor| PlaceFeature { pixel, idepth, descriptor })
             })
             .collect();
         let mut words: Vec<u32> = features.iter().flat_map(|f| words_of(&f.descriptor)).collect();
         words.sort_unstable();
         words.dedup();
         let coarse: &ImageLevel = if pyramid.len() > 1 { pyramid.level(1) } else { level0 };
-        let image = coarse.data.iter().map(|p| p[0].round().clamp(0.0, 255.0) as u8).collect();
+        // Rounded by adding one half (no libm call on the baseline target; the same for non-negatives).
+        let image = coarse.data.iter().map(|p| (p[0].clamp(0.0, 255.0) + 0.5) as u8).collect();
         Place { keyframe, segment, features, width: coarse.width, height: coarse.height, image, words }
     }
 

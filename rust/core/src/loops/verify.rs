@@ -20,6 +20,7 @@ use nalgebra::{Matrix3, Vector3};
 
 use super::align::align;
 use super::place::Place;
+use super::descriptor::DescriptorSet;
 use crate::camera::PinholeCamera;
 use crate::geometry::{Matrix7, Sim3, So3, Vector7};
 
@@ -94,20 +95,20 @@ pub enum Refusal {
 
 /// Mutual nearest-neighbour matches `(query feature, candidate feature)` passing the ratio test.
 pub fn match_features(query: &Place, candidate: &Place, options: &VerifyOptions) -> Vec<(usize, usize)> {
-    // Contiguous copies: the scans below are the loop closer's hottest loop.
-    let qd: Vec<[u64; 4]> = query.features.iter().map(|f| f.descriptor.0).collect();
-    let cd: Vec<[u64; 4]> = candidate.features.iter().map(|f| f.descriptor.0).collect();
-    let best = |d: &[u64; 4], to: &[[u64; 4]]| super::descriptor::nearest(d, to);
+    // Laid out for the scans below: the loop closer's hottest loop.
+    let qd = DescriptorSet::new(query.features.iter().map(|f| f.descriptor.0).collect());
+    let cd = DescriptorSet::new(candidate.features.iter().map(|f| f.descriptor.0).collect());
     let mut out = Vec::new();
     if cd.is_empty() {
         return out;
     }
-    for (i, d) in qd.iter().enumerate() {
-        let (j, d1, d2) = best(d, &cd);
+    let mut scratch = Vec::new();
+    for i in 0..qd.len() {
+        let (j, d1, d2) = cd.nearest(qd.row(i), &mut scratch);
         if d1 > options.max_distance || (d1 as f64) > options.ratio * d2 as f64 {
             continue;
         }
-        if best(&cd[j], &qd).0 == i {
+        if qd.nearest(cd.row(j), &mut scratch).0 == i {
             out.push((i, j));
         }
     }
