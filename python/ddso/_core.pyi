@@ -300,8 +300,9 @@ class Settings:
     keep_keyframe_images: bool
     """Keep each keyframe's level-0 image (2 bytes per pixel) for the offline global refinement."""
     refinement_reassociation_span: int
-    refinement_vignetting: bool
     """The refinement offers each point the keyframes within this many of its host as new observations (0: off)."""
+    refinement_vignetting: bool
+    """Without a calibrated vignette, the refinement first estimates a radial one from the map and divides it out."""
     threads: int
     """Worker threads for residual and Hessian accumulation (0 = one per core)."""
     concurrent_mapping: bool

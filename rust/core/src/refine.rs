@@ -426,15 +426,14 @@ impl GlobalRefinement {
                     let target = &w.keyframes[ti];
                     let Some(x) = camera.project(&target.pose.transform(&in_world)) else { continue };
                     let level = target.pyramid.level(0);
-                    let samples: Option<Vec<f64>> = offsets.iter().map(|o| level.sample_intensity(x.x + o[0], x.y + o[1])).collect();
-                    let Some(samples) = samples else { continue };
+                    let Some(target_sum) = offsets.iter().map(|o| level.sample_intensity(x.x + o[0], x.y + o[1])).sum::<Option<f64>>() else { continue };
                     pairs.push(BrightnessPair {
                         host: offset + hi,
                         target: offset + ti,
                         host_pixel: [patch.u, patch.v],
                         target_pixel: [x.x, x.y],
                         host_intensity,
-                        target_intensity: samples.iter().sum::<f64>() / samples.len() as f64,
+                        target_intensity: target_sum / offsets.len() as f64,
                         point,
                     });
                 }

@@ -26,9 +26,10 @@ use nalgebra::{Matrix2x3, SMatrix, Vector3};
 use super::place::Place;
 use crate::camera::PinholeCamera;
 use crate::geometry::{hat, Matrix7, Sim3, Vector7};
+use crate::residual::Huber;
 
 /// Huber threshold of a residual, in grey levels (DSO's).
-const HUBER: f64 = 9.0;
+const HUBER: Huber = Huber(9.0);
 
 /// A place's stored image at one resolution: intensities and bilinear sampling in level-0 pixels.
 struct AlignLevel {
@@ -139,22 +140,13 @@ impl Carried<'_> {
     }
 }
 
-fn huber_weight(r: f64) -> f64 {
-    if r.abs() <= HUBER { 1.0 } else { HUBER / r.abs() }
-}
-
-fn huber_cost(r: f64) -> f64 {
-    let a = r.abs();
-    if a <= HUBER { 0.5 * a * a } else { HUBER * (a - 0.5 * HUBER) }
-}
-
 /// Weighted least-squares affine brightness `target ≈ a·reference + b` (two Huber rounds).
 fn fit_affine(pairs: &[(f64, f64)]) -> (f64, f64) {
     let mut ab = (1.0, 0.0);
     for _ in 0..3 {
         let (mut sw, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
         for &(reference, target) in pairs {
-            let w = huber_weight(target - ab.0 * reference - ab.1);
+            let w = HUBER.weight(target - ab.0 * reference - ab.1);
             sw += w;
             sx += w * reference;
             sy += w * target;
@@ -202,8 +194,8 @@ fn evaluate(sets: &[Carried; 2], s_qc: &Sim3, camera: &PinholeCamera, jacobians:
         let (a, b) = fit_affine(&pairs);
         for &(target, reference, j) in &rows {
             let r = target - (a * reference + b);
-            let w = huber_weight(r);
-            eval.cost += huber_cost(r);
+            let w = HUBER.weight(r);
+            eval.cost += HUBER.cost(r);
             eval.count += 1;
             eval.weighted_square += w * r * r;
             if jacobians {

@@ -76,6 +76,7 @@ fn two_nearest(distances: impl Iterator<Item = u32>) -> (usize, u32, u32) {
 /// A keyframe's descriptors laid out for matching scans: as they are, and word by word
 /// (structure of arrays, padded to a multiple of eight) where the CPU counts bits in AVX-512
 /// vectors, which then gives eight distances per step instead of one.
+#[derive(Debug, Clone)]
 pub struct DescriptorSet {
     rows: Vec<[u64; 4]>,
     columns: Option<[Vec<u64>; 4]>,
@@ -368,7 +369,7 @@ mod tests {
         let (w, h) = (200, 160);
         let a = textured(w, h, 0.0);
         let b = textured(w, h, 0.5);
-                let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
         let mut same = Vec::new();
         let mut other = Vec::new();
         for &(dx, dy) in &[(10.0, 5.0), (-20.0, 12.0), (25.0, -15.0), (0.0, 30.0), (-30.0, -20.0)] {

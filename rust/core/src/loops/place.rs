@@ -9,7 +9,7 @@
 
 use std::collections::HashMap;
 
-use super::descriptor::{describe, Descriptor};
+use super::descriptor::{describe, Descriptor, DescriptorSet};
 use crate::camera::PinholeCamera;
 use crate::image::{ImageLevel, Pyramid};
 
@@ -62,6 +62,8 @@ pub struct Place {
     pub keyframe: usize,
     pub segment: usize,
     pub features: Vec<PlaceFeature>,
+    /// The features' descriptors laid out for the matching scans, built once per keyframe.
+    pub descriptors: DescriptorSet,
     /// The keyframe's image at pyramid level 1, 8-bit, for the photometric check.
     pub width: usize,
     pub height: usize,
@@ -89,7 +91,8 @@ impl Place {
         let coarse: &ImageLevel = if pyramid.len() > 1 { pyramid.level(1) } else { level0 };
         // Rounded by adding one half (no libm call on the baseline target; the same for non-negatives).
         let image = coarse.data.iter().map(|p| (p[0].clamp(0.0, 255.0) + 0.5) as u8).collect();
-        Place { keyframe, segment, features, width: coarse.width, height: coarse.height, image, words }
+        let descriptors = DescriptorSet::new(features.iter().map(|f| f.descriptor.0).collect());
+        Place { keyframe, segment, features, descriptors, width: coarse.width, height: coarse.height, image, words }
     }
 
     /// Bilinear intensity of the stored level-1 image at level-0 pixel `(u, v)`.

@@ -20,7 +20,6 @@ use nalgebra::{Matrix3, Vector3};
 
 use super::align::align;
 use super::place::Place;
-use super::descriptor::DescriptorSet;
 use crate::camera::PinholeCamera;
 use crate::geometry::{Matrix7, Sim3, So3, Vector7};
 
@@ -95,9 +94,8 @@ pub enum Refusal {
 
 /// Mutual nearest-neighbour matches `(query feature, candidate feature)` passing the ratio test.
 pub fn match_features(query: &Place, candidate: &Place, options: &VerifyOptions) -> Vec<(usize, usize)> {
-    // Laid out for the scans below: the loop closer's hottest loop.
-    let qd = DescriptorSet::new(query.features.iter().map(|f| f.descriptor.0).collect());
-    let cd = DescriptorSet::new(candidate.features.iter().map(|f| f.descriptor.0).collect());
+    // The scans below are the loop closer's hottest loop.
+    let (qd, cd) = (&query.descriptors, &candidate.descriptors);
     let mut out = Vec::new();
     if cd.is_empty() {
         return out;

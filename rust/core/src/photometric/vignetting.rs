@@ -30,6 +30,7 @@ use faer::sparse::{SparseColMat, Triplet};
 use faer::{Mat, Side};
 
 use crate::camera::PinholeCamera;
+use crate::residual::Huber;
 
 /// One point's brightness in its host keyframe and in another keyframe that observes it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -149,7 +150,7 @@ pub const MIN_HELD_OUT_GAIN: f64 = 0.01;
 /// is dominated by noise or clipping.
 const USABLE_INTENSITY: (f64, f64) = (4.0, 250.0);
 /// Huber threshold on the log-brightness residual (about 5 % in brightness).
-const HUBER: f64 = 0.05;
+const HUBER: Huber = Huber(0.05);
 const REWEIGHTINGS: usize = 6;
 /// Attenuations a lens plausibly has anywhere in the image.
 const PLAUSIBLE: (f64, f64) = (0.25, 1.25);
@@ -177,16 +178,6 @@ impl Fit {
     }
 }
 
-fn huber_weight(r: f64) -> f64 {
-    let a = r.abs();
-    if a <= HUBER { 1.0 } else { HUBER / a }
-}
-
-fn huber_cost(r: f64) -> f64 {
-    let a = r.abs();
-    if a <= HUBER { 0.5 * r * r } else { HUBER * (a - 0.5 * HUBER) }
-}
-
 /// Iteratively reweighted least squares over the equations `use_it` selects; without
 /// `vignetting` only the exposures are fitted.
 fn fit(equations: &[Equation], use_it: impl Fn(&Equation) -> bool, keyframes: usize, vignetting: bool) -> Option<Fit> {
@@ -202,7 +193,7 @@ fn fit(equations: &[Equation], use_it: impl Fn(&Equation) -> bool, keyframes: us
         let mut coefficients = [[0.0; 3]; 3];
         let mut g = vec![0.0; n];
         for e in equations.iter().filter(|e| use_it(e)) {
-            let wt = huber_weight(current.residual(e));
+            let wt = HUBER.weight(current.residual(e));
             let basis = if vignetting { e.basis } else { [0.0; 3] };
             diag[e.target] += wt;
             diag[e.host] += wt;
@@ -270,7 +261,7 @@ pub fn estimate(camera: &PinholeCamera, pairs: &[BrightnessPair], keyframes: usi
     let test = |e: &Equation| e.point % 2 == 1;
     let without = fit(&equations, train, keyframes, false).ok_or(NoVignetting::Singular)?;
     let with = fit(&equations, train, keyframes, true).ok_or(NoVignetting::Singular)?;
-    let held_out = |f: &Fit| equations.iter().filter(|e| test(e)).map(|e| huber_cost(f.residual(e))).sum::<f64>();
+    let held_out = |f: &Fit| equations.iter().filter(|e| test(e)).map(|e| HUBER.cost(f.residual(e))).sum::<f64>();
     let (cost_without, cost_with) = (held_out(&without), held_out(&with));
     let change = if cost_without > 0.0 { cost_with / cost_without - 1.0 } else { 0.0 };
     if !(change <= -MIN_HELD_OUT_GAIN) {

@@ -109,6 +109,26 @@ impl BrightnessTransfer {
     }
 }
 
+/// Huber's norm with threshold `k`, for fits of their own (loop alignment, vignetting): the
+/// iteratively reweighted least-squares weight `min(1, k/|r|)` and the cost `r²/2` inside `k`,
+/// `k(|r| − k/2)` outside.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Huber(pub f64);
+
+impl Huber {
+    #[inline]
+    pub fn weight(&self, r: f64) -> f64 {
+        let a = r.abs();
+        if a <= self.0 { 1.0 } else { self.0 / a }
+    }
+
+    #[inline]
+    pub fn cost(&self, r: f64) -> f64 {
+        let a = r.abs();
+        if a <= self.0 { 0.5 * a * a } else { self.0 * (a - 0.5 * self.0) }
+    }
+}
+
 /// The robust cost of DSO: Huber norm (×2, so that it is r² inside the threshold) times the
 /// gradient weight.
 #[derive(Debug, Clone, Copy, PartialEq)]
