@@ -15,7 +15,8 @@ drifts, which is what loop closure is for), and ``calibrated``, with the rendere
 calibration (DSO's best case: little drift is left to remove). Each sequence runs in
 sequential mapping (deterministic) without and with loop closure, each followed by the
 refinement (whose photometric energy before / after is reported), and in concurrent mapping with
-both for the speed row (``--no-speed`` skips it).
+both for the speed row (``--no-speed`` skips it): ``--speed-repeats`` pairs of runs without and
+with loops, alternated, their median fps and the median of each pair's change.
 
 A loop is **false** when the ground truth says the two keyframes do not see the same place the
 way the loop claims: the measured relative rotation is off the true one by more than 5°, or the
@@ -121,6 +122,9 @@ def main() -> None:
                    help="also the shared real sequences (../shared/data), when present")
     p.add_argument("--speed", action=argparse.BooleanOptionalAction, default=True,
                    help="also the concurrent runs of the speed columns")
+    p.add_argument("--speed-repeats", type=int, default=3,
+                   help="concurrent runs without and with loops, alternated, for the speed columns (medians; one "
+                        "pair moves ±10 %% between runs on a shared 2-core machine)")
     p.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "ddso" / "bench_loops")
     p.add_argument("--out", type=Path, default=Path("bench_out"))
     args = p.parse_args()
@@ -144,21 +148,25 @@ def main() -> None:
         closed = run(seq, True, "sequential", photometric, refine=True)
         row = {"sequence": name, "frames": len(seq), "online": online, "loops": closed}
         if args.speed:
-            speed_off = run(seq, False, "concurrent", photometric)
-            speed_on = run(seq, True, "concurrent", photometric)
-            row.update({"concurrent_fps": [speed_off["fps"], speed_on["fps"]], "concurrent_loops": speed_on["loops"],
-                        "concurrent_false": speed_on["false"], "concurrent_ape": [speed_off["ape"], speed_on["ape"]]})
+            pairs = [(run(seq, False, "concurrent", photometric), run(seq, True, "concurrent", photometric))
+                     for _ in range(max(args.speed_repeats, 1))]
+            speed_off, speed_on = pairs[-1]
+            fps = [float(np.median([pair[k]["fps"] for pair in pairs])) for k in (0, 1)]
+            change = float(np.median([on["fps"] / off["fps"] - 1.0 for off, on in pairs]))
+            row.update({"concurrent_fps": fps, "concurrent_fps_change": change, "concurrent_loops": speed_on["loops"],
+                        "concurrent_false": max(on["false"] for _, on in pairs),
+                        "concurrent_ape": [speed_off["ape"], speed_on["ape"]]})
         rows.append(row)
         print(json.dumps(row, default=float))
     lines = [
         "| sequence | frames | APE online | APE with loops | ratio | refined (energy ratio) | refined after loops (energy ratio) | "
-        "loops (false) | refused | loop ms / keyframe | refinement s | concurrent fps off / on | "
+        "loops (false) | refused | loop ms / keyframe | refinement s | concurrent fps off / on (change) | "
         "concurrent APE off / on, loops (false) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         o, c = r["online"], r["loops"]
-        speed = (f"{r['concurrent_fps'][0]:.1f} / {r['concurrent_fps'][1]:.1f} | "
+        speed = (f"{r['concurrent_fps'][0]:.1f} / {r['concurrent_fps'][1]:.1f} ({100 * r['concurrent_fps_change']:+.0f} %) | "
                  f"{r['concurrent_ape'][0]:.4f} / {r['concurrent_ape'][1]:.4f}, {r['concurrent_loops']} ({r['concurrent_false']})"
                  if "concurrent_fps" in r else "- | -")
         lines.append(

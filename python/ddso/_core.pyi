@@ -297,6 +297,8 @@ class Settings:
     """A loop candidate must be at least this many keyframes older than the new keyframe."""
     loop_min_inliers: int
     """Geometric inliers (3D–3D matches reprojecting within 3 px in both keyframes) a loop needs."""
+    loop_place_min_shift: float
+    """A keyframe becomes a place (described, looked up, a candidate later) only if its view moved at least this far from the places nearest it in time: the RMS image displacement of its points, over the image diagonal."""
     keep_keyframe_images: bool
     """Keep each keyframe's level-0 image (2 bytes per pixel) for the offline global refinement."""
     refinement_reassociation_span: int

@@ -356,6 +356,11 @@ define_settings! {
     loop_min_keyframe_gap: usize = 20,
     /// Geometric inliers (3D–3D matches reprojecting within 3 px in both keyframes) a loop needs.
     loop_min_inliers: usize = 30,
+    /// A keyframe becomes a place (described, looked up, a candidate later) only if its view
+    /// moved at least this far from the places nearest it in time: the RMS image displacement
+    /// of its points, over the image diagonal. Keyframes closer than that show nothing a place
+    /// does not already (they still follow the pose graph's correction).
+    loop_place_min_shift: f64 = 0.025,
 
     // --- global refinement ---
     /// Keep each keyframe's level-0 image (2 bytes per pixel: 0.9 MB at KITTI size) when it
@@ -498,6 +503,9 @@ impl Settings {
                 "settings loop_min_keyframe_gap must be >= 1 and loop_min_inliers >= 6, got {} and {}",
                 self.loop_min_keyframe_gap, self.loop_min_inliers
             )));
+        }
+        if !(0.0..=1.0).contains(&self.loop_place_min_shift) {
+            return Err(Error::input(format!("setting loop_place_min_shift must be in [0, 1], got {}", self.loop_place_min_shift)));
         }
         if self.candidates_per_keyframe == 0 || self.candidates_per_keyframe > 100_000 {
             return Err(Error::input(format!(

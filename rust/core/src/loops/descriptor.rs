@@ -110,14 +110,12 @@ impl DescriptorSet {
         &self.rows[i]
     }
 
-    /// As [`nearest`] over this set; `scratch` holds the distances between calls.
-    pub fn nearest(&self, d: &[u64; 4], scratch: &mut Vec<u32>) -> (usize, u32, u32) {
+    /// As [`nearest`] over this set.
+    pub fn nearest(&self, d: &[u64; 4]) -> (usize, u32, u32) {
         #[cfg(target_arch = "x86_64")]
         if let Some(columns) = &self.columns {
-            scratch.resize(columns[0].len(), 0);
             // SAFETY: the columns exist only where the CPU has the features.
-            unsafe { distances_avx512(d, columns, scratch) };
-            return two_nearest(scratch[..self.rows.len()].iter().copied());
+            return unsafe { two_nearest_avx512(d, columns, self.rows.len()) };
         }
         nearest(d, &self.rows)
     }
@@ -129,22 +127,87 @@ fn has_vector_popcount() -> bool {
     *AVAILABLE.get_or_init(|| std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vpopcntdq"))
 }
 
-/// Hamming distances of `d` to eight descriptors at a time (`columns` padded to a multiple of
-/// eight, `out` as long).
+/// [`two_nearest`] of `d`'s Hamming distances to the first `len` descriptors of `columns`
+/// (padded to a multiple of eight), eight at a time: each lane keeps the nearest (with its
+/// first index) and second nearest of its own descriptors, and the lanes are merged at the end.
+/// The result is the scalar scan's, ties included.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vpopcntdq")]
-unsafe fn distances_avx512(d: &[u64; 4], columns: &[Vec<u64>; 4], out: &mut [u32]) {
+unsafe fn two_nearest_avx512(d: &[u64; 4], columns: &[Vec<u64>; 4], len: usize) -> (usize, u32, u32) {
     use std::arch::x86_64::*;
     let query: [__m512i; 4] = std::array::from_fn(|w| _mm512_set1_epi64(d[w] as i64));
-    for (j, chunk) in out.chunks_exact_mut(8).enumerate() {
+    let far = _mm512_set1_epi64(u32::MAX as i64);
+    let (mut d1, mut d2, mut i1) = (far, far, _mm512_set1_epi64(-1));
+    let lanes = _mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0);
+    let count = _mm512_set1_epi64(len as i64);
+    for j in 0..columns[0].len() / 8 {
         let mut sum = _mm512_setzero_si512();
         for (column, q) in columns.iter().zip(&query) {
-            // SAFETY: every column holds `out.len()` words.
+            // SAFETY: every column holds a multiple of eight words, `8 j + 7` among them.
             let words = unsafe { _mm512_loadu_si512(column.as_ptr().add(8 * j) as *const _) };
             sum = _mm512_add_epi64(sum, _mm512_popcnt_epi64(_mm512_xor_si512(words, *q)));
         }
-        // SAFETY: the chunk holds eight u32.
-        unsafe { _mm256_storeu_si256(chunk.as_mut_ptr() as *mut __m256i, _mm512_cvtepi64_epi32(sum)) };
+        let index = _mm512_add_epi64(lanes, _mm512_set1_epi64(8 * j as i64));
+        // The padding past `len` takes no part.
+        let valid = _mm512_cmplt_epi64_mask(index, count);
+        let below1 = _mm512_mask_cmplt_epu64_mask(valid, sum, d1);
+        let below2 = _mm512_mask_cmplt_epu64_mask(valid, sum, d2);
+        d2 = _mm512_mask_mov_epi64(_mm512_mask_mov_epi64(d2, below2, sum), below1, d1);
+        d1 = _mm512_mask_mov_epi64(d1, below1, sum);
+        i1 = _mm512_mask_mov_epi64(i1, below1, index);
+    }
+    let (mut n1, mut n2, mut ix) = ([0u64; 8], [0u64; 8], [0i64; 8]);
+    // SAFETY: each array holds eight 64-bit lanes.
+    unsafe {
+        _mm512_storeu_si512(n1.as_mut_ptr() as *mut _, d1);
+        _mm512_storeu_si512(n2.as_mut_ptr() as *mut _, d2);
+        _mm512_storeu_si512(ix.as_mut_ptr() as *mut _, i1);
+    }
+    // The nearest is the lanes' smallest, at the first index among equals; the second nearest is
+    // the smallest of every lane's second and the other lanes' nearest.
+    let best = n1.iter().copied().min().unwrap_or(u32::MAX as u64);
+    let Some(lane) = (0..8).filter(|&l| n1[l] == best && ix[l] >= 0).min_by_key(|&l| ix[l]) else {
+        return (usize::MAX, u32::MAX, u32::MAX);
+    };
+    let second = (0..8).map(|l| if l == lane { n2[l] } else { n1[l].min(n2[l]) }).min().unwrap_or(u32::MAX as u64);
+    (ix[lane] as usize, best as u32, second as u32)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVAILABLE.get_or_init(|| std::arch::is_x86_feature_detected!("avx512f"))
+}
+
+/// The intensities (every third float of the `[value, gx, gy]` pixels) of a patch's rows,
+/// sixteen at a time: three vector loads and two permutes instead of sixteen scalar moves.
+/// `first` is the patch's top-left pixel; each row reads `PATCH_SIDE` pixels from there.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn copy_intensities_avx512(data: &[[f32; 3]], first: usize, width: usize, out: &mut [[f32; PIXEL_STRIDE]; PATCH_SIDE]) {
+    use std::arch::x86_64::*;
+    // Lane k takes float 3k of the 48 in (a, b, c): from a and b for k <= 10, then from c.
+    let from_ab = _mm512_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 0, 0, 0, 0, 0);
+    let from_c = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29);
+    for (r, row) in out.iter_mut().enumerate() {
+        let start = first + r * width;
+        let floats = data[start..start + PATCH_SIDE].as_flattened();
+        // Pixels 0..16 and 16..31: the second block is one short, so its loads are masked to the
+        // row's floats and its last lane (one past the patch, in the padding) is zero.
+        for (block, pixels) in [(0usize, 16usize), (16, PATCH_SIDE - 16)] {
+            let src = floats[3 * block..3 * (block + pixels)].as_ptr();
+            let n = 3 * pixels;
+            let load = |offset: usize| {
+                let count = n.saturating_sub(offset).min(16);
+                let mask: __mmask16 = if count >= 16 { 0xFFFF } else { (1u16 << count) - 1 };
+                // SAFETY: the mask keeps the load within the row's `n` floats.
+                unsafe { _mm512_maskz_loadu_ps(mask, src.add(offset.min(n))) }
+            };
+            let (a, b, c) = (load(0), load(16), load(32));
+            let values = _mm512_permutex2var_ps(_mm512_permutex2var_ps(a, from_ab, b), from_c, c);
+            // SAFETY: `block + 16 <= PIXEL_STRIDE`.
+            unsafe { _mm512_storeu_ps(row.as_mut_ptr().add(block), values) };
+        }
     }
 }
 
@@ -186,14 +249,14 @@ const PATCH_SIDE: usize = 2 * PATCH_RADIUS as usize + 1;
 const BOXED_SIDE: usize = PATCH_SIDE - 2 * BOX_RADIUS as usize;
 
 /// ORB's circular patch: 1 inside the orientation's disc, 0 outside.
-fn disc_mask() -> &'static [[f32; PATCH_SIDE]; PATCH_SIDE] {
-    static MASK: std::sync::OnceLock<[[f32; PATCH_SIDE]; PATCH_SIDE]> = std::sync::OnceLock::new();
+fn disc_mask() -> &'static [[f32; PIXEL_STRIDE]; PATCH_SIDE] {
+    static MASK: std::sync::OnceLock<[[f32; PIXEL_STRIDE]; PATCH_SIDE]> = std::sync::OnceLock::new();
     MASK.get_or_init(|| {
-        let mut mask = [[0.0f32; PATCH_SIDE]; PATCH_SIDE];
+        let mut mask = [[0.0f32; PIXEL_STRIDE]; PATCH_SIDE];
         for (r, row) in mask.iter_mut().enumerate() {
             let dy = r as i64 - PATCH_RADIUS;
             let span = ((PATCH_RADIUS * PATCH_RADIUS - dy * dy) as f64).sqrt() as i64;
-            for (c, m) in row.iter_mut().enumerate() {
+            for (c, m) in row.iter_mut().enumerate().take(PATCH_SIDE) {
                 *m = ((c as i64 - PATCH_RADIUS).abs() <= span) as u8 as f32;
             }
         }
@@ -208,42 +271,64 @@ fn disc_mask() -> &'static [[f32; PATCH_SIDE]; PATCH_SIDE] {
 /// running sum whose additions wait on each other), and a few kilobytes on the stack instead of
 /// image-sized tables leave the mapping thread's data in the caches.
 struct Patch {
-    boxes: [[f32; BOXED_SIDE]; BOXED_SIDE],
+    /// Row `r` holds the boxes of patch row `r` in its first `BOXED_SIDE` entries.
+    boxes: [[f32; BOX_STRIDE]; BOXED_SIDE],
     m10: f32,
     m01: f32,
 }
+
+/// Row lengths of the patch's pixel and box grids, padded to whole AVX2 vectors (eight f32) so
+/// that every pass is a few full-width vector operations per row (the pixel rows also cover the
+/// five-pixel sums of the padded box columns, which are computed and never read).
+const BOX_STRIDE: usize = 32;
+const PIXEL_STRIDE: usize = BOX_STRIDE + 8;
 
 impl Patch {
     /// The patch centred on `(x, y)`, which must be at least `PATCH_RADIUS` from the border.
     #[inline(always)]
     fn new(level: &ImageLevel, x: i64, y: i64) -> Self {
-        let mut pixels = [[0.0f32; PATCH_SIDE]; PATCH_SIDE];
-        for (r, row) in pixels.iter_mut().enumerate() {
-            let start = (y + r as i64 - PATCH_RADIUS) as usize * level.width + (x - PATCH_RADIUS) as usize;
-            for (out, p) in row.iter_mut().zip(&level.data[start..start + PATCH_SIDE]) {
-                *out = p[0];
+        let mut pixels = [[0.0f32; PIXEL_STRIDE]; PATCH_SIDE];
+        let first = (y - PATCH_RADIUS) as usize * level.width + (x - PATCH_RADIUS) as usize;
+        #[cfg(target_arch = "x86_64")]
+        let copied = has_avx512() && {
+            // SAFETY: the CPU has AVX-512F; the patch lies inside the image (checked by the
+            // caller, `describable`).
+            unsafe { copy_intensities_avx512(&level.data, first, level.width, &mut pixels) };
+            true
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let copied = false;
+        if !copied {
+            for (r, row) in pixels.iter_mut().enumerate() {
+                let start = first + r * level.width;
+                for (out, p) in row.iter_mut().zip(&level.data[start..start + PATCH_SIDE]) {
+                    *out = p[0];
+                }
             }
         }
-        let (mut m10, mut m01) = (0.0f32, 0.0f32);
+        // The moments' sums run down the columns (one lane each) and are summed across at the
+        // end: a running sum along each row would make every addition wait on the one before.
+        let (mut column, mut weighted) = ([0.0f32; PIXEL_STRIDE], [0.0f32; PIXEL_STRIDE]);
         for (r, (row, mask)) in pixels.iter().zip(disc_mask()).enumerate() {
-            let (mut sum, mut moment) = (0.0f32, 0.0f32);
-            for (c, (p, m)) in row.iter().zip(mask).enumerate() {
-                sum += m * p;
-                moment += m * p * (c as f32 - PATCH_RADIUS as f32);
+            let dy = r as f32 - PATCH_RADIUS as f32;
+            for ((c, w), (p, m)) in column.iter_mut().zip(weighted.iter_mut()).zip(row.iter().zip(mask)) {
+                let v = m * p;
+                *c += v;
+                *w += dy * v;
             }
-            m10 += moment;
-            m01 += (r as f32 - PATCH_RADIUS as f32) * sum;
         }
+        let m10 = column.iter().enumerate().map(|(c, v)| (c as f32 - PATCH_RADIUS as f32) * v).sum();
+        let m01 = weighted.iter().sum();
         let width = 2 * BOX_RADIUS as usize + 1;
-        let mut row_sums = [[0.0f32; BOXED_SIDE]; PATCH_SIDE];
+        let mut row_sums = [[0.0f32; BOX_STRIDE]; PATCH_SIDE];
         for (sums, row) in row_sums.iter_mut().zip(&pixels) {
             for k in 0..width {
-                for (s, p) in sums.iter_mut().zip(&row[k..]) {
+                for (s, p) in sums.iter_mut().zip(&row[k..k + BOX_STRIDE]) {
                     *s += p;
                 }
             }
         }
-        let mut boxes = [[0.0f32; BOXED_SIDE]; BOXED_SIDE];
+        let mut boxes = [[0.0f32; BOX_STRIDE]; BOXED_SIDE];
         for (r, out) in boxes.iter_mut().enumerate() {
             for sums in &row_sums[r..r + width] {
                 for (o, s) in out.iter_mut().zip(sums) {
@@ -278,7 +363,7 @@ pub fn describable(u: f64, v: f64, width: usize, height: usize) -> bool {
 const ANGLE_BINS: usize = 30;
 
 /// The test pairs turned to each orientation bin, as indices of the two boxes in a patch's
-/// (row-major) grid of box sums.
+/// (row-major, `BOX_STRIDE` per row) grid of box sums.
 fn turned_tests() -> &'static Vec<[[u16; 2]; 256]> {
     static TURNED: std::sync::OnceLock<Vec<[[u16; 2]; 256]>> = std::sync::OnceLock::new();
     TURNED.get_or_init(|| {
@@ -291,7 +376,7 @@ fn turned_tests() -> &'static Vec<[[u16; 2]; 256]> {
                 let index = |dx: f64, dy: f64| {
                     let (col, row) = ((centre + c * dx - s * dy).round(), (centre + s * dx + c * dy).round());
                     assert!((0.0..BOXED_SIDE as f64).contains(&col) && (0.0..BOXED_SIDE as f64).contains(&row));
-                    (row as usize * BOXED_SIDE + col as usize) as u16
+                    (row as usize * BOX_STRIDE + col as usize) as u16
                 };
                 let mut out = [[0u16; 2]; 256];
                 for (o, p) in out.iter_mut().zip(test_pairs().iter()) {
@@ -349,17 +434,44 @@ mod tests {
     }
 
     #[test]
+    fn the_vector_patch_copy_reads_the_same_intensities_as_the_plain_one() {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512() {
+            let level = textured(97, 64, 0.3);
+            // Every corner of the describable area (the patch touching the image's last pixels).
+            let margin = PATCH_RADIUS as usize + 1;
+            for &(x, y) in &[(margin, margin), (97 - margin - 1, 64 - margin - 1), (margin, 64 - margin - 1), (50, 30)] {
+                let first = (y - PATCH_RADIUS as usize) * level.width + x - PATCH_RADIUS as usize;
+                let mut fast = [[1.0f32; PIXEL_STRIDE]; PATCH_SIDE];
+                // SAFETY: the CPU has AVX-512F and the patch is inside the image.
+                unsafe { copy_intensities_avx512(&level.data, first, level.width, &mut fast) };
+                for (r, row) in fast.iter().enumerate() {
+                    for (c, &v) in row.iter().enumerate() {
+                        let want = if c < PATCH_SIDE { level.data[first + r * level.width + c][0] } else { row[c] };
+                        assert_eq!(v, want, "row {r} column {c} at ({x}, {y})");
+                    }
+                    assert!(row[PATCH_SIDE] == 0.0, "the lane past the patch is zero");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn the_matching_scan_finds_the_same_neighbours_as_the_plain_one() {
         let mut rng = crate::testing::TestRng::new(11);
         let mut word = || (0..4).fold(0u64, |w, _| (w << 16) | rng.range(0.0, 65536.0) as u64);
         for n in [1usize, 7, 8, 9, 100] {
-            let rows: Vec<[u64; 4]> = (0..n).map(|_| [word(), word(), word(), word()]).collect();
+            let mut rows: Vec<[u64; 4]> = (0..n).map(|_| [word(), word(), word(), word()]).collect();
+            // Exact duplicates in other lanes and chunks: ties of the nearest.
+            for k in (3..n).step_by(3) {
+                rows[k] = rows[k / 3];
+            }
             let set = DescriptorSet::new(rows.clone());
-            let mut scratch = Vec::new();
             for q in 0..20 {
                 // Near copies of members (ties and close seconds) and random queries.
                 let d = if q % 2 == 0 { let mut d = rows[q % n]; d[q % 4] ^= 1 << q; d } else { [word(), word(), word(), word()] };
-                assert_eq!(set.nearest(&d, &mut scratch), nearest_portable(&d, &rows));
+                assert_eq!(set.nearest(&d), nearest_portable(&d, &rows));
+                assert_eq!(set.nearest(&rows[q % n]), nearest_portable(&rows[q % n], &rows));
             }
         }
     }
@@ -393,3 +505,4 @@ mod tests {
         assert!(describe(&a, 3.0, 50.0).is_none());
     }
 }
+

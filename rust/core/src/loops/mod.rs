@@ -22,9 +22,13 @@ pub mod verify;
 use crate::camera::PinholeCamera;
 use crate::error::Result;
 use crate::geometry::{Matrix7, Se3, Sim3};
-pub use place::{Place, PlaceDatabase};
+pub use place::{view_shift, Place, PlaceDatabase};
 pub use pose_graph::{PoseGraph, PoseGraphOptions, PoseGraphReport};
 pub use verify::{verify, Refusal, VerifiedLoop, VerifyOptions};
+
+/// Places on each side in time a new keyframe is compared with, to tell whether it shows
+/// anything new.
+const NEIGHBOUR_PLACES: usize = 2;
 
 /// A loop as reported to the user.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -60,6 +64,20 @@ pub struct LoopCloser {
     /// Candidates that passed the shortlist but failed verification, or whose correction the
     /// pose graph refused.
     pub refused: usize,
+    /// A keyframe becomes a place only if its view moved at least this far from those of the
+    /// places nearest it in time ([`view_shift`], a fraction of the image diagonal).
+    pub min_place_shift: f64,
+    /// The places' keyframe poses (world to camera) by keyframe id.
+    place_poses: std::collections::BTreeMap<usize, Se3>,
+    /// Every keyframe of the segment handed over, places or not: the pose graph's nodes.
+    pub keyframes: Vec<usize>,
+    /// After a loop is closed, the places of this many keyframes that follow are not looked
+    /// up: they see the same revisit, whose correction was just made (each further loop there
+    /// cost a verification and a pose-graph solve for little change). They still join the
+    /// database, as candidates for later revisits.
+    pub rest_after_loop: usize,
+    /// Places added since the last loop was found.
+    since_loop: usize,
 }
 
 impl LoopCloser {
@@ -72,19 +90,47 @@ impl LoopCloser {
             min_gap,
             shortlist: 2,
             refused: 0,
+            min_place_shift: 0.0,
+            place_poses: Default::default(),
+            keyframes: Vec::new(),
+            rest_after_loop: 2,
+            since_loop: usize::MAX / 2,
         }
+    }
+
+    /// The loop closer the settings ask for.
+    pub fn from_settings(settings: &crate::settings::Settings) -> Self {
+        LoopCloser { min_place_shift: settings.loop_place_min_shift, ..Self::new(settings.loop_min_keyframe_gap, settings.loop_min_inliers) }
+    }
+
+    /// Whether keyframe `id` with pose `t_kw` and these points (level-0 pixel, inverse depth)
+    /// shows enough that the places nearest in time do not, to be described and looked up.
+    pub fn is_new_place(&self, id: usize, t_kw: &Se3, points: &[([f64; 2], f64)], camera: &PinholeCamera) -> bool {
+        let inverse = t_kw.inverse();
+        // Keyframes leave the window out of order: the nearest places may be on either side.
+        let before = self.place_poses.range(..id).rev().take(NEIGHBOUR_PLACES);
+        let after = self.place_poses.range(id + 1..).take(NEIGHBOUR_PLACES);
+        let shift = before.chain(after).map(|(_, p)| view_shift(points, camera, &(*p * inverse), 4)).fold(f64::INFINITY, f64::min);
+        if crate::diagnostics::enabled() {
+            eprintln!("place shift {shift:.4}, {} points", points.len());
+        }
+        shift >= self.min_place_shift
     }
 
     /// Forget the segment's places and loops (a new map starts).
     pub fn clear(&mut self) {
         self.database = PlaceDatabase::default();
         self.verified.clear();
+        self.place_poses.clear();
+        self.keyframes.clear();
     }
 
-    /// Add a keyframe's place and look for an earlier one it revisits.
-    pub fn add(&mut self, place: Place, camera: &PinholeCamera) -> Option<VerifiedLoop> {
+    /// Add a keyframe's place (its pose `t_kw`) and look for an earlier one it revisits.
+    pub fn add(&mut self, place: Place, t_kw: &Se3, camera: &PinholeCamera) -> Option<VerifiedLoop> {
+        self.place_poses.insert(place.keyframe, *t_kw);
         let mut found = None;
-        if place.features.len() >= self.options.min_inliers {
+        self.since_loop += 1;
+        if place.features.len() >= self.options.min_inliers && self.since_loop > self.rest_after_loop {
             let ranked = self.database.shortlist(&place, self.min_gap, self.shortlist);
             // Only candidates about as similar as the best one are worth the geometric check.
             let best = ranked.first().map_or(0.0, |r| r.1);
@@ -96,6 +142,7 @@ impl LoopCloser {
                 }
                 match verdict {
                     Ok(v) => {
+                        self.since_loop = 0;
                         found = Some(v);
                         break;
                     }
@@ -140,8 +187,12 @@ impl LoopCloser {
         }
         let before = graph.cost();
         // The graph starts from the last solution, which the new edge moves a little: a relative
-        // decrease of 1e-6 is converged for poses (a tighter one only spends iterations).
-        let report = graph.optimize(&PoseGraphOptions { tolerance: 1e-6, ..PoseGraphOptions::default() })?;
+        // decrease of 1e-3 is converged for poses (tighter, down to 1e-6, took a third more
+        // iterations and left the benchmark loops' APE as it was, some better, some worse).
+        let report = graph.optimize(&PoseGraphOptions { tolerance: 1e-3, ..PoseGraphOptions::default() })?;
+        if crate::diagnostics::enabled() {
+            eprintln!("pose graph: {} iterations, cost {:.1} -> {:.1}", report.iterations, report.initial_cost, report.final_cost);
+        }
         // Consistency: after the solve, the new loop edge and every odometry edge must be
         // explained within a few σ (a wrong loop that slipped through verification cannot be
         // met without tearing the chain somewhere).
@@ -217,7 +268,8 @@ mod tests {
         let candidate = place(0, &t_c, 1.25, 1.0);
         let query = place(40, &t_q, 1.0, 1.0);
         let found = verify(&query, &candidate, &cam, &VerifyOptions::default()).expect("a true revisit");
-        assert!(found.inliers >= 60, "{found:?}");
+        // Well above the 30 a loop needs, from places thinned to `place::MAX_FEATURES`.
+        assert!(found.inliers >= 45, "{found:?}");
         // S_qc maps the candidate camera's (scaled) points into the query camera.
         let truth = Sim3::from_se3(&(t_q * t_c.inverse())) * Sim3::new(1.0 / 1.25, So3::identity(), Vector3::zeros());
         // The photometric refinement takes it to a small fraction of the matches' pixel error.
@@ -234,6 +286,24 @@ mod tests {
     }
 
     #[test]
+    fn a_keyframe_that_shows_what_a_place_shows_is_not_a_new_place() {
+        let cam = camera();
+        let mut closer = LoopCloser { min_place_shift: 0.025, ..LoopCloser::new(20, 30) };
+        let first = pose(2.0, 0.0, 0.0);
+        assert!(closer.is_new_place(0, &first, &[], &cam), "the first keyframe is a place");
+        closer.add(place(0, &first, 1.0, 1.0), &first, &cam);
+        let points_at = |t: &Se3| -> Vec<([f64; 2], f64)> { place(1, t, 1.0, 1.0).features.iter().map(|f| (f.pixel, f.idepth)).collect() };
+        // 2 cm on, or half a degree turned: the same view.
+        for near in [pose(2.02, 0.0, 0.0), pose(2.0, 0.5, 0.0)] {
+            assert!(!closer.is_new_place(1, &near, &points_at(&near), &cam));
+        }
+        // 1.5 m on down the corridor, or turned by 8°: the view has moved.
+        for far in [pose(3.5, 0.0, 0.0), pose(2.0, 8.0, 0.0)] {
+            assert!(closer.is_new_place(1, &far, &points_at(&far), &cam));
+        }
+    }
+
+    #[test]
     fn the_loop_closer_finds_the_revisit_and_its_correction_removes_the_drift() {
         let cam = camera();
         // Keyframes down the corridor and back (world-to-camera truths); the odometry's estimate
@@ -247,7 +317,7 @@ mod tests {
         let mut closer = LoopCloser::new(20, 30);
         let mut found = None;
         for (k, t) in truth.iter().enumerate() {
-            if let Some(l) = closer.add(place(k, t, 1.0, 1.0), &cam) {
+            if let Some(l) = closer.add(place(k, t, 1.0, 1.0), t, &cam) {
                 found = Some(l);
                 break;
             }

@@ -7,8 +7,6 @@
 //! words with high probability; keyframes are then ranked by their shared words, each weighted by
 //! its inverse document frequency (words that every keyframe has say nothing).
 
-use std::collections::HashMap;
-
 use super::descriptor::{describe, Descriptor, DescriptorSet};
 use crate::camera::PinholeCamera;
 use crate::image::{ImageLevel, Pyramid};
@@ -47,6 +45,13 @@ fn words_of(d: &Descriptor) -> [u32; TABLES] {
     out
 }
 
+/// Most features a place keeps. Matching two places costs the product of their feature counts
+/// (and describing, the count): on the loops of `benchmarks/bench_loops.py`, whose keyframes
+/// leave the window with 350–950 points, thinning to 600 cut the loop work by a seventh (to
+/// 500: a quarter) and found as many loops, none false. Fewer features mean fewer geometric
+/// inliers (a loop needs 30), so the cap stays above most keyframes' count.
+pub const MAX_FEATURES: usize = 600;
+
 /// One described map point of a keyframe.
 #[derive(Debug, Clone, Copy)]
 pub struct PlaceFeature {
@@ -78,6 +83,11 @@ impl Place {
         // In row order: neighbouring points then read the same image rows (from cache).
         let mut order: Vec<&([f64; 2], f64)> = points.iter().collect();
         order.sort_by(|a, b| a.0[1].total_cmp(&b.0[1]).then(a.0[0].total_cmp(&b.0[0])));
+        // Evenly thinned in that order (spread over the image like the points themselves).
+        if order.len() > MAX_FEATURES {
+            let n = order.len();
+            order = (0..MAX_FEATURES).map(|k| order[k * n / MAX_FEATURES]).collect();
+        }
         let features: Vec<PlaceFeature> = order
             .into_iter()
             .filter(|(_, idepth)| *idepth > 0.0 && idepth.is_finite())
@@ -118,18 +128,45 @@ impl Place {
     }
 }
 
+/// How far a keyframe's view has moved from another's: the RMS image displacement of its points
+/// (level-0 pixel, inverse depth) carried into the other camera by `t_other_self` (this camera
+/// to the other's), over the image diagonal. Points that leave the other camera's front count
+/// as a whole diagonal. Every `stride`-th point is used.
+pub fn view_shift(points: &[([f64; 2], f64)], camera: &PinholeCamera, t_other_self: &crate::geometry::Se3, stride: usize) -> f64 {
+    let diagonal = ((camera.width * camera.width + camera.height * camera.height) as f64).sqrt();
+    let (mut sum, mut n) = (0.0, 0usize);
+    for &(pixel, idepth) in points.iter().step_by(stride.max(1)) {
+        if !(idepth > 0.0 && idepth.is_finite()) {
+            continue;
+        }
+        let moved = camera.project(&t_other_self.transform(&(camera.ray(pixel[0], pixel[1]) / idepth)));
+        let d = moved.map_or(diagonal, |m| ((m.x - pixel[0]).powi(2) + (m.y - pixel[1]).powi(2)).sqrt().min(diagonal));
+        sum += d * d;
+        n += 1;
+    }
+    if n == 0 {
+        return 1.0;
+    }
+    (sum / n as f64).sqrt() / diagonal
+}
+
 /// Every marginalized keyframe's place, with the inverted word index.
 #[derive(Debug, Clone, Default)]
 pub struct PlaceDatabase {
     pub places: Vec<Place>,
-    index: HashMap<u32, Vec<usize>>,
+    /// The places (slots) that have each word, indexed by the word itself (there are only
+    /// `TABLES << WORD_BITS` of them: no hashing on the query's thousands of lookups).
+    index: Vec<Vec<u32>>,
 }
 
 impl PlaceDatabase {
     pub fn add(&mut self, place: Place) {
         let slot = self.places.len();
         for &w in &place.words {
-            self.index.entry(w).or_default().push(slot);
+            if self.index.is_empty() {
+                self.index = vec![Vec::new(); TABLES << WORD_BITS];
+            }
+            self.index[w as usize].push(slot as u32);
         }
         self.places.push(place);
     }
@@ -155,15 +192,15 @@ impl PlaceDatabase {
             self.places.iter().map(|p| p.segment == query.segment && p.keyframe + min_gap <= query.keyframe).collect();
         let mut scores = vec![0.0f64; self.places.len()];
         for w in &query.words {
-            let Some(slots) = self.index.get(w) else { continue };
+            let Some(slots) = self.index.get(*w as usize).filter(|s| !s.is_empty()) else { continue };
             // Words that half the keyframes have say little (and cost the most to count).
             if 2 * slots.len() > self.places.len() {
                 continue;
             }
             let idf = (n / slots.len() as f64).ln();
             for &s in slots {
-                if eligible[s] {
-                    scores[s] += idf;
+                if eligible[s as usize] {
+                    scores[s as usize] += idf;
                 }
             }
         }

@@ -80,11 +80,11 @@ fn sim3_ad(x: &Vector7) -> Matrix7 {
     ad
 }
 
-/// Residual of a constraint and its Jacobians with respect to the left increments of both ends.
-fn linearize(c: &Constraint, s_i: &Sim3, s_j: &Sim3) -> (Vector7, Matrix7, Matrix7) {
+/// Residual of a constraint and its Jacobians with respect to the left increments of both ends
+/// (`z_inv`: the measurement's inverse).
+fn linearize(z_inv: &Sim3, s_i: &Sim3, s_j: &Sim3) -> (Vector7, Matrix7, Matrix7) {
     let t = *s_j * s_i.inverse();
-    let z_inv = c.measurement.inverse();
-    let r = (z_inv * t).log();
+    let r = (*z_inv * t).log();
     let jr = (Matrix7::identity() - sim3_ad(&r) * 0.5) * z_inv.adjoint();
     (r, -jr * t.adjoint(), jr)
 }
@@ -109,10 +109,17 @@ impl PoseGraph {
     }
 
     fn cost_at(&self, poses: &[Sim3]) -> f64 {
+        let inverses: Vec<Sim3> = self.constraints.iter().map(|c| c.measurement.inverse()).collect();
+        self.cost_with(&inverses, poses)
+    }
+
+    /// The cost with the measurements' inverses at hand.
+    fn cost_with(&self, inverses: &[Sim3], poses: &[Sim3]) -> f64 {
         self.constraints
             .iter()
-            .map(|c| {
-                let r = (c.measurement.inverse() * poses[c.to] * poses[c.from].inverse()).log();
+            .zip(inverses)
+            .map(|(c, z_inv)| {
+                let r = (*z_inv * poses[c.to] * poses[c.from].inverse()).log();
                 0.5 * (r.transpose() * c.information * r)[(0, 0)]
             })
             .sum()
@@ -161,27 +168,33 @@ impl PoseGraph {
     }
 
     /// Gauss–Newton blocks: `(i, j) → 7×7` for free nodes `i ≥ j`, and the gradient.
-    fn normal_equations(&self, offsets: &[Option<usize>], dim: usize) -> (Vec<((usize, usize), Matrix7)>, DVector<f64>) {
+    fn normal_equations(&self, inverses: &[Sim3], offsets: &[Option<usize>], dim: usize) -> (Vec<((usize, usize), Matrix7)>, DVector<f64>) {
         let mut blocks: std::collections::BTreeMap<(usize, usize), Matrix7> = Default::default();
         let mut g = DVector::zeros(dim);
-        for c in &self.constraints {
-            let (r, ji, jj) = linearize(c, &self.poses[c.from], &self.poses[c.to]);
+        for (c, z_inv) in self.constraints.iter().zip(inverses) {
+            let (r, ji, jj) = linearize(z_inv, &self.poses[c.from], &self.poses[c.to]);
             let ends = [(offsets[c.from], ji), (offsets[c.to], jj)];
             for (oa, ja) in &ends {
                 let Some(oa) = oa else { continue };
-                let ga = ja.transpose() * c.information * r;
+                // Jᵀ Λ once per end: the gradient and both of its blocks reuse it.
+                let weighted = ja.transpose() * c.information;
+                let ga = weighted * r;
                 for k in 0..7 {
                     g[oa + k] += ga[k];
                 }
                 for (ob, jb) in &ends {
                     let Some(ob) = ob else { continue };
                     if oa >= ob {
-                        *blocks.entry((*oa, *ob)).or_insert_with(Matrix7::zeros) += ja.transpose() * c.information * jb;
+                        *blocks.entry((*oa, *ob)).or_insert_with(Matrix7::zeros) += weighted * jb;
                     }
                 }
             }
         }
         (blocks.into_iter().collect(), g)
+    }
+
+    fn inverses(&self) -> Vec<Sim3> {
+        self.constraints.iter().map(|c| c.measurement.inverse()).collect()
     }
 
     fn apply(&self, offsets: &[Option<usize>], step: &DVector<f64>) -> Vec<Sim3> {
@@ -234,7 +247,7 @@ impl PoseGraph {
     pub fn solve_dense_step(&self, lambda: f64) -> Result<DVector<f64>> {
         self.check()?;
         let (offsets, dim) = self.layout();
-        let (blocks, g) = self.normal_equations(&offsets, dim);
+        let (blocks, g) = self.normal_equations(&self.inverses(), &offsets, dim);
         let mut h = DMatrix::zeros(dim, dim);
         for ((oi, oj), b) in &blocks {
             h.view_mut((*oi, *oj), (7, 7)).copy_from(b);
@@ -253,7 +266,7 @@ impl PoseGraph {
     pub fn solve_sparse_step(&self, lambda: f64) -> Result<DVector<f64>> {
         self.check()?;
         let (offsets, dim) = self.layout();
-        let (blocks, g) = self.normal_equations(&offsets, dim);
+        let (blocks, g) = self.normal_equations(&self.inverses(), &offsets, dim);
         Self::sparse_step(&blocks, &g, lambda, &mut None)
     }
 
@@ -269,9 +282,10 @@ impl PoseGraph {
         let mut lambda = options.initial_lambda;
         let mut cost = initial_cost;
         let mut symbolic = None;
+        let inverses = self.inverses();
         for _ in 0..options.max_iterations {
             report.iterations += 1;
-            let (blocks, g) = self.normal_equations(&offsets, dim);
+            let (blocks, g) = self.normal_equations(&inverses, &offsets, dim);
             let mut accepted = false;
             // Raise the damping until a step lowers the cost (a few tries at most).
             for _ in 0..10 {
@@ -281,7 +295,7 @@ impl PoseGraph {
                     continue;
                 }
                 let poses = self.apply(&offsets, &step);
-                let new_cost = self.cost_at(&poses);
+                let new_cost = self.cost_with(&inverses, &poses);
                 if new_cost <= cost {
                     self.poses = poses;
                     let decrease = (cost - new_cost) / cost.max(f64::MIN_POSITIVE);
@@ -334,7 +348,7 @@ mod tests {
         for _ in 0..5 {
             let (si, sj) = (random_sim3(&mut rng, 2.0, 1.0, 0.3), random_sim3(&mut rng, 2.0, 1.0, 0.3));
             let c = Constraint { from: 0, to: 1, measurement: relative(&si, &sj) * random_sim3(&mut rng, 0.1, 0.1, 0.05), information: Matrix7::identity() };
-            let (r0, ji, jj) = linearize(&c, &si, &sj);
+            let (r0, ji, jj) = linearize(&c.measurement.inverse(), &si, &sj);
             let h = 1e-6;
             for k in 0..7 {
                 let d = Vector7::from_fn(|m, _| if m == k { h } else { 0.0 });

@@ -100,13 +100,12 @@ pub fn match_features(query: &Place, candidate: &Place, options: &VerifyOptions)
     if cd.is_empty() {
         return out;
     }
-    let mut scratch = Vec::new();
     for i in 0..qd.len() {
-        let (j, d1, d2) = cd.nearest(qd.row(i), &mut scratch);
+        let (j, d1, d2) = cd.nearest(qd.row(i));
         if d1 > options.max_distance || (d1 as f64) > options.ratio * d2 as f64 {
             continue;
         }
-        if qd.nearest(cd.row(j), &mut scratch).0 == i {
+        if qd.nearest(cd.row(j)).0 == i {
             out.push((i, j));
         }
     }

@@ -44,14 +44,19 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 /// Describe the keyframe, look for a revisit and apply the correction it brings.
 fn close(closer: &mut LoopCloser, store: &RwLock<TrajectoryStore>, camera: &PinholeCamera, kf: LeftWindow) {
     let t0 = Instant::now();
+    let t_kw = store.read().unwrap_or_else(|poisoned| poisoned.into_inner()).keyframe_poses[kf.id];
+    closer.keyframes.push(kf.id);
+    if !closer.is_new_place(kf.id, &t_kw, &kf.points, camera) {
+        return;
+    }
     let place = Place::new(kf.id, kf.segment, &kf.pyramid, &kf.points);
     let described = t0.elapsed().as_secs_f64();
-    let found = closer.add(place, camera);
+    let found = closer.add(place, &t_kw, camera);
     if crate::diagnostics::enabled() {
         eprintln!("place kf {}: {} points, described in {:.2} ms, candidates checked in {:.2} ms", kf.id, kf.points.len(), 1e3 * described, 1e3 * (t0.elapsed().as_secs_f64() - described));
     }
     let Some(found) = found else { return };
-    let mut ids: Vec<usize> = closer.database.places.iter().map(|p| p.keyframe).collect();
+    let mut ids = closer.keyframes.clone();
     ids.sort_unstable();
     // The nodes are keyframes that left the window: their poses no longer change, so the graph
     // is solved without holding the store (tracking reads it meanwhile).
@@ -59,7 +64,12 @@ fn close(closer: &mut LoopCloser, store: &RwLock<TrajectoryStore>, camera: &Pinh
         let store = store.read().unwrap_or_else(|poisoned| poisoned.into_inner());
         ids.iter().map(|&id| (id, store.keyframe_poses[id], store.keyframe_corrections[id])).collect()
     };
-    let Ok(Some(corrections)) = closer.correct(found, &nodes) else { return };
+    let t1 = Instant::now();
+    let corrected = closer.correct(found, &nodes);
+    if crate::diagnostics::enabled() {
+        eprintln!("pose graph over {} keyframes solved in {:.2} ms", nodes.len(), 1e3 * t1.elapsed().as_secs_f64());
+    }
+    let Ok(Some(corrections)) = corrected else { return };
     let mut store = store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
     if let Some(event) = closer.loops.last_mut() {
         event.query_frame = store.keyframe_frames[event.query];
@@ -98,7 +108,24 @@ pub(crate) struct Shared {
     camera: PinholeCamera,
 }
 
+/// Give the calling thread the lowest scheduling priority (nice 19), so that where a core is
+/// idle the loop work takes that one and otherwise yields to tracking and mapping. (That is not
+/// free on every machine: on the 2-core VMs the benchmarks ran on, an idle-priority busy loop
+/// beside a run halved its frames per second, so the loop work is also kept small in itself.)
+/// Corrections are reported when done, and `wait` (flush) lets the work finish. Best effort:
+/// where the system refuses, nothing changes.
+fn run_in_idle_time() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: plain system calls on the calling thread; a refused `setpriority` only leaves the
+    // priority as it was.
+    unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 19);
+    }
+}
+
 fn run(shared: Arc<Shared>) {
+    run_in_idle_time();
     loop {
         let job = {
             let mut q = lock(&shared.queue);
@@ -202,6 +229,14 @@ impl LoopClosing {
         match self {
             LoopClosing::Inline { closer, .. } => read(closer),
             LoopClosing::Threaded { shared, .. } => read(&lock(&shared.closer)),
+        }
+    }
+
+    /// Seconds spent on loop closure inline (on the mapper's thread; 0 on a thread of its own).
+    pub fn inline_seconds(&self) -> f64 {
+        match self {
+            LoopClosing::Inline { seconds, .. } => *seconds,
+            LoopClosing::Threaded { .. } => 0.0,
         }
     }
 

@@ -131,7 +131,7 @@ impl Mapper {
             timings: StageTimings::default(),
             loops: settings
                 .loop_closure
-                .then(|| LoopClosing::inline(LoopCloser::new(settings.loop_min_keyframe_gap, settings.loop_min_inliers), Arc::clone(&store), camera)),
+                .then(|| LoopClosing::inline(LoopCloser::from_settings(settings), Arc::clone(&store), camera)),
             loop_points: HashMap::new(),
             kept_keyframes: Vec::new(),
             newest_tracker: None,
@@ -145,7 +145,7 @@ impl Mapper {
     /// that thread cannot be started they stay inline.
     pub fn close_loops_on_a_thread(&mut self) {
         if let Some(LoopClosing::Inline { .. }) = &self.loops {
-            let closer = LoopCloser::new(self.settings.loop_min_keyframe_gap, self.settings.loop_min_inliers);
+            let closer = LoopCloser::from_settings(&self.settings);
             if let Ok(threaded) = LoopClosing::threaded(closer, self.store.clone(), self.camera) {
                 self.loops = Some(threaded);
             }
@@ -492,6 +492,9 @@ impl Mapper {
             t.elapsed().as_secs_f64()
         };
         let (mut reference, mut fresh) = (None, None);
+        // Inline loop closure runs inside the keyframes' marginalization: counted as its own stage.
+        let inline_loops = |m: &Self| m.loops.as_ref().map_or(0.0, LoopClosing::inline_seconds);
+        let loops_before = inline_loops(self);
         let (marginalization_s, (reference_s, candidates_s)) = rayon::join(
             || {
                 timed(&mut || {
@@ -503,7 +506,7 @@ impl Mapper {
             },
             || rayon::join(|| timed(&mut || reference = reference_input.build()), || timed(&mut || fresh = candidate_input.as_ref().map(|c| c.select()))),
         );
-        self.timings.marginalization += marginalization_s + reference_s;
+        self.timings.marginalization += marginalization_s - (inline_loops(self) - loops_before) + reference_s;
         let t5 = Instant::now();
         let Some(reference) = reference else {
             self.timings.keyframe_other += candidates_s;
