@@ -71,12 +71,12 @@ pub struct LoopCloser {
     place_poses: std::collections::BTreeMap<usize, Se3>,
     /// Every keyframe of the segment handed over, places or not: the pose graph's nodes.
     pub keyframes: Vec<usize>,
-    /// After a loop is closed, the places of this many keyframes that follow are not looked
-    /// up: they see the same revisit, whose correction was just made (each further loop there
+    /// After a loop is closed (verified and kept by the pose graph), the places of this many
+    /// keyframes that follow are not looked up: they see the same revisit, whose correction was just made (each further loop there
     /// cost a verification and a pose-graph solve for little change). They still join the
     /// database, as candidates for later revisits.
     pub rest_after_loop: usize,
-    /// Places added since the last loop was found.
+    /// Places added since the last loop was closed.
     since_loop: usize,
 }
 
@@ -123,6 +123,7 @@ impl LoopCloser {
         self.verified.clear();
         self.place_poses.clear();
         self.keyframes.clear();
+        self.since_loop = usize::MAX / 2;
     }
 
     /// Add a keyframe's place (its pose `t_kw`) and look for an earlier one it revisits.
@@ -142,7 +143,6 @@ impl LoopCloser {
                 }
                 match verdict {
                     Ok(v) => {
-                        self.since_loop = 0;
                         found = Some(v);
                         break;
                     }
@@ -204,6 +204,7 @@ impl LoopCloser {
             return Ok(None);
         }
         self.verified.push(candidate);
+        self.since_loop = 0;
         self.loops.push(LoopEvent {
             query: candidate.query,
             candidate: candidate.candidate,
