@@ -131,6 +131,9 @@ def test_loop_options_are_checked() -> None:
         Tracker(seq.camera, loop_closure="yes")  # type: ignore[arg-type]
     with pytest.raises(InvalidInput, match="loop_min_inliers"):
         Tracker(seq.camera, settings={"loop_closure": True, "loop_min_inliers": 2})
+    for shift in (-0.1, 1.5, float("nan")):
+        with pytest.raises(InvalidInput, match="loop_place_min_shift"):
+            Tracker(seq.camera, settings={"loop_closure": True, "loop_place_min_shift": shift})
     assert Tracker(seq.camera, loop_closure=True).settings.loop_closure
     assert not Settings().loop_closure
 
