@@ -148,10 +148,15 @@ class Settings:
     tracker_convergence: float
     """Stop iterating when the (conditioned) increment is smaller than this."""
     retrack_threshold: float
-    prior_check_constant_motion: bool
-    prior_agreement_rotation_deg: float
-    prior_agreement_translation: float
     """A hypothesis is accepted when its RMSE is below this factor times the last frame's."""
+    prior_check_constant_motion: bool
+    """With a pose prior, DSO's constant-motion hypothesis is still tracked and the better of the two kept, even when the prior's result is already good enough: a prior that is wrong but plausible must not win by being first."""
+    prior_check_margin: float
+    """... but replaces a prior's good-enough result only with an RMSE below this factor times the prior's (a near tie is both starts reaching the same minimum)."""
+    prior_agreement_rotation_deg: float
+    """The check is skipped when the prior agrees with constant motion: rotations within this angle (degrees) ..."""
+    prior_agreement_translation: float
+    """... and translations within this fraction of the last inter-frame motion's length."""
     rotation_hypothesis_delta: float
     """Size of the small rotations among DSO's fallback hypotheses (quaternion components)."""
     scale_translation: float

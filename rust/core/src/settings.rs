@@ -182,6 +182,12 @@ define_settings! {
     /// two kept, even when the prior's result is already good enough: a prior that is wrong but
     /// plausible must not win by being first.
     prior_check_constant_motion: bool = true,
+    /// ... but replaces a prior's good-enough result only with an RMSE below this factor times
+    /// the prior's: a near tie is both starts reaching the same minimum, within the alignment's
+    /// noise, and switching on it jittered hand-held trajectories (7-Scenes: constant motion
+    /// won 55 of 472 frames by less than 3 %, giving 84 keyframes instead of 74 and APE 0.352
+    /// instead of 0.322).
+    prior_check_margin: f64 = 0.97,
     /// The check is skipped when the prior agrees with constant motion: rotations within this
     /// angle (degrees) ...
     prior_agreement_rotation_deg: f64 = 0.25,
@@ -503,6 +509,9 @@ impl Settings {
                 "settings loop_min_keyframe_gap must be >= 1 and loop_min_inliers >= 6, got {} and {}",
                 self.loop_min_keyframe_gap, self.loop_min_inliers
             )));
+        }
+        if !(self.prior_check_margin > 0.0 && self.prior_check_margin <= 1.0) {
+            return Err(Error::input(format!("setting prior_check_margin must be in (0, 1], got {}", self.prior_check_margin)));
         }
         if !(0.0..=1.0).contains(&self.loop_place_min_shift) {
             return Err(Error::input(format!("setting loop_place_min_shift must be in [0, 1], got {}", self.loop_place_min_shift)));

@@ -758,7 +758,7 @@ impl Odometry {
                     let fraction = (*j - first.index) as f64 / (index - first.index).max(1) as f64;
                     let interpolated = Se3::exp(&(res.pose.log() * fraction));
                     let starts = if *j == index { vec![*start] } else { vec![*start, interpolated] };
-                    let tracked = tracker.track_at_least(pyramid, &starts, starts.len(), *affine, *exposure, None).ok().filter(|r| !r.lost);
+                    let tracked = tracker.track_at_least(pyramid, &starts, starts.len(), 1.0, *affine, *exposure, None).ok().filter(|r| !r.lost);
                     let link = |t| PoseLink::Keyframe { kf: kf0, t_frame_kf: t };
                     match tracked {
                         Some(r) if *j == index => last_pose = r.alignment.pose, // the second keyframe's start

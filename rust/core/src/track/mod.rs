@@ -514,16 +514,19 @@ impl FrameTracker {
     /// finest RMSE is within `retrack_threshold` × `reference_rmse` (the last frame's), abandon a
     /// hypothesis as soon as a level is much worse than the best so far, and return the best.
     pub fn track(&self, frame: &Pyramid, hypotheses: &[Se3], affine: AffineBrightness, exposure: f64, reference_rmse: Option<f64>) -> Result<TrackResult> {
-        self.track_at_least(frame, hypotheses, 1, affine, exposure, reference_rmse)
+        self.track_at_least(frame, hypotheses, 1, 1.0, affine, exposure, reference_rmse)
     }
 
     /// [`Self::track`], trying at least the first `min_tried` hypotheses before stopping at a good
-    /// enough one.
+    /// enough one; a hypothesis tried only because of `min_tried` replaces a good-enough one
+    /// only with an RMSE below `margin` times its.
+    #[allow(clippy::too_many_arguments)]
     pub fn track_at_least(
         &self,
         frame: &Pyramid,
         hypotheses: &[Se3],
         min_tried: usize,
+        margin: f64,
         affine: AffineBrightness,
         exposure: f64,
         reference_rmse: Option<f64>,
@@ -557,7 +560,8 @@ impl FrameTracker {
             let factor = if satisfied { 1.0 } else { s.retrack_threshold };
             let abort: [f64; 5] = std::array::from_fn(|l| achieved[l] * factor);
             let a = self.align(frame, h, affine, exposure, &abort);
-            if !a.aborted && best.as_ref().is_none_or(|(_, b)| a.rmse[0] < b.rmse[0]) {
+            let margin = if satisfied { margin } else { 1.0 };
+            if !a.aborted && best.as_ref().is_none_or(|(_, b)| a.rmse[0] < margin * b.rmse[0]) {
                 achieved = a.rmse;
                 best = Some((i, a));
             }
@@ -627,7 +631,7 @@ impl FrameTracker {
             d.rotation.angle().to_degrees() > s.prior_agreement_rotation_deg || d.translation.norm() > s.prior_agreement_translation * step
         };
         let min_tried = if disagree && s.prior_check_constant_motion { 2 } else { 1 };
-        self.track_at_least(frame, &hyps, min_tried, affine, exposure, reference_rmse)
+        self.track_at_least(frame, &hyps, min_tried, s.prior_check_margin, affine, exposure, reference_rmse)
     }
 }
 
@@ -947,6 +951,29 @@ mod tests {
             }
         }
         assert!(identity_failures >= 1, "identity converged on every case: the test is too easy");
+    }
+
+    #[test]
+    fn a_cross_checked_start_replaces_a_good_one_only_when_clearly_better() {
+        let settings = Settings::default();
+        let (reference, cam) = reference(&settings, 1.0);
+        let tracker = FrameTracker::new(&settings, reference);
+        let gt = pose_at(Vector3::new(0.05, 0.0, 0.6), 4.0);
+        let (img, _) = render_corridor(&cam, &gt, 1.0);
+        let pyr = Pyramid::new(&img, 5);
+        let a = AffineBrightness::default();
+        let nudge = |deg: f64, m: f64| Se3::new(So3::exp(&Vector3::new(0.0, deg.to_radians(), 0.0)), Vector3::new(m, 0.0, 0.0)) * gt;
+        // Two starts in the same basin reach the same minimum: a near tie keeps the first.
+        let tie = tracker.track_at_least(&pyr, &[nudge(0.3, 0.003), nudge(-0.3, -0.003)], 2, 0.97, a, 1.0, None).unwrap();
+        assert_eq!((tie.hypothesis, tie.tried), (0, 2));
+        // A first start far off (12°, 40 cm) ends in a worse minimum: the second one, clearly
+        // better, replaces it.
+        let first = tracker.track(&pyr, &[nudge(0.3, 0.003)], a, 1.0, None).unwrap();
+        let loose = Some(first.alignment.rmse[0] * 4.0);
+        let wrong = tracker.track_at_least(&pyr, &[nudge(12.0, 0.4), nudge(0.3, 0.003)], 2, 0.97, a, 1.0, loose).unwrap();
+        let (rot, trans) = errors(&wrong.alignment.pose, &gt);
+        assert_eq!(wrong.hypothesis, 1);
+        assert!(rot < 0.1 && trans < 0.01, "the second start converged: {rot}°, {trans} m");
     }
 
     #[test]
