@@ -72,9 +72,9 @@ pub struct LoopCloser {
     /// Every keyframe of the segment handed over, places or not: the pose graph's nodes.
     pub keyframes: Vec<usize>,
     /// After a loop is closed (verified and kept by the pose graph), the places of this many
-    /// keyframes that follow are not looked up: they see the same revisit, whose correction was just made (each further loop there
-    /// cost a verification and a pose-graph solve for little change). They still join the
-    /// database, as candidates for later revisits.
+    /// keyframes that follow are not looked up: they see the same revisit, whose correction was
+    /// just made (each further loop there cost a verification and a pose-graph solve for little
+    /// change). They still join the database, as candidates for later revisits.
     pub rest_after_loop: usize,
     /// Places added since the last loop was closed.
     since_loop: usize,
@@ -106,6 +106,9 @@ impl LoopCloser {
     /// Whether keyframe `id` with pose `t_kw` and these points (level-0 pixel, inverse depth)
     /// shows enough that the places nearest in time do not, to be described and looked up.
     pub fn is_new_place(&self, id: usize, t_kw: &Se3, points: &[([f64; 2], f64)], camera: &PinholeCamera) -> bool {
+        if self.min_place_shift <= 0.0 {
+            return true;
+        }
         let inverse = t_kw.inverse();
         // Keyframes leave the window out of order: the nearest places may be on either side.
         let before = self.place_poses.range(..id).rev().take(NEIGHBOUR_PLACES);
@@ -189,9 +192,11 @@ impl LoopCloser {
         // The graph starts from the last solution, which the new edge moves a little: a relative
         // decrease of 1e-3 is converged for poses (tighter, down to 1e-6, took a third more
         // iterations and left the benchmark loops' APE as it was, some better, some worse).
+        let t0 = std::time::Instant::now();
         let report = graph.optimize(&PoseGraphOptions { tolerance: 1e-3, ..PoseGraphOptions::default() })?;
         if crate::diagnostics::enabled() {
-            eprintln!("pose graph: {} iterations, cost {:.1} -> {:.1}", report.iterations, report.initial_cost, report.final_cost);
+            let ms = 1e3 * t0.elapsed().as_secs_f64();
+            eprintln!("pose graph over {} keyframes: {} iterations in {ms:.2} ms, cost {:.1} -> {:.1}", nodes.len(), report.iterations, report.initial_cost, report.final_cost);
         }
         // Consistency: after the solve, the new loop edge and every odometry edge must be
         // explained within a few σ (a wrong loop that slipped through verification cannot be

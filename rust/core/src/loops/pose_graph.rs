@@ -105,12 +105,7 @@ impl PoseGraph {
 
     /// `½ Σ rᵀ Λ r` over the constraints.
     pub fn cost(&self) -> f64 {
-        self.cost_at(&self.poses)
-    }
-
-    fn cost_at(&self, poses: &[Sim3]) -> f64 {
-        let inverses: Vec<Sim3> = self.constraints.iter().map(|c| c.measurement.inverse()).collect();
-        self.cost_with(&inverses, poses)
+        self.cost_with(&self.inverses(), &self.poses)
     }
 
     /// The cost with the measurements' inverses at hand.

@@ -64,12 +64,7 @@ fn close(closer: &mut LoopCloser, store: &RwLock<TrajectoryStore>, camera: &Pinh
         let store = store.read().unwrap_or_else(|poisoned| poisoned.into_inner());
         ids.iter().map(|&id| (id, store.keyframe_poses[id], store.keyframe_corrections[id])).collect()
     };
-    let t1 = Instant::now();
-    let corrected = closer.correct(found, &nodes);
-    if crate::diagnostics::enabled() {
-        eprintln!("pose graph over {} keyframes solved in {:.2} ms", nodes.len(), 1e3 * t1.elapsed().as_secs_f64());
-    }
-    let Ok(Some(corrections)) = corrected else { return };
+    let Ok(Some(corrections)) = closer.correct(found, &nodes) else { return };
     let mut store = store.write().unwrap_or_else(|poisoned| poisoned.into_inner());
     if let Some(event) = closer.loops.last_mut() {
         event.query_frame = store.keyframe_frames[event.query];

@@ -963,9 +963,14 @@ mod tests {
         let pyr = Pyramid::new(&img, 5);
         let a = AffineBrightness::default();
         let nudge = |deg: f64, m: f64| Se3::new(So3::exp(&Vector3::new(0.0, deg.to_radians(), 0.0)), Vector3::new(m, 0.0, 0.0)) * gt;
-        // Two starts in the same basin reach the same minimum: a near tie keeps the first.
-        let tie = tracker.track_at_least(&pyr, &[nudge(0.3, 0.003), nudge(-0.3, -0.003)], 2, 0.97, a, 1.0, None).unwrap();
-        assert_eq!((tie.hypothesis, tie.tried), (0, 2));
+        // Two starts in the same basin reach the same minimum, the second a hair lower: without a
+        // margin it takes over, with one the first is kept.
+        let starts = [nudge(0.0, 0.0), nudge(2.0, 0.05)];
+        let switched = tracker.track_at_least(&pyr, &starts, 2, 1.0, a, 1.0, None).unwrap();
+        let kept = tracker.track_at_least(&pyr, &starts, 2, 0.97, a, 1.0, None).unwrap();
+        assert_eq!((switched.hypothesis, kept.hypothesis, kept.tried), (1, 0, 2));
+        let tie = (kept.alignment.rmse[0] - switched.alignment.rmse[0]) / switched.alignment.rmse[0];
+        assert!((0.0..1e-3).contains(&tie), "not a near tie: {tie}");
         // A first start far off (12°, 40 cm) ends in a worse minimum: the second one, clearly
         // better, replaces it.
         let first = tracker.track(&pyr, &[nudge(0.3, 0.003)], a, 1.0, None).unwrap();
