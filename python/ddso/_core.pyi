@@ -186,6 +186,11 @@ class Settings:
     rotation_only_refuse_ratio: float
     """No map is made while a rotation alone explains the current frame from the initializer's
     first one within this factor of the initializer's RMSE (0: no such check)."""
+    premap_retrack_frames: int
+    """Frames of the initializer's failed attempts (at most this many, the newest before its
+    successful one) are kept and, once the map exists, tracked against its first keyframe from
+    the newest back, so that they get full poses in the map (0: they keep rotation-only or
+    prior-chain poses)."""
     init_points: int
     """Points of the initializer's first frame (level 0; coarser levels get fewer)."""
     init_iterations: list[int]

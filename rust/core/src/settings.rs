@@ -226,6 +226,12 @@ define_settings! {
     /// The initializer makes no map while a rotation alone explains the current frame from its
     /// first one with an RMSE within this factor of its own (0 = no such check).
     rotation_only_refuse_ratio: f64 = 1.25,
+    /// Frames of the initializer's failed attempts (the newest this many of a segment's frames
+    /// before the successful attempt) are kept, and once the map exists they are tracked
+    /// against its first keyframe, from the newest back: they get full poses in the map instead
+    /// of rotation-only or prior-chain ones (0 = off). A kept frame holds its level-0
+    /// intensities (4 bytes per pixel) until the map is made.
+    premap_retrack_frames: usize = 30,
     /// Points of the initializer's first frame (level 0; coarser levels get fewer).
     init_points: usize = 2000,
     /// Gauss-Newton iterations per level of the initializer (finest → coarsest).
@@ -527,6 +533,9 @@ impl Settings {
                 "settings window_min_keyframes ({}) and window_max_keyframes ({}) need 2 <= min <= max <= 100",
                 self.window_min_keyframes, self.window_max_keyframes
             )));
+        }
+        if self.premap_retrack_frames > 1000 {
+            return Err(Error::input(format!("setting premap_retrack_frames must be at most 1000, got {}", self.premap_retrack_frames)));
         }
         if self.active_points == 0 || self.active_points > 100_000 || self.init_points < 50 || self.init_points > 100_000 {
             return Err(Error::input(format!(

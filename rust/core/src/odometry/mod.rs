@@ -15,7 +15,7 @@ mod mapper;
 mod mapping;
 mod store;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
 
@@ -154,6 +154,16 @@ enum Phase {
     Tracking,
 }
 
+/// A frame kept from before its segment's map, to be tracked against the map once it exists.
+struct PremapFrame {
+    index: usize,
+    segment: usize,
+    /// Level-0 intensities (after any photometric correction) and their clipping level.
+    image: Image,
+    clipping: f64,
+    exposure: f64,
+}
+
 /// Monocular direct sparse odometry.
 pub struct Odometry {
     settings: Settings,
@@ -178,6 +188,9 @@ pub struct Odometry {
     /// reference: that of the keyframe itself).
     last_score: f64,
     prior_scale: PriorScale,
+    /// Frames of the current segment's failed initializer attempts, oldest first, to be
+    /// tracked once its map exists (see `Settings::premap_retrack_frames`).
+    premap: VecDeque<PremapFrame>,
     segment: usize,
     /// The map is young (its first keyframes): keyframes are made before the next frame is
     /// tracked even with concurrent mapping, because the RMSE checks may still reject the map.
@@ -292,6 +305,7 @@ impl Odometry {
             first_rmse: None,
             last_score: 0.0,
             prior_scale: PriorScale::default(),
+            premap: VecDeque::new(),
             segment: 0,
             map_young: true,
             segment_origin: Se3::identity(),
@@ -618,6 +632,100 @@ impl Odometry {
         }
     }
 
+    /// An initializer attempt ended without a map: the frames it kept (before `before`, where
+    /// the next attempt starts) are kept for tracking once a map exists, at most
+    /// `premap_retrack_frames` of the newest.
+    fn keep_premap_frames(&mut self, init: &Initializer, before: usize) {
+        let cap = self.settings.premap_retrack_frames;
+        if self.premap.back().is_some_and(|f| f.segment != self.segment) {
+            self.premap.clear();
+        }
+        if cap == 0 {
+            return;
+        }
+        let first = &init.first;
+        let frames = std::iter::once((first.index, &first.pyramid, first.exposure)).chain(init.kept_frames().map(|(j, p, e)| (*j, p, *e)));
+        for (j, pyramid, exposure) in frames {
+            if j >= before || self.premap.back().is_some_and(|f| f.index >= j) {
+                continue;
+            }
+            let level = pyramid.level(0);
+            self.premap.push_back(PremapFrame { index: j, segment: self.segment, image: level.to_image(), clipping: f64::from(level.clipping), exposure });
+        }
+        while self.premap.len() > cap {
+            self.premap.pop_front();
+        }
+    }
+
+    /// Once a map exists: the kept frames before its first keyframe are tracked against it, from
+    /// the newest back (each from the newest one tracked, with the motion between the two last
+    /// tracked, the step its old pose had, and no motion), while alignments stay as good as the
+    /// initializer's frames' (`reference_rmse` times `retrack_threshold`) and are not lost; a
+    /// frame or two that fail (a flash, blur) are passed over. The frames then sit in the map
+    /// rather than on a rotation-only or prior chain (whose translation is zero or a guess).
+    /// Older frames keep their old poses, moved rigidly with the oldest frame tracked, so that
+    /// the chain stays continuous. `second` is the re-tracked pose of the frame after the first
+    /// keyframe, when there is one.
+    fn retrack_premap(&mut self, tracker: &FrameTracker, kf0: usize, first: usize, second: Option<Se3>, reference_rmse: f64) {
+        const MAX_PASSED_OVER: usize = 2;
+        let frames: Vec<PremapFrame> = std::mem::take(&mut self.premap).into_iter().filter(|f| f.segment == self.segment && f.index < first).collect();
+        let limit = reference_rmse * self.settings.retrack_threshold;
+        let old_pose = |store: &TrajectoryStore, j: usize| match store.frames[j].link {
+            PoseLink::Keyframe { kf, t_frame_kf } if kf == kf0 => Some(t_frame_kf),
+            _ => None,
+        };
+        // (index, old pose, new pose) of the oldest frame tracked so far; the first keyframe.
+        let mut newer = (first, Se3::identity(), Se3::identity());
+        // Motion per frame going back (T_j · T_{j+1}^-1), from the two oldest frames tracked.
+        let mut step = second.map(|t| t.inverse());
+        let mut affine = AffineBrightness::default();
+        for f in frames.iter().rev() {
+            let gap = newer.0 - f.index;
+            if gap > MAX_PASSED_OVER + 1 {
+                break;
+            }
+            let old = old_pose(&self.store(), f.index);
+            let mut starts = vec![newer.2];
+            if let Some(m) = step {
+                starts.push((0..gap).fold(newer.2, |t, _| m * t));
+            }
+            if let Some(o) = old {
+                starts.push(o * newer.1.inverse() * newer.2);
+            }
+            let pyramid = Pyramid::new(&f.image, self.settings.pyramid_levels).with_clipping(f.clipping);
+            let tracked = tracker.track_at_least(&pyramid, &starts, starts.len(), 1.0, affine, f.exposure, Some(reference_rmse)).ok();
+            let good = tracked.as_ref().is_some_and(|r| !r.lost && r.alignment.rmse[0] <= limit);
+            if crate::diagnostics::enabled() {
+                if let Some(r) = &tracked {
+                    let verdict = if good { "tracked on it" } else { "not tracked" };
+                    eprintln!("  frame {} before the map {verdict}: rmse {:.2} (limit {limit:.2}), lost {}", f.index, r.alignment.rmse[0], r.lost);
+                }
+            }
+            let Some(r) = tracked.filter(|_| good) else { continue };
+            let pose = r.alignment.pose;
+            self.store_mut().frames[f.index].link = PoseLink::Keyframe { kf: kf0, t_frame_kf: pose };
+            if gap == 1 {
+                step = Some(pose * newer.2.inverse());
+            }
+            affine = r.alignment.affine;
+            newer = (f.index, old.unwrap_or(pose), pose);
+        }
+        let (oldest, old, new) = newer;
+        if oldest == first {
+            return;
+        }
+        let shift = old.inverse() * new;
+        let segment = self.segment;
+        let mut store = self.store_mut();
+        for rec in store.frames.iter_mut().filter(|r| r.segment == segment && r.index < oldest) {
+            if let PoseLink::Keyframe { kf, t_frame_kf } = rec.link {
+                if kf == kf0 {
+                    rec.link = PoseLink::Keyframe { kf, t_frame_kf: t_frame_kf * shift };
+                }
+            }
+        }
+    }
+
     fn start_initializer(&mut self, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64) {
         let t0 = Instant::now();
         let first = InitFrame { index, timestamp, pyramid, exposure };
@@ -649,6 +757,7 @@ impl Odometry {
             InitStatus::Failed => {
                 // Start over from this frame.
                 self.prior_scale.clear();
+                self.keep_premap_frames(&init, index);
                 self.start_initializer(index, timestamp, pyramid, exposure);
                 self.result(index, f64::NAN, 0, 0, false)
             }
@@ -665,6 +774,7 @@ impl Odometry {
                     // (a learned prior's translation then easily leads it to a wrong map).
                     // Start over from this frame, which the next ones overlap.
                     self.prior_scale.clear();
+                    self.keep_premap_frames(&init, index);
                     self.start_initializer(index, timestamp, pyramid, exposure);
                     self.result(index, f64::NAN, 0, 0, false)
                 }
@@ -747,6 +857,9 @@ impl Odometry {
                 let tracker = FrameTracker::new(&self.settings, reference).with_parallel(!self.mapping.is_concurrent());
                 let estimates: std::collections::HashMap<usize, (Se3, AffineBrightness)> =
                     res.frame_poses.iter().map(|(i, t, a)| (*i, (*t, *a))).collect();
+                // The frame after the first keyframe, as tracked again: where frames before the
+                // map are tracked from.
+                let mut after_first: Option<(Se3, f64)> = None;
                 for (j, pyramid, exposure) in init.kept_frames() {
                     if *j == first.index {
                         continue;
@@ -760,6 +873,9 @@ impl Odometry {
                     let starts = if *j == index { vec![*start] } else { vec![*start, interpolated] };
                     let tracked = tracker.track_at_least(pyramid, &starts, starts.len(), 1.0, *affine, *exposure, None).ok().filter(|r| !r.lost);
                     let link = |t| PoseLink::Keyframe { kf: kf0, t_frame_kf: t };
+                    if let (Some(r), true) = (&tracked, *j == first.index + 1) {
+                        after_first = Some((r.alignment.pose, r.alignment.rmse[0]));
+                    }
                     match tracked {
                         Some(r) if *j == index => last_pose = r.alignment.pose, // the second keyframe's start
                         Some(r) => self.store_mut().frames[*j].link = link(r.alignment.pose),
@@ -767,8 +883,11 @@ impl Odometry {
                         None => {}
                     }
                 }
+                let reference_rmse = after_first.map_or(init.last_rmse, |(_, rmse)| rmse);
+                self.retrack_premap(&tracker, kf0, first.index, after_first.map(|(pose, _)| pose), reference_rmse);
             }
         }
+        self.premap.clear();
         // Points: the initializer's depths, held by a prior during the first optimizations.
         let host = first.pyramid.level(0);
         let wanted = self.settings.active_points;
@@ -1051,6 +1170,7 @@ impl Odometry {
         }
         self.tracker = None;
         self.phase = Phase::Empty;
+        self.premap.clear();
         self.segment += 1;
         self.map_young = true;
         self.window_size = (0, 0);

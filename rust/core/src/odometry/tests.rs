@@ -517,3 +517,60 @@ fn global_refinement_lowers_the_energy_and_keeps_the_trajectory() {
     assert!(e_refined <= e_online * 1.05 + 1e-4, "refined {e_refined} m vs online {e_online} m");
     assert!(refinement.points().len() >= points);
 }
+
+/// The corridor with frame 6 replaced by noise: the initializer fails on it and starts again
+/// after it, so the map's first keyframe comes after frames 0-5, which the first attempt had.
+fn run_with_noise_frame(frames: usize, settings: Settings) -> (Odometry, Vec<Se3>) {
+    let cam = camera();
+    let mut odo = Odometry::new(cam, settings).unwrap();
+    let gts: Vec<Se3> = (0..frames).map(gt_pose).collect();
+    let mut rng = crate::testing::TestRng::new(7);
+    for (i, gt) in gts.iter().enumerate() {
+        let (mut img, _) = render_corridor(&cam, gt, 1.0);
+        if i == 6 {
+            img.data.iter_mut().for_each(|v| *v = rng.range(0.0, 255.0) as f32);
+        }
+        odo.track(&img, i as f64 * 0.1, None, None).unwrap();
+    }
+    (odo, gts)
+}
+
+/// Position errors of the frames before `first` (None: no pose), in the map frame of `first`
+/// scaled to the ground truth by the frames from `first` on.
+fn premap_position_errors(odo: &Odometry, gts: &[Se3], first: usize) -> Vec<Option<f64>> {
+    let traj = odo.trajectory();
+    let poses: Vec<Option<Se3>> = traj.iter().map(|e| e.pose).collect();
+    let p0 = poses[first].expect("the first keyframe has a pose");
+    let (mut num, mut den) = (0.0, 0.0);
+    for i in first..poses.len() {
+        let Some(p) = poses[i] else { continue };
+        let e = (p.inverse() * p0).translation;
+        let g = (gts[i] * gts[first].inverse()).translation;
+        num += e.dot(&g);
+        den += e.norm_squared();
+    }
+    let scale = num / den;
+    (0..first)
+        .map(|i| poses[i].map(|p| ((p.inverse() * p0).translation * scale - (gts[i] * gts[first].inverse()).translation).norm()))
+        .collect()
+}
+
+#[test]
+fn frames_before_the_map_are_tracked_on_it() {
+    // The noise frame's RMSE (about 22) fails the attempt.
+    let settings = Settings { init_max_rmse: 15.0, ..Settings::default() };
+    let (odo, gts) = run_with_noise_frame(24, settings.clone());
+    let traj = odo.trajectory();
+    let first = traj.iter().position(|e| e.is_keyframe).expect("a map");
+    assert!(first > 6, "the noise frame should restart the initializer (first keyframe {first})");
+    let errors = premap_position_errors(&odo, &gts, first);
+    for (i, e) in errors.iter().enumerate().filter(|(i, _)| *i != 6) {
+        let e = e.unwrap_or_else(|| panic!("frame {i} before the map has no pose"));
+        assert!(e < 0.05, "frame {i}: position error {e:.3} m");
+    }
+    // Without it, those frames keep no pose or one far off (the test can fail).
+    let off = Settings { premap_retrack_frames: 0, ..settings };
+    let (odo, gts) = run_with_noise_frame(24, off);
+    let errors = premap_position_errors(&odo, &gts, first);
+    assert!(errors.iter().any(|e| e.is_none_or(|e| e >= 0.05)), "{errors:?}");
+}
