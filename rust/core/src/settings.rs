@@ -240,11 +240,8 @@ define_settings! {
     /// `α_w (Σ(ρ − 1)² + N|t|²)` would exceed this times N (DSO's α_k = 2.5²).
     init_snap_energy: f64 = 6.25,
     /// … and it keeps its depths from then on once the median translational flow (pixels, at
-    /// the 640×480 scale) reaches this; before, each frame starts again from flat depth. (DSO
-    /// has no such gate. With 8 the shared 7-Scenes map came at frame 18, DSO's at 15; with 6
-    /// at 17, and over five starts 7-Scenes' mean APE went from 0.348 to 0.289 m in plain mode,
-    /// the rest within their spread: `bench_spread.py --compare init_snap_flow=6`.)
-    init_snap_flow: f64 = 6.0,
+    /// the 640×480 scale) reaches this; before, each frame starts again from flat depth.
+    init_snap_flow: f64 = 8.0,
     /// Frames tracked after snapping before the window is started …
     init_frames_after_snap: usize = 5,
     /// … and the median translational flow (pixels, at the 640×480 scale) the depths must be
