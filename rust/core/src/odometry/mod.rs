@@ -703,7 +703,17 @@ impl Odometry {
             }
             let Some(r) = tracked.filter(|_| good) else { continue };
             let pose = r.alignment.pose;
-            self.store_mut().frames[f.index].link = PoseLink::Keyframe { kf: kf0, t_frame_kf: pose };
+            {
+                let mut store = self.store_mut();
+                // Frames passed over between this one and the newer: their old poses, moved with
+                // the newer frame as the older ones are with the oldest below.
+                for j in f.index + 1..newer.0 {
+                    if let Some(o) = old_pose(&store, j) {
+                        store.frames[j].link = PoseLink::Keyframe { kf: kf0, t_frame_kf: o * newer.1.inverse() * newer.2 };
+                    }
+                }
+                store.frames[f.index].link = PoseLink::Keyframe { kf: kf0, t_frame_kf: pose };
+            }
             if gap == 1 {
                 step = Some(pose * newer.2.inverse());
             }
