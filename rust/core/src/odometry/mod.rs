@@ -157,7 +157,6 @@ enum Phase {
 /// A frame kept from before its segment's map, to be tracked against the map once it exists.
 struct PremapFrame {
     index: usize,
-    segment: usize,
     /// Level-0 intensities (after any photometric correction) and their clipping level.
     image: Image,
     clipping: f64,
@@ -189,7 +188,8 @@ pub struct Odometry {
     last_score: f64,
     prior_scale: PriorScale,
     /// Frames of the current segment's failed initializer attempts, oldest first, to be
-    /// tracked once its map exists (see `Settings::premap_retrack_frames`).
+    /// tracked once its map exists (see `Settings::premap_retrack_frames`); cleared when the map
+    /// is made and when the segment ends.
     premap: VecDeque<PremapFrame>,
     segment: usize,
     /// The map is young (its first keyframes): keyframes are made before the next frame is
@@ -637,9 +637,6 @@ impl Odometry {
     /// `premap_retrack_frames` of the newest.
     fn keep_premap_frames(&mut self, init: &Initializer, before: usize) {
         let cap = self.settings.premap_retrack_frames;
-        if self.premap.back().is_some_and(|f| f.segment != self.segment) {
-            self.premap.clear();
-        }
         if cap == 0 {
             return;
         }
@@ -650,7 +647,7 @@ impl Odometry {
                 continue;
             }
             let level = pyramid.level(0);
-            self.premap.push_back(PremapFrame { index: j, segment: self.segment, image: level.to_image(), clipping: f64::from(level.clipping), exposure });
+            self.premap.push_back(PremapFrame { index: j, image: level.to_image(), clipping: f64::from(level.clipping), exposure });
         }
         while self.premap.len() > cap {
             self.premap.pop_front();
@@ -668,7 +665,8 @@ impl Odometry {
     /// keyframe, when there is one.
     fn retrack_premap(&mut self, tracker: &FrameTracker, kf0: usize, first: usize, second: Option<Se3>, reference_rmse: f64) {
         const MAX_PASSED_OVER: usize = 2;
-        let frames: Vec<PremapFrame> = std::mem::take(&mut self.premap).into_iter().filter(|f| f.segment == self.segment && f.index < first).collect();
+        // All before `first`: each attempt keeps only frames before the one that follows it.
+        let frames = std::mem::take(&mut self.premap);
         let limit = reference_rmse * self.settings.retrack_threshold;
         let old_pose = |store: &TrajectoryStore, j: usize| match store.frames[j].link {
             PoseLink::Keyframe { kf, t_frame_kf } if kf == kf0 => Some(t_frame_kf),
