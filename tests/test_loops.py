@@ -61,10 +61,9 @@ def test_loops_on_an_orbit_are_true_and_remove_the_drift() -> None:
     before = ape(online.trajectory(), seq.groundtruth)["rmse"]
     after = ape(closed.trajectory(), seq.groundtruth)["rmse"]
     assert after <= 0.5 * before, (before, after)
-    # The point cloud follows the corrected keyframes: after one similarity fit to the true
-    # positions (from the renderer's depth at each point's host pixel), its points are closer
-    # to the truth than online ones.
-    assert _map_error(closed, seq) < _map_error(online, seq)
+    # The point cloud follows the corrected keyframes: its points are closer to the truth than
+    # online ones (measured 0.31 -> 0.11 m).
+    assert _map_error(closed, seq) < 0.7 * _map_error(online, seq)
     # The global refinement after the loops (points are offered the keyframes across each
     # loop): lower photometric energy and a trajectory at least as good (measured 0.0133 ->
     # 0.0094).
@@ -90,6 +89,10 @@ def test_loops_on_their_own_thread_with_concurrent_mapping() -> None:
 
 
 def _map_error(tracker: Tracker, seq) -> float:
+    """Median distance of the map points from their true positions (from the renderer's depth
+    at each point's host pixel), after the similarity that fits the trajectory to the truth.
+    A least-squares fit of the points themselves is ruled by the farthest few (inverse depths
+    near zero), which pull its scale to nothing: it measured 3.1 m online and with loops alike."""
     from ddso.evaluation import umeyama_alignment
 
     m = tracker.map_points(include_active=False)
@@ -100,7 +103,8 @@ def _map_error(tracker: Tracker, seq) -> float:
     local = rays * depth[:, None]
     poses = seq.poses[m.host_frame]
     truth = np.einsum("nij,nj->ni", poses[:, :3, :3], local) + poses[:, :3, 3]
-    fit = umeyama_alignment(m.position, truth)
+    traj = tracker.trajectory()
+    fit = umeyama_alignment(traj.positions[traj.valid], seq.poses[traj.frame_indices[traj.valid]][:, :3, 3])
     placed = m.position @ fit[:3, :3].T + fit[:3, 3]
     return float(np.median(np.linalg.norm(placed - truth, axis=1)))
 

@@ -4,7 +4,7 @@ use std::collections::VecDeque;
 
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
-use crate::window::{ResidualState, WindowPoint};
+use crate::window::{ResidualState, WindowPoint, MIN_IDEPTH};
 
 /// Most keyframes besides the host a map point records as observers (the window holds at most
 /// a handful of keyframes, so this is never the limit with DSO's settings).
@@ -31,9 +31,13 @@ pub struct MapPoint {
 
 impl MapPoint {
     /// The map point of a window point whose host has world-to-camera pose `t_hw`, or `None`
-    /// when its inverse depth is not positive and finite.
+    /// when its inverse depth is not finite or lies at the window's floor.
     pub fn of_window_point(point: &WindowPoint, t_hw: &Se3, camera: &PinholeCamera, segment: usize) -> Option<Self> {
-        if !(point.idepth > 0.0 && point.idepth.is_finite()) {
+        // A point the optimization pushed down to the floor (each step may quarter an inverse
+        // depth, so it fell for several) wanted to go behind infinity: an outlier whose depth
+        // is no measurement. In the map it would sit a million scene units out (4 in 10,000
+        // points on a room orbit) and ruin every bounding box and similarity fit of the cloud.
+        if !(point.idepth > 10.0 * MIN_IDEPTH && point.idepth.is_finite()) {
             return None;
         }
         let centre = point.patch.offsets[..point.patch.len].iter().position(|o| *o == [0.0, 0.0]).unwrap_or(0);

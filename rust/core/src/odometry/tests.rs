@@ -456,6 +456,8 @@ fn a_map_point_keeps_its_inlier_observers_and_follows_its_host() {
     let uv = cam.project(&back).unwrap();
     assert!((uv.x - 120.0).abs() < 1e-9 && (uv.y - 90.0).abs() < 1e-9 && (back.z - 4.0).abs() < 1e-9);
     assert!(MapPoint::of_window_point(&WindowPoint::new(3, p.patch.clone(), -1.0), &pose, &cam, 0).is_none());
+    // Nor a point the window pushed down to its inverse-depth floor (an outlier, not a depth).
+    assert!(MapPoint::of_window_point(&WindowPoint::new(3, p.patch.clone(), crate::window::MIN_IDEPTH), &pose, &cam, 0).is_none());
 }
 
 #[test]

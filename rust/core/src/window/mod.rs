@@ -34,6 +34,8 @@ pub use optimize::{optimize, OptimizationReport, WindowOptions};
 
 /// Parameters per keyframe: SE(3) (6) and affine brightness (2).
 pub const FRAME_DIM: usize = 8;
+/// The least inverse depth a window step leaves a point (it stays positive; see `apply_step`).
+pub const MIN_IDEPTH: f64 = 1e-6;
 /// Pinhole intrinsics (fx, fy, cx, cy).
 pub const INTRINSICS_DIM: usize = 4;
 /// Parameters of one host-target pair of the residual Jacobian: relative pose (6), host affine

@@ -6,7 +6,7 @@ use nalgebra::{DVector, Vector6};
 use super::hessian::{linearize, linearize_classifying, photometric_energy, FrameSystem};
 use super::schur::{back_substitute, reduce};
 use super::solve::{gauge_basis, project_out_gauge, ConditioningScales, ReducedSolver, SolverChoice};
-use super::{Window, FRAME_DIM};
+use super::{Window, FRAME_DIM, MIN_IDEPTH};
 use crate::error::Result;
 use crate::geometry::Se3;
 use crate::residual::AffineBrightness;
@@ -172,7 +172,7 @@ fn apply_step(window: &mut Window, delta: &DVector<f64>, depth_steps: &[f64]) {
     }
     for (p, d) in window.points.iter_mut().zip(depth_steps) {
         // Inverse depths stay positive: a point does not cross the camera plane in one step.
-        p.idepth = (p.idepth + d).max(p.idepth * 0.25).max(1e-6);
+        p.idepth = (p.idepth + d).max(p.idepth * 0.25).max(MIN_IDEPTH);
     }
     if window.optimize_intrinsics {
         let o = window.keyframes.len() * FRAME_DIM;
