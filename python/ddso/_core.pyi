@@ -259,6 +259,10 @@ class Settings:
     """Weight of the prior pulling each keyframe's affine a toward 0."""
     affine_prior_b: float
     """Weight of the prior pulling each keyframe's affine b toward 0."""
+    marginalization_weight: float
+    """Factor on the information of the points marginalized into the window's prior (1: as
+    linearized, DSO's way; 0: the prior keeps none, so the window forgets what it marginalized,
+    which measured more accurate on real frames and less on rendered ones)."""
     anchor_prior: float
     """Weight holding the first keyframe of a map at its pose (fixes the world frame)."""
     sparse_min_keyframes: int

@@ -311,6 +311,14 @@ define_settings! {
     /// The window optimization stops when a step changes the energy by less than this
     /// fraction (0 = only the iteration cap and small increments stop it).
     window_convergence_energy: f64 = 1e-3,
+    /// Factor on the information of the points marginalized into the window's prior (1 = as
+    /// linearized, DSO's way). 0 keeps no point information in it, and the window then holds
+    /// no memory of the keyframes it marginalized: measured better on the shared real
+    /// sequences (five starts, mean APE 7-Scenes 0.348 -> 0.275 m plain, 0.337 -> 0.272 with
+    /// TrajNet; KITTI 00 0.529 -> 0.495 plain) and worse on rendered ones (drive 301 with
+    /// TrajNet 0.031 -> 0.100 m, one of five plain runs of drive 305 diverged); factors from
+    /// 0.01 to 0.25 measured no better than 1.
+    marginalization_weight: f64 = 1.0,
     /// Weight of the prior pulling each keyframe's affine a toward 0.
     affine_prior_a: f64 = 1e3,
     /// Weight of the prior pulling each keyframe's affine b toward 0.
@@ -478,6 +486,7 @@ impl Settings {
             ("marginalize_max_log_affine", self.marginalize_max_log_affine),
             ("affine_prior_a", self.affine_prior_a),
             ("affine_prior_b", self.affine_prior_b),
+            ("marginalization_weight", self.marginalization_weight),
             ("anchor_prior", self.anchor_prior),
             ("window_convergence_energy", self.window_convergence_energy),
             ("activation_min_quality", self.activation_min_quality),

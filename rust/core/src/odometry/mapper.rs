@@ -320,6 +320,7 @@ impl Mapper {
             affine_prior_a: if young { s.init_affine_prior_a } else { s.affine_prior_a },
             affine_prior_b: if young { s.init_affine_prior_b } else { s.affine_prior_b },
             anchor_prior: s.anchor_prior,
+            marginalization_weight: s.marginalization_weight,
             project_gauge: true,
             scales: ConditioningScales {
                 translation: s.scale_translation,

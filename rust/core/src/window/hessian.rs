@@ -162,6 +162,21 @@ impl FrameSystem {
         (h, g)
     }
 
+    /// Multiply the whole system (every block and the gradient) by `k`.
+    pub fn scale(&mut self, k: f64) {
+        for m in self.blocks.iter_mut().flatten() {
+            **m *= k;
+        }
+        for m in &mut self.frame_intrinsics {
+            *m *= k;
+        }
+        self.intrinsics_block *= k;
+        for g in &mut self.g {
+            *g *= k;
+        }
+        self.g_intrinsics *= k;
+    }
+
     /// Add a dense symmetric matrix and vector of this system's dimension (e.g. a prior).
     pub fn add_dense(&mut self, h: &DMatrix<f64>, g: &DVector<f64>) {
         let k = self.frames;

@@ -302,7 +302,10 @@ pub fn marginalize_points(window: &mut Window, indices: &[usize], options: &Wind
     }
     let selected: Vec<WindowPoint> = indices.iter().map(|&i| window.points[i].clone()).collect();
     let lin = linearize_points(window, &selected, options);
-    let reduced = reduce(&lin, 0.0, options.parallel);
+    let mut reduced = reduce(&lin, 0.0, options.parallel);
+    if options.marginalization_weight != 1.0 {
+        reduced.scale(options.marginalization_weight);
+    }
     let mut prior = std::mem::take(&mut window.prior);
     prior.absorb(window, &reduced);
     prior.sanitize(window, &options.scales);

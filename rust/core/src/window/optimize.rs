@@ -46,6 +46,9 @@ pub struct WindowOptions {
     /// energy at the current state and the keyframes' thresholds (in the first linearization,
     /// see [`super::hessian::linearize_classifying`]), and store those states in the window.
     pub classify_residuals: bool,
+    /// Factor on the information (and linear term) of the points marginalized into the prior
+    /// (1 = as linearized; 0 = the prior keeps no point information).
+    pub marginalization_weight: f64,
 }
 
 impl Default for WindowOptions {
@@ -67,6 +70,7 @@ impl Default for WindowOptions {
             convergence_energy: 1e-3,
             parallel: true,
             classify_residuals: false,
+            marginalization_weight: 1.0,
         }
     }
 }

@@ -3,7 +3,7 @@
 use nalgebra::{DMatrix, DVector, Vector3};
 
 use super::hessian::{linearize, linearize_points, FrameSystem};
-use super::marginalize::{marginalize_keyframe, remove_points, MarginalizationPrior};
+use super::marginalize::{marginalize_keyframe, marginalize_points, remove_points, MarginalizationPrior};
 use super::optimize::{add_frame_priors, total_energy};
 use super::schur::{back_substitute, full_system, reduce};
 use super::solve::{gauge_basis, solve_symmetric, ConditioningScales, ReducedSolver, SolverChoice};
@@ -316,6 +316,30 @@ fn the_anchor_leaves_no_trace_in_the_marginalization_prior() {
     assert!(diff <= 1e-9 * scale, "information differs by {diff:e} (largest entry {scale:e})");
     let (ba, bb) = (a.b.component_mul(&s), b.b.component_mul(&s));
     assert!((&ba - &bb).amax() <= 1e-9 * bb.amax().max(1e-12), "{ba} vs {bb}");
+}
+
+#[test]
+fn the_marginalization_weight_scales_the_points_information() {
+    // Marginalized with weight k, points leave k times their information and linear term in the
+    // prior (the prior's clean-up is scale-equivariant), and nothing at weight 0.
+    let sc = corridor_window(5, 300, 0.0, 0.0, 0.0, 9);
+    let marginalized = |weight: f64| {
+        let mut w = sc.window.clone();
+        for k in w.keyframes.iter_mut().skip(1) {
+            k.pose = Se3::exp(&nalgebra::Vector6::new(0.01, -0.005, 0.02, 0.002, -0.001, 0.003)) * k.pose;
+        }
+        let idx: Vec<usize> = (0..w.points.len()).step_by(3).collect();
+        let opts = WindowOptions { marginalization_weight: weight, ..options() };
+        let removed = marginalize_points(&mut w, &idx, &opts);
+        assert_eq!(removed.len(), idx.len());
+        w.prior
+    };
+    let (full, half, none) = (marginalized(1.0), marginalized(0.5), marginalized(0.0));
+    let scale = full.h.amax();
+    assert!(scale > 0.0 && full.b.amax() > 0.0);
+    assert!((&half.h * 2.0 - &full.h).amax() <= 1e-9 * scale, "information not halved");
+    assert!((&half.b * 2.0 - &full.b).amax() <= 1e-9 * full.b.amax(), "linear term not halved");
+    assert!(none.is_empty() && none.b.iter().all(|v| *v == 0.0));
 }
 
 /// A host patch and pair of the corridor window, with the pieces the kernel needs.
