@@ -315,9 +315,8 @@ define_settings! {
     /// linearized, DSO's way). 0 keeps no point information in it, and the window then holds
     /// no memory of the keyframes it marginalized: measured better on the shared real
     /// sequences (five starts, mean APE 7-Scenes 0.348 -> 0.275 m plain, 0.337 -> 0.272 with
-    /// TrajNet; KITTI 00 0.529 -> 0.495 plain) and worse on rendered ones (drive 301 with
-    /// TrajNet 0.031 -> 0.100 m, one of five plain runs of drive 305 diverged); factors from
-    /// 0.01 to 0.25 measured no better than 1.
+    /// TrajNet; KITTI 00 0.529 -> 0.495 plain) and mostly worse on rendered ones (drive 301
+    /// with TrajNet 0.031 -> 0.100 m); factors from 0.01 to 0.25 measured no better than 1.
     marginalization_weight: f64 = 1.0,
     /// Weight of the prior pulling each keyframe's affine a toward 0.
     affine_prior_a: f64 = 1e3,
