@@ -35,8 +35,9 @@ impl MapPoint {
     pub fn of_window_point(point: &WindowPoint, t_hw: &Se3, camera: &PinholeCamera, segment: usize) -> Option<Self> {
         // A point the optimization pushed down to the floor (each step may quarter an inverse
         // depth, so it fell for several) wanted to go behind infinity: an outlier whose depth
-        // is no measurement. In the map it would sit a million scene units out (4 in 10,000
-        // points on a room orbit) and ruin every bounding box and similarity fit of the cloud.
+        // is no measurement. In the map it would sit a million scene units out (5 of 32,835
+        // map points on the loop tests' orbit, first 200 frames) and ruin every bounding box
+        // and similarity fit of the cloud.
         if !(point.idepth > 10.0 * MIN_IDEPTH && point.idepth.is_finite()) {
             return None;
         }
