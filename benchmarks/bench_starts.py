@@ -6,7 +6,10 @@ and 3rd frame (the camera 2-3x faster; near the end of a sequence a clip is cut 
 the shipped TrajNet (DDSO). Per start: the frame of the clip at which the map was created, the
 tracking losses, and the clip's APE (Sim(3)-aligned RMSE over the frames with a pose) as a
 percentage of the clip's path; a start is *wrong* when that exceeds 5 % (a map that is not the
-scene).
+scene). Also per start, the rotation drift: the largest rotation error of a posed frame relative
+to the frame where the map was made, over the rest of the clip (positions can look right while a
+map made on a wrong translation direction turns the camera tens of degrees away: the APE does not
+see that).
 
     python benchmarks/bench_starts.py [--sequences kitti00 7scenes synthetic] [--strides 1 2 3]
                                       [--modes plain trajnet] [--every 10] [--clip 60] [--out DIR]
@@ -58,6 +61,20 @@ def load_sequences(names: list[str]):
             raise SystemExit(f"unknown sequence {name!r}")
 
 
+def rotation_drift(traj, gt, init: int) -> float | None:
+    """Largest rotation error (degrees) of a posed frame from ``init`` on, each relative to frame
+    ``init``: ``angle((R_init⁻¹ R_k)_estimate⁻¹ (R_init⁻¹ R_k)_truth)``."""
+    valid = np.asarray(traj.valid, dtype=bool)
+    if init is None or init >= len(valid) or not valid[init]:
+        return None
+    est, tru = np.asarray(traj.poses)[:, :3, :3], np.asarray(gt.poses)[:, :3, :3]
+    worst = 0.0
+    for k in np.flatnonzero(valid[init:]) + init:
+        d = (est[init].T @ est[k]).T @ (tru[init].T @ tru[k])
+        worst = max(worst, float(np.degrees(np.arccos(np.clip((np.trace(d) - 1.0) / 2.0, -1.0, 1.0)))))
+    return worst
+
+
 def run_clip(camera, images, stamps, gt, prior, settings=None) -> dict:
     import ddso
     from ddso.evaluation import evaluate
@@ -67,7 +84,8 @@ def run_clip(camera, images, stamps, gt, prior, settings=None) -> dict:
         tracker.track(im, ts)
     traj = tracker.trajectory()
     init = tracker.initialized_at_frame
-    out = {"init": init, "lost": tracker.lost_events, "posed": int(traj.valid.sum()), "ape_percent": None, "path": gt.path_length()}
+    out = {"init": init, "lost": tracker.lost_events, "posed": int(traj.valid.sum()), "ape_percent": None, "path": gt.path_length(),
+           "rotation_drift_deg": rotation_drift(traj, gt, init)}
     valid = traj.subset(traj.valid)
     if init is not None and len(valid) >= 5:
         res = evaluate(valid, gt, align="sim3")
@@ -116,6 +134,7 @@ def main() -> None:
                     rows.append(r)
                 starts.extend(rows)
                 apes = [r["ape_percent"] for r in rows if r["ape_percent"] is not None]
+                drifts = [r["rotation_drift_deg"] for r in rows if r["rotation_drift_deg"] is not None]
                 icd = sum(1 for r in rows if r["init"] is not None and r["init"] < ICD_FRAMES)
                 summary.append({
                     "sequence": name, "stride": stride, "mode": mode, "starts": len(rows),
@@ -126,17 +145,20 @@ def main() -> None:
                     "median_init": float(np.median([r["init"] for r in rows if r["init"] is not None])) if any(r["init"] is not None for r in rows) else None,
                     "ape_median": float(np.median(apes)) if apes else None,
                     "ape_p90": float(np.percentile(apes, 90)) if apes else None,
+                    "drift_median": float(np.median(drifts)) if drifts else None,
+                    "drift_p90": float(np.percentile(drifts, 90)) if drifts else None,
                 })
                 row = summary[-1]
                 print(f"{name} x{stride} {mode}: ICD {row['icd_rate']:.0%}, wrong {row['wrong_rate']:.0%}, never {row['never']}, "
-                      f"lost {row['lost']}, median init {row['median_init']}, APE median {row['ape_median']} %, p90 {row['ape_p90']} %", flush=True)
+                      f"lost {row['lost']}, median init {row['median_init']}, APE median {row['ape_median']} %, p90 {row['ape_p90']} %, "
+                      f"rotation drift median {row['drift_median']}°, p90 {row['drift_p90']}°", flush=True)
 
     fmt = lambda v, spec=".2f": "-" if v is None else format(v, spec)  # noqa: E731
-    lines = ["| sequence | stride | mode | starts | ICD rate | wrong starts | never initialized | losses | median init frame | clip APE median [%] | clip APE p90 [%] |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| sequence | stride | mode | starts | ICD rate | wrong starts | never initialized | losses | median init frame | clip APE median [%] | clip APE p90 [%] | rotation drift median / p90 [°] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary:
         lines.append(f"| {r['sequence']} | {r['stride']} | {r['mode']} | {r['starts']} | {r['icd_rate']:.0%} | {r['wrong_rate']:.0%} | {r['never']} | {r['lost']} | "
-                     f"{fmt(r['median_init'], '.0f')} | {fmt(r['ape_median'])} | {fmt(r['ape_p90'])} |")
+                     f"{fmt(r['median_init'], '.0f')} | {fmt(r['ape_median'])} | {fmt(r['ape_p90'])} | {fmt(r['drift_median'], '.1f')} / {fmt(r['drift_p90'], '.1f')} |")
     totals = {}
     for mode in args.modes:
         rows = [r for r in starts if r["mode"] == mode]

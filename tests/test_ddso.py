@@ -173,7 +173,10 @@ def test_a_wrong_start_on_real_frames_is_refused() -> None:
     """KITTI 00 frames 110-159 from scratch, plain mode: the initializer's depths and
     translation run away together two frames after the snap (translational flow 17 -> 136 ->
     520 px) and the map it made was wrong (13 % of the path). The flow-growth test puts that
-    start in doubt and initializes again, which gives a right map."""
+    start in doubt and initializes again, which gives a right map. (Since the initializer
+    second-guesses its translation direction, the map it makes at frame 18 of this clip, in a
+    turn, breaks down two keyframes later and the next attempt makes the map at frame 26: the
+    start stays right, later.)"""
     from ddso.datasets import open_sequence
 
     seq = open_sequence(shared_sequence("kitti00-0000-0159"))
@@ -189,6 +192,39 @@ def test_a_wrong_start_on_real_frames_is_refused() -> None:
         return 100.0 * res["ape"]["rmse"] / gt.path_length(), tracker.initialized_at_frame
 
     ape, init = clip_ape(None)
-    assert ape < 1.0 and init is not None and init < 20, (ape, init)
+    assert ape < 1.0 and init is not None and init < 30, (ape, init)
     fooled, _ = clip_ape({"init_max_flow_jump": 1e9})
     assert fooled > 5.0, f"without the test the start is no longer wrong ({fooled:.2f} %): the case needs rebuilding"
+
+
+@pytest.mark.slow
+def test_a_wrong_translation_direction_at_the_start_is_corrected() -> None:
+    """7-Scenes redkitchen frames 40-139 from scratch, plain mode: over the first seven frames
+    the camera mostly turns, and the initializer's alignment, carried from frame to frame,
+    settles 62° off the true translation direction with a 2.8° rotation error that compensates
+    it. The map it makes is self-consistent, so every later pose inherits the error: the camera
+    pitches away from the truth by 38° over the clip while the positions stay plausible. The
+    second guess at completion (fresh alignments along other directions, checked on the kept
+    frames) finds the right direction."""
+    from ddso.datasets import open_sequence
+
+    seq = open_sequence(shared_sequence("7scenes-redkitchen-0000-0499"))
+    frames = [seq[i] for i in range(40, 140)]
+    truth = seq.groundtruth.poses[40:140]
+
+    def drift(settings: dict | None) -> float:
+        tracker = ddso.Tracker(seq.camera, settings=settings)
+        for f in frames:
+            tracker.track(f.image, f.timestamp)
+        poses, a = tracker.trajectory().poses, tracker.initialized_at_frame
+        assert a is not None and a < 20
+        worst = 0.0
+        for k in range(a, len(frames)):
+            d = (poses[a][:3, :3].T @ poses[k][:3, :3]).T @ (truth[a][:3, :3].T @ truth[k][:3, :3])
+            worst = max(worst, float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1)))))
+        return worst
+
+    corrected = drift(None)
+    assert corrected < 6.0, f"rotation drift {corrected:.1f}° over the clip"
+    carried = drift({"init_direction_starts": False})
+    assert carried > 20.0, f"without the second guess the start is no longer wrong ({carried:.1f}°): the case needs rebuilding"

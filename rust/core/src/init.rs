@@ -17,15 +17,30 @@
 use std::sync::Arc;
 
 use nalgebra::{SMatrix, SVector, Vector6};
+use rayon::prelude::*;
 
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::Pyramid;
 use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
-use crate::track::mean_intensity;
+use crate::track::{mean_intensity, DepthSample, FrameTracker, TrackingReference};
 use crate::residual::{evaluate_patch, evaluate_patch_fej, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, Unclipped, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
+
+/// A direction start replaces the initializer's own solution only with an RMSE on the last frame
+/// below this fraction of its own ...
+const DIRECTION_RMSE_GAIN: f64 = 0.98;
+/// ... and a mean squared tracking RMSE over the kept frames at most this factor above its own.
+const DIRECTION_CONSISTENCY_SLACK: f64 = 1.05;
+/// A candidate may turn from the initializer's rotation by at most this multiple of the
+/// translational flow over the focal length (radians).
+const DIRECTION_MAX_TURN: f64 = 2.0;
+/// ... and must not reverse the translation: its direction within acos(this) of the initializer's.
+const DIRECTION_MAX_REVERSAL_COS: f64 = -0.5;
+/// Directions are second-guessed only while the median translational flow is at most this
+/// multiple of the flow of the rotation (angle × focal length).
+const DIRECTION_FLOW_RATIO: f64 = 2.0;
 
 /// Frames kept for re-tracking once the map exists.
 const KEPT_FRAMES: usize = 40;
@@ -312,7 +327,156 @@ impl Initializer {
             }
         }
         self.last_rmse = chosen.2;
-        self.finish_frame(frame_index, previous, chosen.0, chosen.1, prior, was_snapped)
+        let status = self.finish_frame(frame_index, previous, chosen.0, chosen.1, prior, was_snapped);
+        if status == InitStatus::Done && self.settings.init_direction_starts && !self.triangulated {
+            self.second_guess_direction(frame_index, frame, exposure);
+        }
+        status
+    }
+
+    /// Mean squared tracking RMSE of the kept frames against a solution's map (its level-0
+    /// depths), each frame tracked from the constant-velocity interpolation of `last`.
+    fn consistency(&self, levels: &[InitLevel], last: &Se3, affine: AffineBrightness, last_index: usize) -> f64 {
+        let lvl = &levels[0];
+        let samples: Vec<DepthSample> = lvl
+            .points
+            .iter()
+            .filter(|p| p.active && p.idepth > 0.0 && p.idepth.is_finite())
+            .map(|p| DepthSample { u: p.patch.u, v: p.patch.v, idepth: p.idepth, weight: 1.0 })
+            .collect();
+        let Ok(reference) = TrackingReference::new(&self.first.pyramid, &lvl.camera, &samples, AffineBrightness::default(), self.first.exposure, &self.cost) else {
+            return f64::INFINITY;
+        };
+        let tracker = FrameTracker::new(&self.settings, reference);
+        let penalty = self.settings.init_max_rmse.powi(2);
+        let (mut sum, mut n) = (0.0, 0usize);
+        let span = (last_index - self.first.index).max(1) as f64;
+        for (j, pyramid, exposure) in &self.kept {
+            if *j <= self.first.index {
+                continue;
+            }
+            let f = (*j - self.first.index) as f64 / span;
+            let start = Se3::exp(&(last.log() * f));
+            let aff = AffineBrightness::new(affine.a * f, affine.b * f);
+            let e = match tracker.track_at_least(pyramid, &[start], 1, 1.0, aff, *exposure, None) {
+                Ok(r) if !r.lost && r.alignment.rmse[0].is_finite() => r.alignment.rmse[0].powi(2).min(penalty),
+                _ => penalty,
+            };
+            sum += e;
+            n += 1;
+        }
+        if n == 0 { f64::INFINITY } else { sum / n as f64 }
+    }
+
+    /// Second-guess a finished initialization's translation direction (see
+    /// `Settings::init_direction_starts`): align the last frame again from flat depth along 26
+    /// directions around the camera (the current rotation, the current translation length) and
+    /// take the solution whose RMSE on this frame is clearly lower than the initializer's own, as
+    /// long as its map explains the earlier frames about as well.
+    ///
+    /// Why: over a short, rotation-rich baseline (hand-held starts) the rotation and the
+    /// translation direction trade against each other, and the joint alignment, carried from
+    /// frame to frame, can settle 60–100° off the true direction with a rotation error of 2–3°
+    /// that compensates it. Such a map is self-consistent: every later pose inherits the error
+    /// as a steady rotation drift (40° over 100 frames on the shared 7-Scenes clip from frame
+    /// 40) while positions look plausible. Fresh starts find the better optimum that the
+    /// carried one missed. Free depths can also fit the last frame alone by sliding each point
+    /// along a wrong epipolar line (forward motion, repetitive texture: KITTI), which is why a
+    /// candidate must also track the kept frames about as well as the initializer's map.
+    fn second_guess_direction(&mut self, frame_index: usize, frame: &Pyramid, exposure: f64) {
+        let active: Vec<f64> = self.levels[0].points.iter().filter(|p| p.active).map(|p| p.idepth).collect();
+        if active.is_empty() {
+            return;
+        }
+        // The translation length that gives flat (unit) depths the current parallax.
+        let length = self.pose.translation.norm() * active.iter().sum::<f64>() / active.len() as f64;
+        if !(length > 1e-9) {
+            return;
+        }
+        let rotation = self.pose.rotation;
+        // Only where the rotation moves the image about as much as the translation: a
+        // translational parallax well above the rotation's shows its direction plainly (a
+        // driving camera's expansion from the focus of expansion), and there the fresh starts'
+        // free depths only add chances to fit aliased texture.
+        let rotation_flow = rotation.angle() * self.levels[0].camera.fx;
+        if self.last_flow > DIRECTION_FLOW_RATIO * rotation_flow {
+            return;
+        }
+        let mut directions = Vec::with_capacity(26);
+        for x in -1i32..=1 {
+            for y in -1i32..=1 {
+                for z in -1i32..=1 {
+                    if (x, y, z) != (0, 0, 0) {
+                        directions.push(nalgebra::Vector3::new(x as f64, y as f64, z as f64).normalize());
+                    }
+                }
+            }
+        }
+        // The camera centre's direction in the first frame: T = [R | t] puts it at −Rᵀt.
+        let centre = |p: &Se3| -p.rotation.inverse().rotate(&p.translation).normalize();
+        let own_direction = centre(&self.pose);
+        let own_consistency = self.consistency(&self.levels, &self.pose, self.affine, frame_index);
+        if crate::diagnostics::enabled() {
+            let (cam, c) = (&self.levels[0].camera, own_direction);
+            eprintln!("  direction own [{:.3},{:.3},{:.3}] rotation flow {:.1} px, translational flow {:.1} px", c[0], c[1], c[2], self.pose.rotation.angle() * cam.fx, self.last_flow);
+        }
+        let this = &*self;
+        let candidates: Vec<(Vec<InitLevel>, Se3, AffineBrightness, f64, f64)> = directions
+            .par_iter()
+            .map(|d| {
+                // Camera centre `length · d` in the first frame: T = [R | −R c].
+                let start = Se3::new(rotation, -rotation.rotate(&(d * length)));
+                let mut levels = this.levels.clone();
+                for lvl in &mut levels {
+                    for p in &mut lvl.points {
+                        p.idepth = 1.0;
+                        p.hessian = 0.0;
+                    }
+                }
+                let mut capped = false;
+                let (pose, affine, rmse) = this.align(&mut levels, &mut capped, frame, exposure, start, this.affine);
+                let consistency = if rmse < DIRECTION_RMSE_GAIN * this.last_rmse { this.consistency(&levels, &pose, affine, frame_index) } else { f64::INFINITY };
+                (levels, pose, affine, rmse, consistency)
+            })
+            .collect();
+        let mut best: Option<usize> = None;
+        for (i, (_, pose, _, rmse, consistency)) in candidates.iter().enumerate() {
+            if crate::diagnostics::enabled() {
+                let c = centre(pose);
+                let d = directions[i];
+                let turn = (pose.rotation * self.pose.rotation.inverse()).angle().to_degrees();
+                eprintln!(
+                    "  direction start [{:.2},{:.2},{:.2}] -> [{:.3},{:.3},{:.3}]: rmse {rmse:.3} (own {:.3}), consistency {consistency:.2} (own {own_consistency:.2}), turned {turn:.2}°",
+                    d[0], d[1], d[2], c[0], c[1], c[2], self.last_rmse
+                );
+            }
+            // The rotation a different translation direction trades against is of the size of
+            // the translational parallax (flow / focal length); a candidate that turned much
+            // further is another kind of solution (a depth reversal, an aliased fit), not the
+            // one the ambiguity hides.
+            // A candidate that reverses the translation found the depth-reversal ambiguity of free
+            // depths, which fits one pair of frames (at 2-3x speed on 7-Scenes, 122-153° from the
+            // initializer's direction with half its RMSE) but not the motion.
+            let turn = (pose.rotation * self.pose.rotation.inverse()).angle();
+            let reversal = centre(pose).dot(&own_direction) < DIRECTION_MAX_REVERSAL_COS;
+            let acceptable = *rmse < DIRECTION_RMSE_GAIN * self.last_rmse
+                && *consistency <= DIRECTION_CONSISTENCY_SLACK * own_consistency
+                && turn <= DIRECTION_MAX_TURN * self.last_flow / self.levels[0].camera.fx
+                && !reversal;
+            if acceptable && best.is_none_or(|b| *rmse < candidates[b].3) {
+                best = Some(i);
+            }
+        }
+        if let Some(i) = best {
+            let (levels, pose, affine, rmse, _) = candidates.into_iter().nth(i).expect("index from the same list");
+            self.levels = levels;
+            self.pose = pose;
+            self.affine = affine;
+            self.last_rmse = rmse;
+            if let Some(last) = self.history.last_mut() {
+                *last = (frame_index, pose, affine);
+            }
+        }
     }
 
     /// All depths back to 1 (flat), without information.

@@ -260,6 +260,12 @@ define_settings! {
     /// `init_snap_flow`) puts the initialization in doubt: it starts again from that frame
     /// instead of making a map.
     init_max_flow_jump: f64 = 3.0,
+    /// When the initializer is done (without the prior's triangulation), align its last frame
+    /// again from flat depth along 26 translation directions and keep a solution that explains
+    /// that frame clearly better and the earlier frames as well: over short, rotation-rich
+    /// baselines the carried alignment can settle on a wrong translation direction whose map
+    /// then drifts in rotation (see `Initializer::second_guess_direction`).
+    init_direction_starts: bool = true,
     /// Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w).
     init_regularization_unsnapped: f64 = 22500.0,
     /// Weight pulling inverse depths toward their neighbours' after snapping.
