@@ -390,7 +390,7 @@ impl Initializer {
         }
         // The translation length that gives flat (unit) depths the current parallax.
         let length = self.pose.translation.norm() * active.iter().sum::<f64>() / active.len() as f64;
-        if !(length > 1e-9) {
+        if length.is_nan() || length <= 1e-9 {
             return;
         }
         let rotation = self.pose.rotation;
