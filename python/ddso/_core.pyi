@@ -265,6 +265,8 @@ class Settings:
     """Factor on the information of the points marginalized into the window's prior (1: as
     linearized, DSO's way; 0: the prior keeps none, so the window forgets what it marginalized,
     which measured more accurate on real frames and less on rendered ones)."""
+    marginalization_forgetting: float
+    """Factor in [0, 1] on the marginalization prior each time a keyframe leaves the window, before the keyframe is folded in: old information fades geometrically (1 = DSO's way). With 0.5 the shared 7-Scenes sequence's five-start mean APE went from 0.119 to 0.050 m and KITTI 00's from 0.529 to 0.542 m."""
     anchor_prior: float
     """Weight holding the first keyframe of a map at its pose (fixes the world frame)."""
     sparse_min_keyframes: int

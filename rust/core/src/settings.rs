@@ -324,6 +324,13 @@ define_settings! {
     /// TrajNet; KITTI 00 0.529 -> 0.495 plain) and mostly worse on rendered ones (drive 301
     /// with TrajNet 0.031 -> 0.100 m); factors from 0.01 to 0.25 measured no better than 1.
     marginalization_weight: f64 = 1.0,
+    /// Factor on the marginalization prior's information (and linear term) each time a keyframe
+    /// leaves the window, before its points and the frame are folded in: old information fades
+    /// geometrically (1 = DSO's way, nothing fades). The prior is linearized once and never
+    /// corrected; on real frames it holds on to where weakly observed directions were, and with
+    /// 0.5 the shared 7-Scenes sequence's five-start mean APE went from 0.119 to 0.050 m, while
+    /// KITTI 00's went from 0.529 to 0.542 m (see README, "Spread").
+    marginalization_forgetting: f64 = 1.0,
     /// Weight of the prior pulling each keyframe's affine a toward 0.
     affine_prior_a: f64 = 1e3,
     /// Weight of the prior pulling each keyframe's affine b toward 0.
@@ -492,6 +499,7 @@ impl Settings {
             ("affine_prior_a", self.affine_prior_a),
             ("affine_prior_b", self.affine_prior_b),
             ("marginalization_weight", self.marginalization_weight),
+            ("marginalization_forgetting", self.marginalization_forgetting),
             ("anchor_prior", self.anchor_prior),
             ("window_convergence_energy", self.window_convergence_energy),
             ("activation_min_quality", self.activation_min_quality),
@@ -529,6 +537,9 @@ impl Settings {
                 "settings loop_min_keyframe_gap must be >= 1 and loop_min_inliers >= 6, got {} and {}",
                 self.loop_min_keyframe_gap, self.loop_min_inliers
             )));
+        }
+        if !(0.0..=1.0).contains(&self.marginalization_forgetting) {
+            return Err(Error::input(format!("setting marginalization_forgetting must be in [0, 1], got {}", self.marginalization_forgetting)));
         }
         if !(self.prior_check_margin > 0.0 && self.prior_check_margin <= 1.0) {
             return Err(Error::input(format!("setting prior_check_margin must be in (0, 1], got {}", self.prior_check_margin)));

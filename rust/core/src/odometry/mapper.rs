@@ -321,6 +321,7 @@ impl Mapper {
             affine_prior_b: if young { s.init_affine_prior_b } else { s.affine_prior_b },
             anchor_prior: s.anchor_prior,
             marginalization_weight: s.marginalization_weight,
+            marginalization_forgetting: s.marginalization_forgetting,
             project_gauge: true,
             scales: ConditioningScales {
                 translation: s.scale_translation,

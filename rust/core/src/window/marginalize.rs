@@ -350,6 +350,12 @@ pub struct MarginalizedKeyframe {
 /// folded in, and the frame is eliminated from the prior.
 pub fn marginalize_keyframe(window: &mut Window, id: usize, options: &WindowOptions, min_idepth_hessian: f64) -> MarginalizedKeyframe {
     let Some(fi) = window.index_of(id) else { return MarginalizedKeyframe::default() };
+    // Fading memory (`Settings::marginalization_forgetting`): the information gathered so far
+    // counts less than what this keyframe brings.
+    if options.marginalization_forgetting != 1.0 {
+        window.prior.h *= options.marginalization_forgetting;
+        window.prior.b *= options.marginalization_forgetting;
+    }
     let mut keep_marg = Vec::new();
     let mut drop = Vec::new();
     for (i, p) in window.points.iter().enumerate() {

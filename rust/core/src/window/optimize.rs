@@ -49,6 +49,8 @@ pub struct WindowOptions {
     /// Factor on the information (and linear term) of the points marginalized into the prior
     /// (1 = as linearized; 0 = the prior keeps no point information).
     pub marginalization_weight: f64,
+    /// Factor on the prior before each keyframe's marginalization (1: none fades).
+    pub marginalization_forgetting: f64,
 }
 
 impl Default for WindowOptions {
@@ -71,6 +73,7 @@ impl Default for WindowOptions {
             parallel: true,
             classify_residuals: false,
             marginalization_weight: 1.0,
+            marginalization_forgetting: 1.0,
         }
     }
 }

@@ -342,6 +342,37 @@ fn the_marginalization_weight_scales_the_points_information() {
     assert!(none.is_empty() && none.b.iter().all(|v| *v == 0.0));
 }
 
+#[test]
+fn marginalization_forgetting_fades_the_old_prior_before_a_keyframe_leaves() {
+    // With forgetting 0 the prior held before a keyframe is marginalized is dropped: the result
+    // is what marginalizing that keyframe gives from an empty prior. With 1 nothing changes.
+    let sc = corridor_window(5, 300, 0.0, 0.0, 0.0, 9);
+    let mut base = sc.window.clone();
+    for k in base.keyframes.iter_mut().skip(1) {
+        k.pose = Se3::exp(&nalgebra::Vector6::new(0.01, -0.005, 0.02, 0.002, -0.001, 0.003)) * k.pose;
+    }
+    let idx: Vec<usize> = (0..base.points.len()).step_by(3).collect();
+    marginalize_points(&mut base, &idx, &options());
+    assert!(!base.prior.is_empty());
+    let gone = base.keyframes[0].id;
+    let after = |mut w: Window, forgetting: f64| {
+        let opts = WindowOptions { marginalization_forgetting: forgetting, ..options() };
+        marginalize_keyframe(&mut w, gone, &opts, 0.0);
+        w.prior
+    };
+    let mut emptied = base.clone();
+    emptied.prior = Default::default();
+    let (forgotten, fresh, kept, plain) = (after(base.clone(), 0.0), after(emptied, 1.0), after(base.clone(), 1.0), after(base.clone(), 0.5));
+    let scale = fresh.h.amax().max(1e-300);
+    assert_eq!(forgotten.ids, fresh.ids);
+    assert!((&forgotten.h - &fresh.h).amax() <= 1e-9 * scale, "forgetting 0 kept old information");
+    assert!((&forgotten.b - &fresh.b).amax() <= 1e-9 * fresh.b.amax().max(1e-300));
+    // Forgetting 1 keeps the old prior, 0.5 lies in between.
+    let d_kept = (&kept.h - &fresh.h).amax();
+    let d_half = (&plain.h - &fresh.h).amax();
+    assert!(d_kept > 1e-6 * scale && d_half > 0.0 && d_half < d_kept, "{d_kept:e} {d_half:e}");
+}
+
 /// A host patch and pair of the corridor window, with the pieces the kernel needs.
 fn some_residuals(w: &Window, n: usize) -> Vec<(usize, usize, usize)> {
     let mut out = Vec::new();
