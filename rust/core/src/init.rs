@@ -398,7 +398,8 @@ impl Initializer {
         // translational parallax well above the rotation's shows its direction plainly (a
         // driving camera's expansion from the focus of expansion), and there the fresh starts'
         // free depths only add chances to fit aliased texture.
-        let rotation_flow = rotation.angle() * self.levels[0].camera.fx;
+        let fx = self.levels[0].camera.fx;
+        let rotation_flow = rotation.angle() * fx;
         if self.last_flow > DIRECTION_FLOW_RATIO * rotation_flow {
             return;
         }
@@ -417,9 +418,23 @@ impl Initializer {
         let own_direction = centre(&self.pose);
         let own_consistency = self.consistency(&self.levels, &self.pose, self.affine, frame_index);
         if crate::diagnostics::enabled() {
-            let (cam, c) = (&self.levels[0].camera, own_direction);
-            eprintln!("  direction own [{:.3},{:.3},{:.3}] rotation flow {:.1} px, translational flow {:.1} px", c[0], c[1], c[2], self.pose.rotation.angle() * cam.fx, self.last_flow);
+            let c = own_direction;
+            eprintln!("  direction own [{:.3},{:.3},{:.3}] rotation flow {rotation_flow:.1} px, translational flow {:.1} px", c[0], c[1], c[2], self.last_flow);
         }
+        // What a candidate must satisfy before its map is worth tracking the kept frames with:
+        // a clearly lower RMSE on this frame; a turn from the initializer's rotation of the size
+        // of the translational parallax (flow / focal length) at most, as the rotation that a
+        // different translation direction trades against is that small (a candidate that
+        // turned much further found another kind of solution: an aliased fit); and no reversal
+        // of the translation (the depth-reversal ambiguity of free depths, which fits one pair
+        // of frames but not the motion: at 2-3x speed on 7-Scenes such candidates were 122-153°
+        // from the initializer's direction with half its RMSE).
+        let max_turn = DIRECTION_MAX_TURN * self.last_flow / fx;
+        let promising = |pose: &Se3, rmse: f64| {
+            rmse < DIRECTION_RMSE_GAIN * self.last_rmse
+                && (pose.rotation * rotation.inverse()).angle() <= max_turn
+                && centre(pose).dot(&own_direction) >= DIRECTION_MAX_REVERSAL_COS
+        };
         let this = &*self;
         let candidates: Vec<(Vec<InitLevel>, Se3, AffineBrightness, f64, f64)> = directions
             .par_iter()
@@ -427,15 +442,10 @@ impl Initializer {
                 // Camera centre `length · d` in the first frame: T = [R | −R c].
                 let start = Se3::new(rotation, -rotation.rotate(&(d * length)));
                 let mut levels = this.levels.clone();
-                for lvl in &mut levels {
-                    for p in &mut lvl.points {
-                        p.idepth = 1.0;
-                        p.hessian = 0.0;
-                    }
-                }
+                flatten(&mut levels);
                 let mut capped = false;
                 let (pose, affine, rmse) = this.align(&mut levels, &mut capped, frame, exposure, start, this.affine);
-                let consistency = if rmse < DIRECTION_RMSE_GAIN * this.last_rmse { this.consistency(&levels, &pose, affine, frame_index) } else { f64::INFINITY };
+                let consistency = if promising(&pose, rmse) { this.consistency(&levels, &pose, affine, frame_index) } else { f64::INFINITY };
                 (levels, pose, affine, rmse, consistency)
             })
             .collect();
@@ -450,19 +460,7 @@ impl Initializer {
                     d[0], d[1], d[2], c[0], c[1], c[2], self.last_rmse
                 );
             }
-            // The rotation a different translation direction trades against is of the size of
-            // the translational parallax (flow / focal length); a candidate that turned much
-            // further is another kind of solution (a depth reversal, an aliased fit), not the
-            // one the ambiguity hides.
-            // A candidate that reverses the translation found the depth-reversal ambiguity of free
-            // depths, which fits one pair of frames (at 2-3x speed on 7-Scenes, 122-153° from the
-            // initializer's direction with half its RMSE) but not the motion.
-            let turn = (pose.rotation * self.pose.rotation.inverse()).angle();
-            let reversal = centre(pose).dot(&own_direction) < DIRECTION_MAX_REVERSAL_COS;
-            let acceptable = *rmse < DIRECTION_RMSE_GAIN * self.last_rmse
-                && *consistency <= DIRECTION_CONSISTENCY_SLACK * own_consistency
-                && turn <= DIRECTION_MAX_TURN * self.last_flow / self.levels[0].camera.fx
-                && !reversal;
+            let acceptable = promising(pose, *rmse) && *consistency <= DIRECTION_CONSISTENCY_SLACK * own_consistency;
             if acceptable && best.is_none_or(|b| *rmse < candidates[b].3) {
                 best = Some(i);
             }
@@ -481,12 +479,7 @@ impl Initializer {
 
     /// All depths back to 1 (flat), without information.
     fn reset_to_flat_depth(&mut self) {
-        for lvl in &mut self.levels {
-            for p in &mut lvl.points {
-                p.idepth = 1.0;
-                p.hessian = 0.0;
-            }
-        }
+        flatten(&mut self.levels);
     }
 
     /// Coarse-to-fine joint optimization of pose, affine brightness and depths; returns the
@@ -953,6 +946,16 @@ impl Initializer {
             affine: self.affine,
             frame_poses: self.history.iter().map(|(i, t, a)| (*i, rescale(t), *a)).collect(),
             scale,
+        }
+    }
+}
+
+/// Every point's inverse depth back to 1 (flat), without information.
+fn flatten(levels: &mut [InitLevel]) {
+    for lvl in levels {
+        for p in &mut lvl.points {
+            p.idepth = 1.0;
+            p.hessian = 0.0;
         }
     }
 }
