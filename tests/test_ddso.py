@@ -228,3 +228,37 @@ def test_a_wrong_translation_direction_at_the_start_is_corrected() -> None:
     assert corrected < 6.0, f"rotation drift {corrected:.1f}° over the clip"
     carried = drift({"init_direction_starts": False})
     assert carried > 20.0, f"without the second guess the start is no longer wrong ({carried:.1f}°): the case needs rebuilding"
+
+
+@pytest.mark.slow
+def test_dark_real_frames_start_right() -> None:
+    """7-Scenes redkitchen from frames 0, 4 and 8 (100 frames each) at 25 % and 30 % of their
+    brightness, rounded to 8 bits, plain mode. The photometric thresholds are absolute grey
+    levels: at that contrast the initializer settled 60-100° off the true translation direction
+    on half the starts and the camera then turned away from the truth by up to 25° (measured
+    6.4-24.5°, mean 15.9°). Brightened (with the gain passed on as exposure) every start
+    drifts as little as at full brightness (measured 2.0-6.8°, mean 3.3°; full brightness
+    2.2-2.8°)."""
+    from ddso.datasets import open_sequence
+
+    seq = open_sequence(shared_sequence("7scenes-redkitchen-0000-0499"))
+    truth = seq.groundtruth.poses
+
+    def drift(start: int, brightness: float, settings: dict | None) -> float:
+        tracker = ddso.Tracker(seq.camera, settings=settings)
+        for i in range(start, start + 100):
+            tracker.track(np.round(seq[i].image.astype(np.float32) * brightness).astype(np.uint8), seq[i].timestamp)
+        poses, a = tracker.trajectory().poses, tracker.initialized_at_frame
+        assert a is not None and a < 30
+        t = truth[start:start + 100]
+        worst = 0.0
+        for k in range(a, 100):
+            d = (poses[a][:3, :3].T @ poses[k][:3, :3]).T @ (t[a][:3, :3].T @ t[k][:3, :3])
+            worst = max(worst, float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1)))))
+        return worst
+
+    cases = [(s, b) for b in (0.25, 0.3) for s in (0, 4, 8)]
+    brightened = [drift(s, b, None) for s, b in cases]
+    assert max(brightened) < 10.0 and np.mean(brightened) < 5.0, brightened
+    unlit = [drift(s, b, {"dark_frame_threshold": 0}) for s, b in cases]
+    assert np.mean(unlit) > 10.0, f"without the gain the dark starts are no longer wrong ({unlit}): the case needs rebuilding"

@@ -63,3 +63,47 @@ def test_bad_calibration_files_are_dataset_errors(tmp_path) -> None:
     with pytest.raises(ddso.DatasetError):
         PhotometricCalibration.load(tmp_path)
     assert PhotometricCalibration.load(tmp_path / "nothing") is None
+
+
+def test_dark_frames_are_brightened_and_track_as_well_as_bright_ones() -> None:
+    """A rendered room and a drive at 12 % of their brightness (8-bit, the brightest pixel about
+    30): the photometric thresholds are absolute grey levels, and without the gain
+    (`dark_frame_threshold` 0) the room's map came at frame 45, 0.14 m off, and the drive never
+    had one; brightened, with the gain passed on as exposure, both track about as at full
+    brightness (measured: room 4.6 mm from frame 10, drive 19 mm from frame 7)."""
+    from ddso.evaluation import ape
+
+    for kind, seed, size, bound in (("room", 257, (320, 240), 0.005), ("driving", 258, (480, 160), 0.05)):
+        seq = rendered(kind, 120, seed, width=size[0], height=size[1])
+        dark = [np.round(f.image.astype(np.float32) * 0.12).astype(np.uint8) for f in seq]
+        assert max(int(im.max()) for im in dark) < 40
+
+        def track(settings=None, frames=dark):
+            tracker = ddso.Tracker(seq.camera, settings=settings)
+            for image, frame in zip(frames, seq):
+                tracker.track(image, frame.timestamp)
+            return tracker
+
+        bright = track(frames=[f.image for f in seq])
+        brightened = track()
+        assert brightened.initialized_at_frame is not None and brightened.lost_events == 0
+        full, got = ape(bright.trajectory(), seq.groundtruth)["rmse"], ape(brightened.trajectory(), seq.groundtruth)["rmse"]
+        assert got < bound and got < 3.0 * full + 0.003, (kind, full, got)
+        unlit = track({"dark_frame_threshold": 0})
+        if unlit.initialized_at_frame is not None:
+            assert ape(unlit.trajectory(), seq.groundtruth)["rmse"] > 5.0 * got, "the case no longer needs the gain"
+
+
+def test_the_dark_frame_gain_is_held_and_validated() -> None:
+    gain = ddso._core.DarkFrameGain(128.0, 200.0, 8.0)
+    dark = np.full((48, 64), 40, np.uint8)
+    assert gain.update(dark) == pytest.approx(5.0)
+    # Within range with the gain in use: held (RMSEs stay comparable between frames).
+    assert gain.update(np.full((48, 64), 30, np.uint8)) == pytest.approx(5.0)
+    assert gain.update(np.full((48, 64), 250, np.uint8)) == 1.0
+    assert gain.update(np.zeros((48, 64), np.uint8)) == 8.0
+    with pytest.raises(ddso.InvalidInput):
+        ddso._core.DarkFrameGain(200.0, 100.0, 8.0)
+    for name, value in (("dark_frame_threshold", -1.0), ("dark_frame_target", 300.0), ("dark_frame_max_gain", 0.5)):
+        with pytest.raises(ddso.InvalidInput, match=name):
+            ddso.Tracker(ddso.Camera(300, 300, 160, 120, 320, 240), settings={name: value})

@@ -320,6 +320,28 @@ def test_bundled_model_loads_or_says_how_to_build_it():
             TrajNetPrior()
 
 
+@pytest.mark.skipif(not BUNDLED_MODEL.exists(), reason="the bundled TrajNet is not built")
+def test_trajnet_sees_dark_frames_brightened():
+    """TrajNet was trained on well-exposed frames: a dark one (here 20 % of a rendered drive's
+    brightness) reaches it lifted by the tracker's dark-frame rule, so its poses stay those of
+    the bright frames; well-exposed frames are passed on untouched."""
+    from tests.conftest import rendered
+
+    seq = rendered("driving", 12, 259, width=480, height=160)
+    bright = TrajNetPrior(camera=seq.camera)
+    dark = TrajNetPrior(camera=seq.camera)
+    canonical = bright.preprocess(seq[0].image)
+    np.testing.assert_array_equal(canonical, bright._resampler(seq[0].image))
+    for a, b in zip(seq, list(seq)[1:]):
+        t_bright = bright(a.image, b.image)
+        t_dark = dark(*(np.round(f.image.astype(np.float32) * 0.2).astype(np.uint8) for f in (a, b)))
+        r = t_dark[:3, :3] @ t_bright[:3, :3].T
+        angle = np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
+        rotation = np.degrees(np.arccos(np.clip((np.trace(t_bright[:3, :3]) - 1) / 2, -1, 1)))
+        # Measured 0.006-0.02° against rotations of 0.1-0.46° (0.15-0.3° off unbrightened).
+        assert angle < 0.2 * rotation + 0.02, (angle, rotation)
+
+
 # ----------------------------------------------------------------------------------------------
 # TrajNetPrior with a real (random-weight) TrajNet exported by training.export
 # ----------------------------------------------------------------------------------------------

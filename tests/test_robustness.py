@@ -251,6 +251,7 @@ def _entry_points() -> dict[str, object]:
     refinable = core.Odometry(cam, core.Settings(keep_keyframe_images=True))
     refinement = refinable.refinement()
     odo.track(img, 0.0)
+    gain = core.DarkFrameGain()
     eye = np.eye(4)
     return {
         "Camera": lambda: core.Camera(200.0, 200.0, 79.5, 59.5, 160, 120),
@@ -267,6 +268,9 @@ def _entry_points() -> dict[str, object]:
         "Pyramid.sample": lambda: pyr.sample(0, np.array([[5.0, 5.0]])),
         "Resampler": lambda: core.Resampler(img.shape[1], img.shape[0], 2, 2, 16, 8, 1.0, 0.0, 1.0, 0.0)(img),
         "Resampler.size": lambda: core.Resampler(img.shape[1], img.shape[0], 2, 2, 16, 8, 1.0, 0.0, 1.0, 0.0).size,
+        "DarkFrameGain": lambda: core.DarkFrameGain(),
+        "DarkFrameGain.update": lambda: gain.update(img),
+        "DarkFrameGain.reset": lambda: gain.reset(),
         "Undistorter": lambda: core.Undistorter(cam, "radtan", [-0.1, 0.01, 0.0, 0.0]),
         "Undistorter.__call__": lambda: und(img),
         "Undistorter.map": lambda: und.map(),

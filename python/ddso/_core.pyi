@@ -125,6 +125,18 @@ class Settings:
     and left out of the window's and the frame tracker's residuals like samples outside the image
     (the initializer ignores it). With a photometric calibration it is a raw 8-bit value.
     ``inf`` (the default) keeps them; try 250 for footage with blown-out highlights."""
+    dark_frame_threshold: float
+    """A frame whose 99th-percentile intensity (times the gain in use) is below this is
+    brightened, its exposure multiplied by the same gain so that the brightness model stays
+    exact (the photometric thresholds are absolute grey levels tuned for well-exposed frames).
+    The gain is held while the frames stay in range. 0 turns it off."""
+    dark_frame_target: float
+    """The 99th-percentile intensity a new gain lifts a dark frame to."""
+    dark_frame_max_gain: float
+    """The largest gain a dark frame is brightened by."""
+    dark_frame_max_noise: float
+    """A dark frame is brightened no further than to this noise (grey levels, estimated from the
+    frame): the thresholds were tuned on frames with 1-3 (0: no cap)."""
     candidates_per_keyframe: int
     """Points selected per new keyframe (candidates for activation)."""
     selection_gradient_add: float
@@ -374,6 +386,19 @@ class Resampler:
     @property
     def size(self) -> tuple[int, int]:
         """Output size, (width, height)."""
+
+class DarkFrameGain:
+    """The gain dark frames are brightened by, held from frame to frame: when a frame's
+    99th-percentile intensity times the gain in use falls below ``threshold``, the gain becomes
+    ``target / percentile`` (at most ``max_gain``, and at most what keeps the frame's estimated
+    noise below ``max_noise`` grey levels; 1 once frames are bright enough by themselves). The
+    tracker's rule (the ``dark_frame_*`` settings); ``TrajNetPrior`` applies it to its input."""
+
+    def __init__(self, threshold: float = 128.0, target: float = 200.0, max_gain: float = 8.0, max_noise: float = 4.0) -> None: ...
+    def update(self, image: npt.NDArray[np.uint8] | npt.NDArray[np.float32]) -> float:
+        """The gain for the next frame (2-D, 0..255 units)."""
+    def reset(self) -> None:
+        """Start again at gain 1."""
 
 def so3_exp(omega: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Rotation matrix of a rotation vector (3,)."""

@@ -73,6 +73,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
+from ddso._core import DarkFrameGain
 from ddso.datasets.images import block_mean
 from ddso.errors import CalibrationError, InvalidInput, ModelError
 
@@ -457,6 +458,7 @@ class TrajNetPrior:
         # One-entry cache: the current frame of one call is the previous frame of the next.
         self._cache_key: np.ndarray | None = None
         self._cache_value: np.ndarray | None = None
+        self._gain = DarkFrameGain()
         if camera is not None:
             self.camera = camera
 
@@ -517,6 +519,8 @@ class TrajNetPrior:
         self._warp = CanonicalWarp.plan(camera, self.canonical) if camera is not None else None
         self._resampler = self._warp.resampler() if self._warp is not None else None
         self._camera = camera
+        # Each bound prior (``for_camera``) holds its own gain: it follows its own frames.
+        self._gain = DarkFrameGain()
         self.reset()
 
     def with_camera(self, camera: Any) -> "TrajNetPrior":
@@ -556,8 +560,20 @@ class TrajNetPrior:
             w, h = self._warp.source[4:]
             if a.shape != (h, w):
                 raise CalibrationError(f"the camera is for {w}×{h} images, but the image is {a.shape[1]}×{a.shape[0]}")
-            return self._resampler(a)
-        return to_canonical(a, self._warp)
+            out = self._resampler(a)
+        else:
+            out = to_canonical(a, self._warp)
+        return self._brightened(out)
+
+    def _brightened(self, canonical: np.ndarray) -> np.ndarray:
+        """A dark canonical frame lifted into the range TrajNet was trained on, by the tracker's
+        rule for dark frames (:class:`ddso._core.DarkFrameGain`): on the shared 7-Scenes frames
+        at 30 % brightness the prior's poses misled the tracker (APE 0.22 m over two starts, 0.08
+        with the brightened input, 0.09 at full brightness)."""
+        gain = self._gain.update(canonical)
+        if gain > 1.0:
+            canonical = np.minimum(canonical * np.float32(gain), np.float32(255.0))
+        return canonical
 
     def _canonical(self, image: np.ndarray, cached: bool) -> np.ndarray:
         """The canonical image of a frame, remembered for the next call; with ``cached`` the
@@ -595,8 +611,9 @@ class TrajNetPrior:
         """TrajNet needs no feedback (the tracker keeps the translation scale)."""
 
     def reset(self) -> None:
-        """Drop the cached canonical frame."""
+        """Drop the cached canonical frame and the dark-frame gain."""
         self._cache_key = self._cache_value = None
+        self._gain.reset()
 
     def __repr__(self) -> str:
         c = self.canonical

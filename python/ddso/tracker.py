@@ -387,8 +387,9 @@ class Tracker:
             elif brightest > 0:
                 self._dim_frames_checked = DIM_FRAME_CHECKS  # say it once
                 warnings.warn(IntensityWarning(
-                    f"frame {index}: the brightest pixel is {brightest:.3g} in ddso's 0..255 intensity units, "
-                    "so the tracker sees no texture and will not initialize. Images in 0..1: pass "
+                    f"frame {index}: the brightest pixel is {brightest:.3g} in ddso's 0..255 intensity units: "
+                    "the tracker brightens dark frames by at most 8x (setting dark_frame_max_gain) and may "
+                    "still see too little texture to initialize. Images in 0..1: pass "
                     "Tracker(..., intensity_scale=255); 10- or 12-bit data in uint16: intensity_scale=255/1023 "
                     "or 255/4095."
                 ), stacklevel=3)

@@ -150,6 +150,19 @@ define_settings! {
     /// shared real sequences neither better nor worse, and on the synthetic drives with exposure
     /// jumps it traded wrong starts in plain mode for others with TrajNet.
     clipping_intensity: f64 = f64::INFINITY,
+    /// A frame whose 99th-percentile intensity (times the gain in use) is below this is
+    /// brightened, and its exposure multiplied by the same gain so that the brightness model
+    /// stays exact (`photometric::gain`): the photometric thresholds are absolute grey levels
+    /// tuned for well-exposed frames. The gain is held while the frames stay in range. 0 turns
+    /// it off.
+    dark_frame_threshold: f64 = 128.0,
+    /// The 99th-percentile intensity a new gain lifts a dark frame to.
+    dark_frame_target: f64 = 200.0,
+    /// The largest gain a dark frame is brightened by.
+    dark_frame_max_gain: f64 = 8.0,
+    /// A dark frame is brightened no further than to this noise (grey levels, estimated from
+    /// the frame): the thresholds were tuned on frames with 1-3 (0: no cap).
+    dark_frame_max_noise: f64 = 4.0,
 
     // --- pixel selection ---
     /// Points selected per new keyframe (candidates for activation).
@@ -519,6 +532,21 @@ impl Settings {
             if !(v > 0.0 && v <= 1.0) {
                 return Err(Error::input(format!("setting {name} must be in (0, 1], got {v}")));
             }
+        }
+        if !(self.dark_frame_threshold.is_finite() && (0.0..=255.0).contains(&self.dark_frame_threshold)) {
+            return Err(Error::input(format!("setting dark_frame_threshold must be in [0, 255] (0: off), got {}", self.dark_frame_threshold)));
+        }
+        if !(self.dark_frame_target.is_finite() && self.dark_frame_target >= self.dark_frame_threshold && self.dark_frame_target <= 255.0) {
+            return Err(Error::input(format!(
+                "setting dark_frame_target must be in [dark_frame_threshold, 255] = [{}, 255], got {}",
+                self.dark_frame_threshold, self.dark_frame_target
+            )));
+        }
+        if !(self.dark_frame_max_noise.is_finite() && self.dark_frame_max_noise >= 0.0) {
+            return Err(Error::input(format!("setting dark_frame_max_noise must be >= 0 (0: no cap), got {}", self.dark_frame_max_noise)));
+        }
+        if !(self.dark_frame_max_gain.is_finite() && (1.0..=64.0).contains(&self.dark_frame_max_gain)) {
+            return Err(Error::input(format!("setting dark_frame_max_gain must be in [1, 64], got {}", self.dark_frame_max_gain)));
         }
         if !(self.clipping_intensity > 0.0) {
             return Err(Error::input(format!("setting clipping_intensity must be > 0 (inf: off), got {}", self.clipping_intensity)));

@@ -1,5 +1,6 @@
 //! Image pyramids with gradients and bilinear sampling.
 use ddso_core::image::{Pyramid, MAX_PYRAMID_LEVELS};
+use ddso_core::photometric::gain::DarkFrameGain;
 use ddso_core::resample::{Padding, Resampler, SourcePixels};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
@@ -145,7 +146,47 @@ impl PyResampler {
     }
 }
 
+/// The gain dark frames are brightened by, held from frame to frame (the tracker's rule, see
+/// the `dark_frame_*` settings; TrajNet's input uses it too).
+#[pyclass(name = "DarkFrameGain", module = "ddso._core")]
+pub struct PyDarkFrameGain {
+    inner: DarkFrameGain,
+}
+
+#[pymethods]
+impl PyDarkFrameGain {
+    #[new]
+    #[pyo3(signature = (threshold = 128.0, target = 200.0, max_gain = 8.0, max_noise = 4.0))]
+    fn new(threshold: f64, target: f64, max_gain: f64, max_noise: f64) -> PyResult<Self> {
+        boundary(|| {
+            if !(threshold.is_finite() && threshold >= 0.0 && target.is_finite() && target >= threshold && max_gain.is_finite() && max_gain >= 1.0 && max_noise.is_finite() && max_noise >= 0.0) {
+                return Err(InvalidInput::new_err(format!(
+                    "DarkFrameGain needs 0 <= threshold <= target, max_gain >= 1 and max_noise >= 0, got threshold {threshold}, target {target}, max_gain {max_gain}, max_noise {max_noise}"
+                )));
+            }
+            Ok(PyDarkFrameGain { inner: DarkFrameGain::new(threshold, target, max_gain, max_noise) })
+        })
+    }
+
+    /// The gain for the next frame (2-D uint8 or float32, 0..255 units).
+    fn update(&mut self, py: Python<'_>, image: &Bound<'_, PyAny>) -> PyResult<f64> {
+        boundary(|| {
+            let img = image_from_py(image, "image")?;
+            Ok(py.detach(|| self.inner.update(&img)))
+        })
+    }
+
+    /// Start again at gain 1.
+    fn reset(&mut self) -> PyResult<()> {
+        boundary(|| {
+            self.inner.reset();
+            Ok(())
+        })
+    }
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyPyramid>()?;
-    m.add_class::<PyResampler>()
+    m.add_class::<PyResampler>()?;
+    m.add_class::<PyDarkFrameGain>()
 }

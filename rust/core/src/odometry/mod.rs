@@ -28,7 +28,7 @@ use crate::image::{Image, LevelPool, Pyramid};
 use crate::init::{InitFrame, InitStatus, Initializer};
 use crate::map::MapPoint;
 use crate::motion::MotionHistory;
-use crate::photometric::PhotometricCalibration;
+use crate::photometric::{gain, PhotometricCalibration};
 use crate::prior::PriorScale;
 use crate::refine::{FrameLink, GlobalRefinement, Reassociation, RefinementKeyframe};
 use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, RobustCost, PATTERN8};
@@ -183,6 +183,8 @@ pub struct Odometry {
     last_affine: AffineBrightness,
     last_rmse: Option<f64>,
     first_rmse: Option<f64>,
+    /// The gain dark frames are brightened by (`photometric::gain`).
+    dark_gain: gain::DarkFrameGain,
     /// The keyframe score of the last frame tracked on the current reference (0 after a new
     /// reference: that of the keyframe itself).
     last_score: f64,
@@ -287,6 +289,7 @@ impl Odometry {
         } else {
             Mapping::sequential(mapper)
         };
+        let dark_gain = gain::DarkFrameGain::new(settings.dark_frame_threshold, settings.dark_frame_target, settings.dark_frame_max_gain, settings.dark_frame_max_noise);
         Ok(Odometry {
             cost: RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c },
             settings,
@@ -303,6 +306,7 @@ impl Odometry {
             last_affine: AffineBrightness::default(),
             last_rmse: None,
             first_rmse: None,
+            dark_gain,
             last_score: 0.0,
             prior_scale: PriorScale::default(),
             premap: VecDeque::new(),
@@ -471,11 +475,18 @@ impl Odometry {
 
     fn track_frame(&mut self, image: &Image, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
         let t0 = Instant::now();
-        let pyramid = match &self.photometric {
-            Some(p) => Pyramid::new_in(&p.apply(image)?, self.settings.pyramid_levels, &self.level_pool),
-            None => Pyramid::new_in(image, self.settings.pyramid_levels, &self.level_pool),
+        let calibrated = match &self.photometric {
+            Some(p) => Some(p.apply(image)?),
+            None => None,
         };
-        let clipping = self.photometric.as_ref().map_or(self.settings.clipping_intensity, |p| p.calibrated_clipping(self.settings.clipping_intensity));
+        let image = calibrated.as_ref().unwrap_or(image);
+        // A dark frame is brightened, and its exposure raised by the same gain (see
+        // `photometric::gain`).
+        let gain = self.dark_gain.update(image);
+        let brightened = (gain > 1.0).then(|| gain::brightened(image, gain));
+        let pyramid = Pyramid::new_in(brightened.as_ref().unwrap_or(image), self.settings.pyramid_levels, &self.level_pool);
+        let exposure = exposure * gain;
+        let clipping = self.photometric.as_ref().map_or(self.settings.clipping_intensity, |p| p.calibrated_clipping(self.settings.clipping_intensity)) * gain;
         let pyramid = Arc::new(pyramid.with_clipping(clipping));
         // Nothing below fails: the frame is now recorded.
         self.timings.pyramid += t0.elapsed().as_secs_f64();

@@ -2,6 +2,7 @@
 //! vignetting before tracking, so that the affine brightness model only has to explain the
 //! exposure. An image value `I = G(t · V(x) · B(x))` becomes `G⁻¹(I) / V(x) ∝ t · B(x)`.
 
+pub mod gain;
 pub mod vignetting;
 
 use crate::error::{Error, Result};
