@@ -394,7 +394,10 @@ class DarkFrameGain:
     noise below ``max_noise`` grey levels; 1 once frames are bright enough by themselves). The
     tracker's rule (the ``dark_frame_*`` settings); ``TrajNetPrior`` applies it to its input."""
 
-    def __init__(self, threshold: float = 128.0, target: float = 200.0, max_gain: float = 8.0, max_noise: float = 4.0) -> None: ...
+    def __init__(self, threshold: float | None = None, target: float | None = None, max_gain: float | None = None,
+                 max_noise: float | None = None) -> None:
+        """Each ``None`` takes the default of its ``dark_frame_*`` setting (128, 200, 8, 4); values
+        out of the settings' ranges raise :class:`InvalidInput`."""
     def update(self, image: npt.NDArray[np.uint8] | npt.NDArray[np.float32]) -> float:
         """The gain for the next frame (2-D, 0..255 units)."""
     def reset(self) -> None:

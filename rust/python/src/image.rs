@@ -2,6 +2,7 @@
 use ddso_core::image::{Pyramid, MAX_PYRAMID_LEVELS};
 use ddso_core::photometric::gain::DarkFrameGain;
 use ddso_core::resample::{Padding, Resampler, SourcePixels};
+use ddso_core::Settings;
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -155,16 +156,21 @@ pub struct PyDarkFrameGain {
 
 #[pymethods]
 impl PyDarkFrameGain {
+    /// Defaults and accepted ranges are those of the `dark_frame_*` settings.
     #[new]
-    #[pyo3(signature = (threshold = 128.0, target = 200.0, max_gain = 8.0, max_noise = 4.0))]
-    fn new(threshold: f64, target: f64, max_gain: f64, max_noise: f64) -> PyResult<Self> {
+    #[pyo3(signature = (threshold = None, target = None, max_gain = None, max_noise = None))]
+    fn new(threshold: Option<f64>, target: Option<f64>, max_gain: Option<f64>, max_noise: Option<f64>) -> PyResult<Self> {
         boundary(|| {
-            if !(threshold.is_finite() && threshold >= 0.0 && target.is_finite() && target >= threshold && max_gain.is_finite() && max_gain >= 1.0 && max_noise.is_finite() && max_noise >= 0.0) {
-                return Err(InvalidInput::new_err(format!(
-                    "DarkFrameGain needs 0 <= threshold <= target, max_gain >= 1 and max_noise >= 0, got threshold {threshold}, target {target}, max_gain {max_gain}, max_noise {max_noise}"
-                )));
-            }
-            Ok(PyDarkFrameGain { inner: DarkFrameGain::new(threshold, target, max_gain, max_noise) })
+            let d = Settings::default();
+            let s = Settings {
+                dark_frame_threshold: threshold.unwrap_or(d.dark_frame_threshold),
+                dark_frame_target: target.unwrap_or(d.dark_frame_target),
+                dark_frame_max_gain: max_gain.unwrap_or(d.dark_frame_max_gain),
+                dark_frame_max_noise: max_noise.unwrap_or(d.dark_frame_max_noise),
+                ..d
+            };
+            s.validate().map_err(to_py)?;
+            Ok(PyDarkFrameGain { inner: DarkFrameGain::new(s.dark_frame_threshold, s.dark_frame_target, s.dark_frame_max_gain, s.dark_frame_max_noise) })
         })
     }
 
