@@ -14,8 +14,9 @@ see that).
     python benchmarks/bench_starts.py [--sequences kitti00 7scenes synthetic] [--strides 1 2 3]
                                       [--modes plain trajnet] [--every 10] [--clip 60] [--out DIR]
 
-Sequences: the shared real ones (``../shared/data``) and rendered drives and hand-held rooms
-(seeds 450-455, used nowhere else). Prints a summary per sequence, stride and mode (ICD rate:
+Sequences: the shared real ones (``../shared/data``), rendered drives and hand-held rooms
+(seeds 450-455, used nowhere else) and, with ``hardlight``, rendered streets under a low sun
+with cast shadows and 8-15 % ambient light (seeds 460-463). Prints a summary per sequence, stride and mode (ICD rate:
 map within 20 frames; wrong-start rate; median and 90th-percentile clip APE) and writes
 ``DIR/bench_starts.md`` and ``.json`` with every start.
 """
@@ -57,6 +58,20 @@ def load_sequences(names: list[str]):
             for kind, seed, kw in specs:
                 seq = render_sequence(kind=kind, n_frames=200, seed=seed, progress=False, **kw)
                 yield f"synthetic-{kind}-{seed}", seq.camera, list(seq.images), seq.groundtruth
+        elif name == "hardlight":
+            from ddso.datasets.synthetic import render_sequence
+
+            # Streets under a low sun with deep shadows (ambient 8-15 % of the light): sunlit
+            # façades clip, shadowed ones are dark, shadow edges cross the road.
+            specs = [
+                (460, dict(sun_elevation_deg=25.0, sun_azimuth_deg=70.0, ambient=0.12)),
+                (461, dict(sun_elevation_deg=35.0, sun_azimuth_deg=-60.0, ambient=0.1, winding=True)),
+                (462, dict(sun_elevation_deg=20.0, sun_azimuth_deg=100.0, ambient=0.15, speed=12.0)),
+                (463, dict(sun_elevation_deg=45.0, sun_azimuth_deg=-120.0, ambient=0.08, exposure_drift=0.1)),
+            ]
+            for seed, kw in specs:
+                seq = render_sequence(kind="driving", n_frames=200, seed=seed, shadows=True, progress=False, **kw)
+                yield f"hardlight-driving-{seed}", seq.camera, list(seq.images), seq.groundtruth
         else:
             raise SystemExit(f"unknown sequence {name!r}")
 
@@ -95,7 +110,8 @@ def run_clip(camera, images, stamps, gt, prior, settings=None) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sequences", nargs="+", default=["kitti00", "7scenes", "synthetic"], help="kitti00, 7scenes and/or synthetic")
+    parser.add_argument("--sequences", nargs="+", default=["kitti00", "7scenes", "synthetic"],
+                        help="kitti00, 7scenes, synthetic and/or hardlight (streets in hard light with cast shadows)")
     parser.add_argument("--strides", nargs="+", type=int, default=[1, 2, 3], help="take every k-th frame (default: 1 2 3)")
     parser.add_argument("--modes", nargs="+", default=["plain", "trajnet"], choices=["plain", "trajnet"], help="DSO and/or DDSO")
     parser.add_argument("--every", type=int, default=10, help="a start every this many frames (default 10)")

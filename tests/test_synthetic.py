@@ -287,6 +287,56 @@ def test_room_motion_matches_request():
     np.testing.assert_allclose(still.poses, np.tile(np.eye(4), (3, 1, 1)), atol=1e-12)
 
 
+def test_shadow_map_blocks_the_sun_behind_a_box_only():
+    from ddso.datasets.synthetic import Layer, Material, Scene, box_quads
+
+    # A 2 m cube standing on the ground at z = 9..11 under a sun 45° high straight ahead (+z):
+    # its shadow falls on the ground toward the camera, over z = 7..9 and x = -1..1.
+    light = np.array([0.0, -1.0, 1.0]) / np.sqrt(2.0)
+    quads = box_quads([0.0, -1.0, 10.0], 0.0, [1.0, 1.0, 1.0], Material((Layer("brick", 2.0, 1.0),)), np.random.default_rng(0))
+    scene = Scene(quads, None, light=light, ambient=0.2, sky=False)
+    scene.cast_shadows(0.05)
+    shadows = scene.shadow_map
+    ground = np.array([[0.0, 0.0, 8.0], [0.5, 0.0, 7.3], [0.0, 0.0, 5.0], [3.0, 0.0, 8.0], [0.0, 0.0, 12.0]])
+    lit = shadows.lit(ground, np.full(len(ground), float(-light[1])))
+    np.testing.assert_allclose(lit, [0.0, 0.0, 1.0, 1.0, 1.0])
+    # The faces that see the sun do not shadow themselves: the top and the back (+z) face.
+    faces = np.array([[0.3, -2.0, 10.2], [-0.4, -1.2, 11.0]])
+    np.testing.assert_allclose(shadows.lit(faces, np.full(2, 1.0 / np.sqrt(2.0))), [1.0, 1.0])
+
+
+def test_hard_light_shadows_are_fixed_in_the_scene():
+    kw = dict(n_frames=3, width=320, height=96, seed=5, sun_elevation_deg=30.0, sun_azimuth_deg=60.0, ambient=0.15,
+              samples=1, blur_sigma=0.0, **CLEAN)
+    hard = render_sequence("driving", shadows=True, **kw)
+    soft = render_sequence("driving", shadows=False, **kw)
+    np.testing.assert_array_equal(hard.depths, soft.depths)
+    # Ground: lit by the sun except in shadows (without shadows: the ambient term alone), so
+    # the ratio is 1 in shadow and (a + (1 - a) cos) / a in the sun, with both present.
+    # Road pixels: more than 1.4 m below the camera (which rides 1.5 m above it), within 20 m
+    # (nothing else is that low: car bodies start 0.25 m above the road).
+    cam, depth = hard.camera, hard.depths[0].astype(np.float64)
+    rows = np.arange(depth.shape[0])[:, None]
+    below = (rows - cam.cy) / cam.fy * depth
+    ground = np.isfinite(depth) & (depth < 20.0) & (below > 1.4)
+    assert ground.mean() > 0.1
+    ratio = hard.irradiance[0][ground] / soft.irradiance[0][ground]
+    full = (0.15 + 0.85 * np.sin(np.radians(30.0))) / 0.15
+    assert ratio.min() > 1.0 - 1e-4 and ratio.max() < full + 1e-3
+    assert np.mean(ratio > full - 1e-3) > 0.05 and np.mean(ratio < 1.0 + 1e-3) > 0.05, "sun and shadow on the road"
+    # Façades: dimmed where shadowed (a / (a + (1 - a) cos) at the least), never brightened.
+    walls = np.isfinite(depth) & ~ground & (below < 1.0)
+    ratio = hard.irradiance[0][walls] / soft.irradiance[0][walls]
+    assert ratio.min() > 0.15 - 1e-4 and ratio.max() < 1.0 + 1e-4 and np.mean(ratio < 0.9) > 0.02
+    sky = ~np.isfinite(hard.depths[0])
+    np.testing.assert_array_equal(hard.irradiance[0][sky], soft.irradiance[0][sky])
+    # The shadows stay where the geometry puts them: frames warp onto each other as well as
+    # without shadows, and much better than with a wrong pose.
+    for i in range(len(hard) - 1):
+        diff, visible = _warp_difference(hard, i, i + 1)
+        assert visible > 0.8 and np.median(diff) < 2.5, f"frames {i}->{i + 1}: median |ΔI| {np.median(diff):.2f}"
+
+
 def test_invalid_arguments_raise_invalid_input():
     bad = [
         dict(kind="forest"),
@@ -300,6 +350,11 @@ def test_invalid_arguments_raise_invalid_input():
         dict(exposure_jumps=[(1, -1.0)]),
         dict(exposure_jumps=[1.5]),
         dict(fps=0.0),
+        dict(kind="room", shadows=True),
+        dict(kind="room", ambient=0.2),
+        dict(ambient=0.0),
+        dict(sun_elevation_deg=0.0),
+        dict(sun_azimuth_deg=float("nan")),
     ]
     for kwargs in bad:
         kind = kwargs.pop("kind", "driving")

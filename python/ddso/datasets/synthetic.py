@@ -429,9 +429,82 @@ class Scene:
                 self.windows[i] = (w.period_s, w.width, w.period_t, w.height, w.offset_s, w.bottom,
                                    x.size[1] - w.top_margin, w.glass)
 
+        # Cosine of each rectangle's normal with the light (0 facing away): the sunlit share.
+        self.direct = np.maximum(self.normal @ self.light, 0.0)
+        #: Cast shadows (:meth:`cast_shadows`); ``None``: every face gets its full light.
+        self.shadow_map: ShadowMap | None = None
+
     def shading(self, normal: np.ndarray) -> float:
         """Lambertian shading of a face with this normal (constant over a face: view-independent)."""
         return float(self.ambient + (1.0 - self.ambient) * max(0.0, float(normal @ self.light)))
+
+    def cast_shadows(self, texel: float) -> None:
+        """Let the rectangles cast shadows from the light (a sun at infinity) onto each other and
+        onto the ground, through a shadow map of ``texel`` metres (see :class:`ShadowMap`)."""
+        self.shadow_map = ShadowMap(self, texel)
+
+
+class ShadowMap:
+    """Where the sun is blocked: an orthographic depth map of the scene's rectangles seen from
+    the light. Each texel holds the largest height toward the light (``X · light``) of the
+    surfaces projecting into it, filled by splatting points on every rectangle at half a texel's
+    spacing (once per scene: the scene and the sun are static). A surface point is in shadow
+    where the map holds a height above its own, plus a bias that keeps a surface from shadowing
+    itself (it grows with the light's obliquity); looking up the four texels around the point
+    and blending their verdicts bilinearly gives shadow edges about a texel wide, like the
+    penumbra of a sun ~0.5° across behind a ~10 m occluder.
+    """
+
+    MAX_TEXELS = 1 << 23  # ~32 MB of float32; coarser texels for larger scenes
+
+    def __init__(self, scene: "Scene", texel: float):
+        if not (texel > 0 and math.isfinite(texel)):
+            raise InvalidInput(f"the shadow map's texel must be positive, got {texel}")
+        light = scene.light
+        helper = np.array([1.0, 0.0, 0.0]) if abs(light[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+        e1 = np.cross(light, helper)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(light, e1)
+        self.light, self.axes = light, np.stack([e1, e2])
+        corners = scene.corners.reshape(-1, 3)
+        lo = (corners @ self.axes.T).min(0) - 1.0
+        hi = (corners @ self.axes.T).max(0) + 1.0
+        extent = hi - lo
+        texel = max(float(texel), math.sqrt(extent[0] * extent[1] / self.MAX_TEXELS))
+        self.texel, self.origin = texel, lo
+        self.shape = (int(math.ceil(extent[1] / texel)) + 1, int(math.ceil(extent[0] / texel)) + 1)
+        heights = np.full(self.shape[0] * self.shape[1], -np.inf, dtype=np.float64)
+        spacing = 0.5 * texel
+        for q in range(scene.n_quads):
+            ns = int(math.ceil(scene.size[q, 0] / spacing)) + 1
+            nt = int(math.ceil(scene.size[q, 1] / spacing)) + 1
+            a = np.linspace(0.0, scene.size[q, 0], ns)
+            b = np.linspace(0.0, scene.size[q, 1], nt)
+            pts = (scene.origin[q] + a[:, None, None] * scene.axis_s[q] + b[None, :, None] * scene.axis_t[q]).reshape(-1, 3)
+            ij = np.floor((pts @ self.axes.T - lo) / texel).astype(np.int64)
+            np.maximum.at(heights, ij[:, 1] * self.shape[1] + ij[:, 0], pts @ light)
+        self.heights = heights.reshape(self.shape).astype(np.float32)
+
+    def lit(self, points: np.ndarray, cos_light: np.ndarray) -> np.ndarray:
+        """Fraction (0..1) of the sun reaching each of ``points`` (N×3, scene coordinates) on
+        surfaces whose normals make ``cos_light`` with the light."""
+        c = (points @ self.axes.T - self.origin) / self.texel - 0.5
+        i0 = np.floor(c).astype(np.int64)
+        f = (c - i0).astype(np.float32)
+        cos = np.clip(cos_light, 0.2, 1.0)
+        tan = np.sqrt(1.0 - cos * cos) / cos
+        height = points @ self.light + self.texel * (0.5 + 1.5 * tan)
+        out = np.zeros(len(points), dtype=np.float32)
+        rows, cols = self.shape
+        for dj, di in ((0, 0), (0, 1), (1, 0), (1, 1)):
+            i, j = i0[:, 0] + di, i0[:, 1] + dj
+            inside = (i >= 0) & (i < cols) & (j >= 0) & (j < rows)
+            blocked = np.zeros(len(points), dtype=bool)
+            blocked[inside] = self.heights[j[inside], i[inside]] > height[inside]
+            wi = f[:, 0] if di else 1.0 - f[:, 0]
+            wj = f[:, 1] if dj else 1.0 - f[:, 1]
+            out += np.where(blocked, np.float32(0.0), wi * wj)
+        return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -750,12 +823,22 @@ class Renderer:
         sky = ids < 0
         if sky.any():
             out[sky] = self._shade_sky(xn[sky], yn[sky], rot)
+        sc = self.scene
+        shadows = sc.shadow_map
         ground = ids == 0
         if ground.any():
             n, a, b = -rot[:, 1], rot[:, 0], rot[:, 2]  # up, world x and world z in camera axes
             sel = np.nonzero(ground)[0]
             geo = self._plane_coords(xn[sel], yn[sel], n, a, b, n @ trans, a @ trans, b @ trans)
-            out[sel] = self._shade_road(*geo) * np.float32(self.scene.shading(-_UP))
+            if shadows is None:
+                # Without cast shadows the ground is lit by the ambient term alone (its normal
+                # taken downward: an overcast look the benchmark sequences were rendered with).
+                out[sel] = self._shade_road(*geo) * np.float32(sc.shading(-_UP))
+            else:
+                cos = max(0.0, float(_UP @ sc.light))
+                points = self._scene_points(xn[sel], yn[sel], n, n @ trans, rot, trans)
+                lit = shadows.lit(points, np.full(len(sel), cos))
+                out[sel] = self._shade_road(*geo) * (np.float32(sc.ambient) + np.float32((1.0 - sc.ambient) * cos) * lit)
         quad = ids > 0
         if quad.any():
             sel = np.nonzero(quad)[0]
@@ -764,7 +847,25 @@ class Renderer:
             geo = self._plane_coords(xn[sel], yn[sel], tb["n"][q].T, tb["s"][q].T, tb["t"][q].T,
                                      tb["c"][q], tb["so"][q], tb["to"][q])
             out[sel] = self._shade_quads(q, *geo)
+            if shadows is not None:
+                # Sunlit faces lose their direct share where something stands between them and
+                # the sun: (ambient + (1 − ambient)·cos·lit) over the unshadowed shading.
+                sunlit = np.nonzero(sc.direct[q] > 0)[0]
+                if len(sunlit):
+                    k = q[sunlit]
+                    points = self._scene_points(xn[sel][sunlit], yn[sel][sunlit], tb["n"][k].T, tb["c"][k], rot, trans)
+                    lit = shadows.lit(points, sc.direct[k])
+                    direct = (1.0 - sc.ambient) * sc.direct[k]
+                    out[sel[sunlit]] *= ((sc.ambient + direct * lit) / (sc.ambient + direct)).astype(np.float32)
         return out
+
+    @staticmethod
+    def _scene_points(xn, yn, n, c, rot, trans) -> np.ndarray:
+        """Scene coordinates of the points seen along rays ``(xn, yn, 1)`` on planes ``n·X = c``
+        (camera coordinates; ``X_cam = rot · X_scene + trans``)."""
+        z = c / (n[0] * xn + n[1] * yn + n[2])
+        cam = np.stack([xn * z, yn * z, z], 1)
+        return (cam - trans) @ rot
 
     def _plane_coords(self, xn, yn, n, a, b, c, ao, bo):
         """Plane coordinates ``(s, t)`` of the points seen along rays ``(xn, yn, 1)`` on planes
@@ -955,7 +1056,8 @@ def _block_road(rng: np.random.Generator, s_end: float) -> Road:
     return Road.from_heading(s, heading, period)
 
 
-def _driving_scene(rng: np.random.Generator, road: Road, s_min: float, s_max: float, sky: bool) -> Scene:
+def _driving_scene(rng: np.random.Generator, road: Road, s_min: float, s_max: float, sky: bool,
+                   light: Sequence[float] = (0.45, -0.75, 0.35), ambient: float = 0.55) -> Scene:
     """Buildings with windows and murals on both sides of the road (with gaps, varying setback,
     height and depth), a row of taller buildings behind, low walls in some gaps, parked cars and
     poles with signs."""
@@ -1093,7 +1195,7 @@ def _driving_scene(rng: np.random.Generator, road: Road, s_min: float, s_max: fl
                 sc = np.array([float(cx), -height + 0.6, float(cz)]) - rot[:, 2] * 0.1
                 quads += box_quads(sc, float(th), [0.35, 0.3, 0.025], sign, rng)
             s += rng.uniform(10.0, 25.0)
-    return Scene(quads, road, light=(0.45, -0.75, 0.35), ambient=0.55, sky=sky)
+    return Scene(quads, road, light=light, ambient=ambient, sky=sky)
 
 
 def _driving_trajectory(rng: np.random.Generator, road: Road, n: int, step: float, fps: float,
@@ -1555,6 +1657,12 @@ def load_synthetic(path: str | Path) -> SyntheticSequence:
     return SyntheticSequence.read(path)
 
 
+#: The street's default light: the sun's elevation and azimuth (degrees, see
+#: ``render_sequence``), the ambient share, and the shadow map's finest texel (metres).
+_DEFAULT_SUN = (52.2, 52.1)
+_DEFAULT_AMBIENT = 0.55
+_SHADOW_TEXEL = 0.08
+
 _DEFAULTS = {
     # kind: fps, speed (m/s), horizontal field of view (degrees), rotation speed (deg/s)
     "driving": (10.0, 10.0, 81.0, 0.0),
@@ -1584,6 +1692,10 @@ def render_sequence(
     ramp_frames: int = 0,
     jitter_deg: float = 0.4,
     sky: bool = True,
+    shadows: bool = False,
+    sun_elevation_deg: float | None = None,
+    sun_azimuth_deg: float | None = None,
+    ambient: float | None = None,
     exposure_drift: float = 0.0,
     exposure_jumps: Sequence[tuple[int, float]] = (),
     vignetting: float = 0.2,
@@ -1628,6 +1740,18 @@ def render_sequence(
             reaches it after this many frames (0: full speed from the first frame).
         jitter_deg: driving only: RMS of the camera's pitch wobble (roll half, yaw 0.3×).
         sky: driving only: the background is a smooth sky gradient (depth ``inf``).
+
+    Light (driving only; the room keeps its diffuse light):
+        shadows: buildings, cars and poles cast shadows from the sun onto each other and onto
+            the road (a shadow map, :class:`ShadowMap`); the road is then lit by the sun too.
+            With a low ``ambient`` this is hard light: sunlit surfaces several times brighter
+            than the shadows, which the first frame's auto-exposure (median at gray ~110) may
+            crush or clip.
+        sun_elevation_deg, sun_azimuth_deg: where the sun is: elevation above the horizon
+            (default 52°) and azimuth from the road's initial heading toward its right (default
+            52°). A low sun casts long shadows across the street.
+        ambient: the share of the light that reaches shadowed surfaces too (default 0.55:
+            soft, overcast-like; 0.1: deep shadows).
 
     Photometry (see the module docstring):
         exposure_drift: a slow multiplicative exposure change: RMS of the log exposure's
@@ -1679,6 +1803,12 @@ def render_sequence(
         (0.0 <= abs(turn_angle_deg) <= 120.0, f"turn_angle_deg must be within ±120, got {turn_angle_deg}"),
         (0.0 <= jitter_deg <= 10.0, f"jitter_deg must be in [0, 10], got {jitter_deg}"),
         (not block_loop or kind == "driving", f"block_loop is a driving scene's, not {kind!r}"),
+        (not shadows or kind == "driving", f"shadows are a driving scene's, not {kind!r}"),
+        (ambient is None or 0.0 < ambient <= 1.0, f"ambient must be in (0, 1], got {ambient}"),
+        (sun_elevation_deg is None or 0.0 < sun_elevation_deg <= 90.0, f"sun_elevation_deg must be in (0, 90], got {sun_elevation_deg}"),
+        (sun_azimuth_deg is None or math.isfinite(sun_azimuth_deg), f"sun_azimuth_deg must be finite, got {sun_azimuth_deg}"),
+        (kind == "driving" or (ambient is None and sun_elevation_deg is None and sun_azimuth_deg is None),
+         f"the sun and the ambient light are set for driving scenes, not {kind!r}"),
     ]
     for ok, message in checks:
         if not ok:
@@ -1708,13 +1838,21 @@ def render_sequence(
     step = speed / fps
     if kind == "driving":
         travel = (n_frames - 1) * step
+        light = {"ambient": _DEFAULT_AMBIENT if ambient is None else float(ambient)}
+        if sun_elevation_deg is not None or sun_azimuth_deg is not None:
+            elevation = math.radians(_DEFAULT_SUN[0] if sun_elevation_deg is None else sun_elevation_deg)
+            azimuth = math.radians(_DEFAULT_SUN[1] if sun_azimuth_deg is None else sun_azimuth_deg)
+            # Toward the sun, in scene axes (y down; the road starts along +z, its right is +x).
+            light["light"] = (math.cos(elevation) * math.sin(azimuth), -math.sin(elevation), math.cos(elevation) * math.cos(azimuth))
         if block_loop:
             road = _block_road(scene_rng, travel + 200.0)
             # One lap of buildings, with a gap before the lap's end so none overlaps the first.
-            scene = _driving_scene(scene_rng, road, 0.0, road.period - 20.0, sky)
+            scene = _driving_scene(scene_rng, road, 0.0, road.period - 20.0, sky, **light)
         else:
             road = _make_road(scene_rng, travel + 200.0, winding, turn_angle_deg)
-            scene = _driving_scene(scene_rng, road, -40.0, travel + 160.0, sky)
+            scene = _driving_scene(scene_rng, road, -40.0, travel + 160.0, sky, **light)
+        if shadows:
+            scene.cast_shadows(_SHADOW_TEXEL)
         rot_sc, centres = _driving_trajectory(path_rng, road, n_frames, step, fps, jitter_deg, ramp_frames)
     else:
         scene, region = _room_scene(scene_rng)
@@ -1768,7 +1906,8 @@ def render_sequence(
         "kind": kind, "seed": seed, "n_frames": n_frames, "width": width, "height": height,
         "fx": fx, "fy": fy, "cx": cx, "cy": cy, "fps": fps, "speed": speed, "step": step,
         "rotation_speed": rotation_speed, "winding": winding, "block_loop": block_loop, "orbit": orbit, "turn_angle_deg": turn_angle_deg, "ramp_frames": int(ramp_frames),
-        "jitter_deg": jitter_deg, "sky": sky, "exposure_drift": exposure_drift, "exposure_jumps": jumps,
+        "jitter_deg": jitter_deg, "sky": sky, "shadows": shadows, "sun_elevation_deg": sun_elevation_deg,
+        "sun_azimuth_deg": sun_azimuth_deg, "ambient": ambient, "exposure_drift": exposure_drift, "exposure_jumps": jumps,
         "vignetting": vignetting, "gamma": gamma, "noise_sigma": noise_sigma, "quantize": quantize, "blur_sigma": blur_sigma,
         "samples": samples, "anisotropy": anisotropy,
     }
