@@ -59,3 +59,32 @@ def test_rotation_only_poses_can_be_switched_off() -> None:
     assert np.allclose(poses[:, :3, 3], poses[0, :3, 3])
     error = rpe(on.trajectory(), seq.groundtruth, "none", delta=1, pose_relation="rotation_angle_deg")
     assert error["max"] < 0.1
+
+
+#: Hand-held and walking: 2 cm per frame, turning at 60°/s (2-3° per frame at 30 Hz). Seeds used
+#: nowhere else.
+WALKING_ROOMS = (994, 995, 996)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [pytest.param(s, marks=pytest.mark.xfail(reason="a wrong map made at frame 8 with or without the turned start (12-16 % of the path): open", strict=False)) if s == 995 else s for s in WALKING_ROOMS])
+def test_a_camera_turning_fast_while_walking_gets_an_early_right_map(seed: int) -> None:
+    # DSO's initializer starts each frame from the last frame's pose; 2-3° behind, it took part
+    # of the rotation for translation and the flow-growth test refused the start again and
+    # again (rooms like these got their maps at frame 20-64, one lost). The last motion,
+    # continued, is now a second start (`init_velocity_start_deg`).
+    seq = rendered("room", 100, seed, rotation_speed=60.0)
+    tracker = ddso.Tracker(seq.camera, mapping="sequential")
+    for image, stamp in zip(seq.images, seq.timestamps):
+        tracker.track(image, stamp)
+    trajectory = tracker.trajectory()
+    assert tracker.lost_events == 0
+    assert tracker.initialized_at_frame is not None and tracker.initialized_at_frame <= 30, f"map at {tracker.initialized_at_frame}"
+    valid = trajectory.subset(trajectory.valid)
+    gt = seq.groundtruth.subset(np.flatnonzero(trajectory.valid))
+    from ddso.evaluation import evaluate
+
+    ape = evaluate(valid, gt, align="sim3")["ape"]["rmse"]
+    assert ape <= 0.015 * seq.groundtruth.path_length(), f"APE {ape:.4f} m over a {seq.groundtruth.path_length():.2f} m path"
+    error = rpe(trajectory, seq.groundtruth, "none", delta=10, pose_relation="rotation_angle_deg")
+    assert error["rmse"] <= 1.0, f"rotation RPE {error['rmse']:.3f}° per 10 frames"

@@ -139,6 +139,8 @@ pub struct Initializer {
     pub triangulated: bool,
     /// The prior's relative poses chained, `T_frame_first` in the prior's unit.
     prior_chain: Se3,
+    /// The last frame's motion, `T_frame_previous`.
+    last_step: Se3,
     /// Tracked over prior translation lengths since a normal snap.
     ratios: Vec<f64>,
     /// Triangulations rejected because the flat-depth alignment explained the frame better
@@ -214,6 +216,7 @@ impl Initializer {
             candidates: Vec::new(),
             triangulated: false,
             prior_chain: Se3::identity(),
+            last_step: Se3::identity(),
             ratios: Vec::new(),
             triangulation_failures: 0,
             last_flow: 0.0,
@@ -276,31 +279,13 @@ impl Initializer {
         // With a prior, DSO's own start (the last estimate) is aligned too and the better of the
         // two kept: a poor prior must never lead the initializer somewhere worse than none.
         let plain_start = if was_snapped { self.pose } else { Se3::new(self.pose.rotation, nalgebra::Vector3::zeros()) };
-        let mut chosen = if prior.is_some() {
-            // The two alignments are independent and each is sequential: one per core. (The
-            // starts differ by little, yet the joint optimization of pose and depths from flat
-            // depth does not always end at the same optimum: the better one is worth having.)
-            let mut with_prior = std::mem::take(&mut self.levels);
-            let mut from_plain = with_prior.clone();
-            let (mut capped_prior, mut capped_plain) = (self.capped, self.capped);
-            let this = &*self;
-            let (chosen, plain) = rayon::join(
-                || this.align(&mut with_prior, &mut capped_prior, frame, exposure, pose, affine),
-                || this.align(&mut from_plain, &mut capped_plain, frame, exposure, plain_start, affine),
-            );
-            self.capped = capped_prior || capped_plain;
-            if crate::diagnostics::enabled() {
-                eprintln!("  prior start vs plain start: RMSE {:.2} vs {:.2}", chosen.2, plain.2);
-            }
-            if plain.2 < chosen.2 {
-                self.levels = from_plain;
-                plain
-            } else {
-                self.levels = with_prior;
-                chosen
-            }
-        } else {
-            self.optimize_pyramid(frame, exposure, pose, affine)
+        // Without a prior, the last frame's motion continued is a second start (`velocity_start`)
+        // where that motion is large enough to matter.
+        let velocity_start = self.velocity_start(was_snapped).filter(|_| prior.is_none());
+        let mut chosen = match (prior, velocity_start) {
+            (Some(_), _) => self.align_better_of(frame, exposure, affine, pose, plain_start, "prior start vs plain start"),
+            (None, Some(v)) => self.align_better_of(frame, exposure, affine, pose, v, "last pose vs constant rotation"),
+            (None, None) => self.optimize_pyramid(frame, exposure, pose, affine),
         };
         if prior.is_some() && self.settings.init_triangulate_with_prior && !self.triangulated && self.triangulation_failures < 2 {
             // DDSO: also triangulate the points along the epipolar lines of the prior's chained
@@ -493,6 +478,54 @@ impl Initializer {
         result
     }
 
+    /// Align the frame from two starts and keep the one with the lower RMSE (the first on a
+    /// tie). The two alignments are independent and each is sequential: one per core. (Close
+    /// starts do not always end at the same optimum of the joint optimization of pose and
+    /// depths from flat depth: the better one is worth having.)
+    fn align_better_of(&mut self, frame: &Pyramid, exposure: f64, affine: AffineBrightness, first: Se3, second: Se3, what: &str) -> (Se3, AffineBrightness, f64) {
+        let mut levels_first = std::mem::take(&mut self.levels);
+        let mut levels_second = levels_first.clone();
+        let (mut capped_first, mut capped_second) = (self.capped, self.capped);
+        let this = &*self;
+        let (a, b) = rayon::join(
+            || this.align(&mut levels_first, &mut capped_first, frame, exposure, first, affine),
+            || this.align(&mut levels_second, &mut capped_second, frame, exposure, second, affine),
+        );
+        self.capped = capped_first || capped_second;
+        if crate::diagnostics::enabled() {
+            eprintln!("  {what}: RMSE {:.2} vs {:.2}", a.2, b.2);
+        }
+        if b.2 < a.2 {
+            self.levels = levels_second;
+            b
+        } else {
+            self.levels = levels_first;
+            a
+        }
+    }
+
+    /// DSO's initializer starts each frame from the last one's pose, which a camera turning
+    /// 2-3° per frame leaves far behind: on rendered rooms walked at 2 cm and turned at 60°/s
+    /// the alignment took part of the rotation for translation, the flow-growth test refused
+    /// the start again and again, and 4 of 6 rooms ended 4.7-13.6 % of their path off (maps
+    /// at frame 6-64, one lost); with this start 5 of 6 are within 0.6 %. Replacing DSO's
+    /// start was worse elsewhere (a room at 30°/s from 0.13 to 5.9 %), so it is a second
+    /// start, tried when the last motion turned by more than `init_velocity_start_deg`: the
+    /// last pose turned by the last rotation (before the snap with no translation:
+    /// translations are solved afresh).
+    fn velocity_start(&self, snapped: bool) -> Option<Se3> {
+        let min = self.settings.init_velocity_start_deg;
+        if !(min > 0.0) || self.last_step.rotation.angle().to_degrees() < min {
+            return None;
+        }
+        // Turned on the spot by the last rotation: the camera centre stays where it was. (The
+        // last translation continued too made KITTI 00's turn at frame 110 a runaway: the
+        // translational flow doubled from frame to frame into a map 170° wrong.)
+        let turn = Se3::new(self.last_step.rotation, nalgebra::Vector3::zeros());
+        let start = turn * self.pose;
+        Some(if snapped { start } else { Se3::new(start.rotation, nalgebra::Vector3::zeros()) })
+    }
+
     /// [`Self::optimize_pyramid`] on given levels (the initializer's own, or a copy to try
     /// another start on); `capped` is set when the unsnapped regularizer caps.
     fn align(&self, levels: &mut [InitLevel], capped: &mut bool, frame: &Pyramid, exposure: f64, mut pose: Se3, mut affine: AffineBrightness) -> (Se3, AffineBrightness, f64) {
@@ -520,6 +553,7 @@ impl Initializer {
 
     /// Bookkeeping after a frame's optimization: history, ratios, snapping and completion.
     fn finish_frame(&mut self, frame_index: usize, previous: Se3, pose: Se3, affine: AffineBrightness, prior: Option<Se3>, was_snapped: bool) -> InitStatus {
+        self.last_step = pose * previous.inverse();
         self.pose = pose;
         self.affine = affine;
         self.history.push((frame_index, pose, affine));

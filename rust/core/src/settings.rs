@@ -266,6 +266,9 @@ define_settings! {
     /// With a pose prior, triangulate the first frame's points along the epipolar lines of the
     /// prior's poses instead of waiting for the regularized alignment to snap (DDSO).
     init_triangulate_with_prior: bool = true,
+    /// Without a prior, a frame whose predecessor turned by more than this (degrees) is also
+    /// aligned from the last motion continued, and the better start kept (0: never).
+    init_velocity_start_deg: f64 = 0.5,
     /// Frames tracked after triangulating before the window is started.
     init_frames_after_triangulation: usize = 2,
     /// After snapping, a frame whose translational flow grows more than this many times faster
@@ -494,6 +497,7 @@ impl Settings {
         }
         let non_negative = [
             ("selection_gradient_add", self.selection_gradient_add),
+            ("init_velocity_start_deg", self.init_velocity_start_deg),
             ("rotation_hypothesis_delta", self.rotation_hypothesis_delta),
             ("tracker_affine_prior_a", self.tracker_affine_prior_a),
             ("tracker_affine_prior_b", self.tracker_affine_prior_b),
