@@ -337,6 +337,25 @@ def test_hard_light_shadows_are_fixed_in_the_scene():
         assert visible > 0.8 and np.median(diff) < 2.5, f"frames {i}->{i + 1}: median |ΔI| {np.median(diff):.2f}"
 
 
+def test_motion_blur_smears_along_the_motion_only():
+    kw = dict(n_frames=3, width=160, height=96, seed=9, rotation_speed=90.0, **CLEAN)
+    sharp = render_sequence("room", **kw)
+    blurred = render_sequence("room", motion_blur=0.8, **kw)
+    # Poses, timestamps and depth maps are those of mid-exposure.
+    np.testing.assert_array_equal(sharp.poses, blurred.poses)
+    np.testing.assert_array_equal(sharp.depths, blurred.depths)
+    # 3° per frame at 80 % exposure smears the image: less gradient energy, about the same mean.
+    def energy(im):
+        return float(np.mean(np.abs(np.diff(im.astype(np.float64), axis=1))))
+    for i in range(3):
+        assert energy(blurred.images[i]) < 0.8 * energy(sharp.images[i])
+        assert abs(float(blurred.images[i].mean()) - float(sharp.images[i].mean())) < 5.0
+    # A camera that does not move is not blurred.
+    still = dict(kw, rotation_speed=0.0, speed=0.0)
+    np.testing.assert_allclose(render_sequence("room", motion_blur=1.0, **still).irradiance,
+                               render_sequence("room", **still).irradiance, rtol=1e-5, atol=1e-6)
+
+
 def test_invalid_arguments_raise_invalid_input():
     bad = [
         dict(kind="forest"),
@@ -355,6 +374,8 @@ def test_invalid_arguments_raise_invalid_input():
         dict(ambient=0.0),
         dict(sun_elevation_deg=0.0),
         dict(sun_azimuth_deg=float("nan")),
+        dict(motion_blur=1.5),
+        dict(motion_blur=0.5, motion_blur_samples=1),
     ]
     for kwargs in bad:
         kind = kwargs.pop("kind", "driving")

@@ -998,6 +998,38 @@ class Renderer:
 # ----------------------------------------------------------------------------------------------
 
 
+def _pose_between(rot_sc: np.ndarray, centres: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """The camera-to-scene rotation and centre at fractional frame ``t``: linear in position and
+    along the geodesic in rotation between the frames around it (extrapolated past the ends
+    with the first or last step)."""
+    n = len(centres)
+    if n == 1:
+        return rot_sc[0], centres[0]
+    a = int(np.clip(math.floor(t), 0, n - 2))
+    f = t - a
+    step = rot_sc[a].T @ rot_sc[a + 1]
+    angle = math.acos(float(np.clip((np.trace(step) - 1.0) / 2.0, -1.0, 1.0)))
+    if angle < 1e-12:
+        turn = np.eye(3)
+    else:
+        axis = np.array([step[2, 1] - step[1, 2], step[0, 2] - step[2, 0], step[1, 0] - step[0, 1]]) / (2.0 * math.sin(angle))
+        k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+        turn = np.eye(3) + math.sin(f * angle) * k + (1.0 - math.cos(f * angle)) * (k @ k)  # Rodrigues
+    return rot_sc[a] @ turn, centres[a] + f * (centres[a + 1] - centres[a])
+
+
+def _motion_blurred(renderer: "Renderer", rot_sc: np.ndarray, centres: np.ndarray, i: int, exposure: float, samples: int) -> np.ndarray:
+    """Frame ``i``'s irradiance averaged over its exposure (a fraction of the frame interval
+    centred on the frame's time), from ``samples`` renders at evenly spread poses."""
+    total = None
+    for s in range(samples):
+        t = i + exposure * ((s + 0.5) / samples - 0.5)
+        rot, centre = _pose_between(rot_sc, centres, t)
+        irr, _ = renderer.render(rot.T, -rot.T @ centre)
+        total = irr if total is None else total + irr
+    return total / np.float32(samples)
+
+
 def _smooth_signal(rng: np.random.Generator, t: np.ndarray, freq: tuple[float, float], terms: int = 4) -> np.ndarray:
     """A smooth random signal of time ``t`` (seconds) with unit RMS: a sum of sinusoids of random
     frequencies (Hz) in ``freq`` and random phases."""
@@ -1703,6 +1735,8 @@ def render_sequence(
     noise_sigma: float = 1.5,
     quantize: bool = True,
     blur_sigma: float = 0.7,
+    motion_blur: float = 0.0,
+    motion_blur_samples: int = 8,
     samples: int = 4,
     anisotropy: int = 4,
     keep_irradiance: bool = True,
@@ -1766,6 +1800,13 @@ def render_sequence(
             the irradiance (0: none). The default makes images about as smooth as a real
             camera's, which bilinear interpolation (direct alignment) relies on; depth maps
             are not blurred.
+        motion_blur: the exposure time as a fraction of the frame interval (0: instantaneous,
+            1: open all the time). The irradiance is averaged over ``motion_blur_samples``
+            renders at poses spread evenly over the exposure, interpolated between the frames'
+            poses (linearly in position, along the geodesic in rotation), so fast turns smear
+            the image as a hand-held camera's do. Poses, timestamps and depth maps stay those
+            of mid-exposure.
+        motion_blur_samples: renders averaged per frame when ``motion_blur`` > 0 (at least 2).
 
     Quality and speed:
         samples: coverage samples per pixel for edge anti-aliasing (1, 4, 8 or 16).
@@ -1800,6 +1841,9 @@ def render_sequence(
         (noise_sigma >= 0 and math.isfinite(noise_sigma), f"noise_sigma must be non-negative, got {noise_sigma}"),
         (exposure_drift >= 0 and math.isfinite(exposure_drift), f"exposure_drift must be non-negative, got {exposure_drift}"),
         (0.0 <= blur_sigma <= 10.0, f"blur_sigma must be in [0, 10], got {blur_sigma}"),
+        (0.0 <= motion_blur <= 1.0, f"motion_blur must be in [0, 1], got {motion_blur}"),
+        (int(motion_blur_samples) == motion_blur_samples and motion_blur_samples >= 2,
+         f"motion_blur_samples must be an integer of at least 2, got {motion_blur_samples}"),
         (0.0 <= abs(turn_angle_deg) <= 120.0, f"turn_angle_deg must be within ±120, got {turn_angle_deg}"),
         (0.0 <= jitter_deg <= 10.0, f"jitter_deg must be in [0, 10], got {jitter_deg}"),
         (not block_loop or kind == "driving", f"block_loop is a driving scene's, not {kind!r}"),
@@ -1891,6 +1935,8 @@ def render_sequence(
     for i in frames:
         rot_cs = rot_sc[i].T
         irr, depth = renderer.render(rot_cs, -rot_cs @ centres[i])
+        if motion_blur > 0:
+            irr = _motion_blurred(renderer, rot_sc, centres, i, motion_blur, int(motion_blur_samples))
         if blur_sigma > 0:
             irr = gaussian_filter(irr, blur_sigma, mode="nearest", truncate=3.0)
         if i == 0:
@@ -1909,7 +1955,8 @@ def render_sequence(
         "jitter_deg": jitter_deg, "sky": sky, "shadows": shadows, "sun_elevation_deg": sun_elevation_deg,
         "sun_azimuth_deg": sun_azimuth_deg, "ambient": ambient, "exposure_drift": exposure_drift, "exposure_jumps": jumps,
         "vignetting": vignetting, "gamma": gamma, "noise_sigma": noise_sigma, "quantize": quantize, "blur_sigma": blur_sigma,
-        "samples": samples, "anisotropy": anisotropy,
+        "samples": samples, "anisotropy": anisotropy, "motion_blur": motion_blur,
+        "motion_blur_samples": int(motion_blur_samples),
     }
     name = f"synthetic-{kind}-{seed}"
     return SyntheticSequence(camera, timestamps, poses, images, depths=depths, exposures=exposures,

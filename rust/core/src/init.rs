@@ -507,7 +507,7 @@ impl Initializer {
     /// DSO's initializer starts each frame from the last one's pose, which a camera turning
     /// 2-3° per frame leaves far behind: on rendered rooms walked at 2 cm and turned at 60°/s
     /// the alignment took part of the rotation for translation, the flow-growth test refused
-    /// the start again and again, and 4 of 6 rooms ended 4.7-13.6 % of their path off (maps
+    /// the start again and again, and 5 of 6 rooms ended 4.7-13.6 % of their path off (maps
     /// at frame 6-64, one lost); with this start 5 of 6 are within 0.6 %. Replacing DSO's
     /// start was worse elsewhere (a room at 30°/s from 0.13 to 5.9 %), so it is a second
     /// start, tried when the last motion turned by more than `init_velocity_start_deg`: the
