@@ -508,9 +508,10 @@ impl Initializer {
     /// 2-3° per frame leaves far behind: on rendered rooms walked at 2 cm and turned at 60°/s
     /// the alignment took part of the rotation for translation, the flow-growth test refused
     /// the start again and again, and 5 of 6 rooms ended 4.7-13.6 % of their path off (maps
-    /// at frame 6-64, one lost); with this start 5 of 6 are within 0.6 %. Replacing DSO's
+    /// at frame 6-64, one lost); with this start 4 of 6 are within 0.6 %. Replacing DSO's
     /// start was worse elsewhere (a room at 30°/s from 0.13 to 5.9 %), so it is a second
-    /// start, tried when the last motion turned by more than `init_velocity_start_deg`: the
+    /// start, tried when the last motion turned by more than `init_velocity_start_deg` (at
+    /// 0.5° a 7-Scenes start turning 0.1-0.6° per frame made a map 39° wrong): the
     /// last pose turned by the last rotation (before the snap with no translation:
     /// translations are solved afresh).
     fn velocity_start(&self, snapped: bool) -> Option<Se3> {

@@ -268,7 +268,7 @@ define_settings! {
     init_triangulate_with_prior: bool = true,
     /// Without a prior, a frame whose predecessor turned by more than this (degrees) is also
     /// aligned from the last motion continued, and the better start kept (0: never).
-    init_velocity_start_deg: f64 = 0.5,
+    init_velocity_start_deg: f64 = 1.0,
     /// Frames tracked after triangulating before the window is started.
     init_frames_after_triangulation: usize = 2,
     /// After snapping, a frame whose translational flow grows more than this many times faster
