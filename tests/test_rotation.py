@@ -71,10 +71,10 @@ WALKING_ROOMS = (994, 995, 996)
 def test_a_camera_turning_fast_while_walking_gets_an_early_right_map(seed: int) -> None:
     # DSO's initializer starts each frame from the last frame's pose; 2-3° behind, it took part
     # of the rotation for translation and the flow-growth test refused the start again and
-    # again (rooms like these got their maps at frame 20-64, one lost). The last motion,
-    # continued, is now a second start (`init_velocity_start_deg`).
+    # again (rooms like these got their maps at frame 20-64, one lost). The last pose turned by
+    # the last rotation is a second start with `init_velocity_start_deg` (off by default).
     seq = rendered("room", 100, seed, rotation_speed=60.0)
-    tracker = ddso.Tracker(seq.camera, mapping="sequential")
+    tracker = ddso.Tracker(seq.camera, mapping="sequential", settings={"init_velocity_start_deg": 1.0})
     for image, stamp in zip(seq.images, seq.timestamps):
         tracker.track(image, stamp)
     trajectory = tracker.trajectory()

@@ -220,7 +220,7 @@ class Settings:
     init_triangulate_with_prior: bool
     """With a pose prior, triangulate the first frame's points along the epipolar lines of the prior's poses instead of waiting for the regularized alignment to snap (DDSO)."""
     init_velocity_start_deg: float
-    """Without a prior, a frame whose predecessor turned by more than this (degrees) is also aligned from the last motion continued, and the better start kept (0: never)."""
+    """Without a prior, a frame whose predecessor turned by more than this (degrees) is also aligned from the last pose turned by the last rotation, and the better start kept (0: never, the default; 1 helps cameras turning 2-3° per frame, see README)."""
     init_frames_after_triangulation: int
     """Frames tracked after triangulating before the window is started."""
     init_max_flow_jump: float

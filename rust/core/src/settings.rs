@@ -267,8 +267,10 @@ define_settings! {
     /// prior's poses instead of waiting for the regularized alignment to snap (DDSO).
     init_triangulate_with_prior: bool = true,
     /// Without a prior, a frame whose predecessor turned by more than this (degrees) is also
-    /// aligned from the last motion continued, and the better start kept (0: never).
-    init_velocity_start_deg: f64 = 1.0,
+    /// aligned from the last pose turned by the last rotation, and the better start kept (0:
+    /// never, the default: at 1° it helped rooms turning at 60°/s but made the loop tests'
+    /// orbit start wrong, 0.019 -> 0.40 m; README, "Turning fast while walking").
+    init_velocity_start_deg: f64 = 0.0,
     /// Frames tracked after triangulating before the window is started.
     init_frames_after_triangulation: usize = 2,
     /// After snapping, a frame whose translational flow grows more than this many times faster
