@@ -426,3 +426,80 @@ def test_queued_keyframe_candidates_keep_tracking_accurate() -> None:
     assert 0.0 <= waited <= wall
     with pytest.raises(ddso.InvalidInput, match="mapping_wait_score"):
         ddso.Tracker(seq.camera, settings={"mapping_wait_score": 0.5})
+
+
+def test_a_prepared_frame_tracks_as_track_does_and_only_as_the_next_frame() -> None:
+    seq = drive_frames(201, 30)
+    frames = [(f.image, f.timestamp) for f in seq]
+    whole, split = ddso._core.Odometry(seq.camera), ddso._core.Odometry(seq.camera)
+    for i, (image, stamp) in enumerate(frames[:-1]):
+        a = whole.track(image, stamp)
+        if i == 5:
+            # Preparing changes nothing: a prepared frame dropped leaves no trace.
+            split.prepare(image, stamp)
+        prepared = split.prepare(image, stamp)
+        b = split.track_prepared(prepared)
+        assert (a["status"], a["is_keyframe"]) == (b["status"], b["is_keyframe"])
+        assert (a["pose"] is None) == (b["pose"] is None)
+        if a["pose"] is not None:
+            np.testing.assert_array_equal(a["pose"], b["pose"])
+        with pytest.raises(ddso.InvalidInput, match="tracked already"):
+            split.track_prepared(prepared)
+    np.testing.assert_array_equal(whole.trajectory()["pose"], split.trajectory()["pose"])
+    image, stamp = frames[-1]
+    stale = split.prepare(image, stamp)
+    split.track(image, stamp)
+    with pytest.raises(ddso.InvalidInput, match="tracked next"):
+        split.track_prepared(stale)
+    with pytest.raises(ddso.InvalidInput, match="increase"):
+        split.prepare(image, stamp)
+    stale = split.prepare(image, stamp + 1.0)
+    split.reset()
+    with pytest.raises(ddso.InvalidInput, match="tracked next"):
+        split.track_prepared(stale)
+    with pytest.raises(ddso.InvalidInput, match="tracked next"):
+        whole.track_prepared(split.prepare(image, stamp + 1.0))
+
+
+class _RecordingPrior:
+    """DSO's motion guess as a prior (the previous frame's motion, from ``observe``), recording
+    the threads it ran on; fails on call ``fail_at``."""
+
+    def __init__(self, concurrent: bool, fail_at: int | None = None) -> None:
+        self.concurrent = concurrent
+        self.fail_at = fail_at
+        self.calls = 0
+        self.threads: set[int] = set()
+        self.last = np.eye(4)
+
+    def __call__(self, previous, current):
+        import threading
+
+        self.calls += 1
+        self.threads.add(threading.get_ident())
+        if self.calls == self.fail_at:
+            raise RuntimeError("the prior broke")
+        return self.last
+
+    def observe(self, motion) -> None:
+        self.last = np.asarray(motion)
+
+
+def test_a_concurrent_prior_runs_beside_the_pyramid_with_the_same_result() -> None:
+    import threading
+
+    seq = drive_frames(202, 40)
+    serial, beside = _RecordingPrior(concurrent=False), _RecordingPrior(concurrent=True, fail_at=12)
+    a, b = ddso.Tracker(seq.camera, prior=serial), ddso.Tracker(seq.camera, prior=beside)
+    for i, frame in enumerate(seq):
+        a.track(frame.image, frame.timestamp)
+        if i == 12:
+            # The prior's error reaches the caller and the frame is not taken; it is given again.
+            with pytest.raises(RuntimeError, match="the prior broke"):
+                b.track(frame.image, frame.timestamp)
+            assert b.frame_count == i
+        b.track(frame.image, frame.timestamp)
+    assert serial.threads == {threading.get_ident()}
+    assert threading.get_ident() not in beside.threads and len(beside.threads) == 1
+    np.testing.assert_array_equal(a.trajectory().poses, b.trajectory().poses)
+    assert a.initialized_at_frame is not None and a.lost_events == 0

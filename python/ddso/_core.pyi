@@ -235,6 +235,8 @@ class Settings:
     """Pattern energy above which an initializer point is an outlier."""
     init_max_rmse: float
     """The initializer restarts when its finest-level RMSE exceeds this."""
+    init_max_noise: float
+    """A frame noisier than this (grey levels, Immerkær's estimate) does not start the initializer."""
     init_rmse_keyframe2: float
     """The map restarts when the window RMSE after the 2nd keyframe exceeds this …"""
     init_rmse_keyframe3: float
@@ -460,6 +462,9 @@ class OdometryResult(TypedDict):
     active_points: int
     keyframes_in_window: int
 
+class PreparedFrame:
+    """A frame whose pyramid :meth:`Odometry.prepare` built, for :meth:`Odometry.track_prepared`."""
+
 class Odometry:
     """Monocular DSO with optional relative-pose priors; ``ddso.Tracker`` wraps it."""
 
@@ -478,6 +483,12 @@ class Odometry:
         """Track the next frame. A refused frame leaves the odometry unchanged; after an
         ``InternalError`` frames are refused until :meth:`reset`. Calls from several threads
         are serialized."""
+    def prepare(self, image: Image, timestamp: float, exposure: float | None = None) -> PreparedFrame:
+        """The first half of :meth:`track`: check the frame and build its pyramid without the GIL,
+        changing nothing (a caller runs its pose prior on another thread meanwhile)."""
+    def track_prepared(self, frame: PreparedFrame, prior: npt.NDArray[np.float64] | None = None) -> OdometryResult:
+        """Track a frame from :meth:`prepare` as the next frame (once; refused after another
+        frame or a reset)."""
     def reset(self) -> None:
         """Forget everything."""
     def flush(self) -> None:

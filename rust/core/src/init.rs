@@ -24,7 +24,8 @@ use crate::geometry::Se3;
 use crate::image::Pyramid;
 use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
 use crate::track::{mean_intensity, DepthSample, FrameTracker, TrackingReference};
-use crate::residual::{evaluate_patch, evaluate_patch_fej, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, Unclipped, PATTERN8};
+use crate::normal_equations::CHUNK;
+use crate::residual::{center_jacobian, patch_moments_unclipped, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, PairProjection, RobustCost, Unclipped, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
 
@@ -164,6 +165,13 @@ pub struct Initializer {
 impl Initializer {
     /// Start from a first frame. `None` when it has too little texture for an initialization.
     pub fn new(first: InitFrame, camera: &PinholeCamera, settings: &Settings) -> Option<Self> {
+        // A frame of mostly noise (corrupted, or a sensor without light) has gradients
+        // everywhere and no structure, and the gradient weights keep its residuals small in any
+        // later frame, so it can seem to fit one: an initializer started on a frame of white
+        // noise made a wrong map of the corridor in `odometry::tests`. The next frame starts.
+        if crate::photometric::gain::level_noise(first.pyramid.level(0)) > settings.init_max_noise {
+            return None;
+        }
         let cost = RobustCost { huber: settings.huber_threshold, gradient_c: settings.gradient_weight_c };
         let n_levels = first.pyramid.len().min(settings.pyramid_levels);
         // Clipping is ignored here, in the points and in their residuals. Leaving clipped
@@ -793,51 +801,84 @@ impl Initializer {
         }
         let geom = PairGeometry::new(pose, &lvl.camera);
         let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
+        let pair = PairProjection::new(&geom, &geom, transfer, MARGIN);
         let target = frame.level(l);
         let s = scales(&self.settings);
-        let mut sys = LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::with_capacity(lvl.points.len()), energy: 0.0, photometric: 0.0, pixels: 0, capped };
         let cutoff_energy = self.settings.init_outlier_energy;
-        for (i, p) in lvl.points.iter().enumerate() {
+        // One point's share: its regularizer, its pattern's moments and the products of eq. 4's
+        // Jacobians through them (the geometric Jacobian of the pattern's centre shared by its
+        // eight pixels, as in the window: `crate::window::hessian::add_residual`), with the
+        // variables in conditioning scales: pose (6), then the frame's affine a and b, whose
+        // residual derivatives are −sh and −1 (sh = scale · (I_h − b_h)).
+        let point = |part: &mut LevelSystem, i: usize| {
+            let p = &lvl.points[i];
             let rho = idepths[i];
             let (target_rho, alpha) = if self.snapped { reg[i] } else if alpha_on { (1.0, alpha_w) } else { (1.0, 0.0) };
             let reg_energy = alpha * (rho - target_rho).powi(2);
             if !active[i] {
-                sys.points.push((0.0, 0.0, SVector::zeros()));
-                continue;
+                part.points.push((0.0, 0.0, SVector::zeros()));
+                return;
             }
-            let Ok(res) = evaluate_patch_fej::<_, true, false>(&geom, &geom, target, &p.patch, rho, &transfer, MARGIN) else {
+            let Ok(m) = patch_moments_unclipped::<true>(&pair, target, &p.patch, rho, &self.cost) else {
                 // Out of view: costs the outlier energy, so that leaving the image is no escape.
-                sys.energy += cutoff_energy + reg_energy;
-                sys.photometric += cutoff_energy;
-                sys.pixels += res_len();
-                sys.points.push((0.0, 0.0, SVector::zeros()));
-                continue;
+                part.energy += cutoff_energy + reg_energy;
+                part.photometric += cutoff_energy;
+                part.pixels += res_len();
+                part.points.push((0.0, 0.0, SVector::zeros()));
+                return;
             };
-            let (mut hpp, mut gp, mut hxp) = (alpha, alpha * (rho - target_rho), SVector::<f64, 8>::zeros());
-            sys.energy += reg_energy;
-            for k in 0..res.len {
-                let px = &res.pixels[k];
-                let (e, w) = self.cost.evaluate(px.residual, px.weight);
-                sys.energy += e;
-                sys.photometric += e;
-                sys.pixels += 1;
-                let j = &res.jacobians[k];
-                let jx: [f64; 8] = [
-                    j.pose[0] * s[0], j.pose[1] * s[1], j.pose[2] * s[2], j.pose[3] * s[3], j.pose[4] * s[4], j.pose[5] * s[5],
-                    j.affine[2] * s[6], j.affine[3] * s[7],
-                ];
-                for a in 0..8 {
-                    let wa = w * jx[a];
-                    sys.g[a] += wa * px.residual;
-                    hxp[a] += wa * j.idepth;
-                    for b in a..8 {
-                        sys.h[(a, b)] += wa * jx[b];
-                    }
+            part.energy += reg_energy + m.energy;
+            part.photometric += m.energy;
+            part.pixels += p.patch.len;
+            let jc = center_jacobian(&geom, p.patch.u, p.patch.v, rho, false);
+            let mm = |d: &[f64; 2]| [m.gg[0] * d[0] + m.gg[1] * d[1], m.gg[1] * d[0] + m.gg[2] * d[1]];
+            let dot = |a: &[f64; 2], b: &[f64; 2]| a[0] * b[0] + a[1] * b[1];
+            let cols: [[f64; 2]; 6] = std::array::from_fn(|a| [jc.pose[0][a] * s[a], jc.pose[1][a] * s[a]]);
+            let m_rho = mm(&jc.idepth);
+            let mut hxp = SVector::<f64, 8>::zeros();
+            for a in 0..6 {
+                let md = mm(&cols[a]);
+                for b in a..6 {
+                    part.h[(a, b)] += dot(&cols[b], &md);
                 }
-                hpp += w * j.idepth * j.idepth;
-                gp += w * j.idepth * px.residual;
+                part.h[(a, 6)] -= s[6] * dot(&cols[a], &m.g_sh);
+                part.h[(a, 7)] -= s[7] * dot(&cols[a], &m.g);
+                part.g[a] += dot(&cols[a], &m.gr);
+                hxp[a] = dot(&cols[a], &m_rho);
             }
-            sys.points.push((hpp, gp, hxp));
+            part.h[(6, 6)] += s[6] * s[6] * m.sh_sh;
+            part.h[(6, 7)] += s[6] * s[7] * m.sh;
+            part.h[(7, 7)] += s[7] * s[7] * m.w;
+            part.g[6] -= s[6] * m.sh_r;
+            part.g[7] -= s[7] * m.r;
+            hxp[6] = -s[6] * dot(&jc.idepth, &m.g_sh);
+            hxp[7] = -s[7] * dot(&jc.idepth, &m.g);
+            let hpp = alpha + dot(&jc.idepth, &m_rho);
+            let gp = alpha * (rho - target_rho) + dot(&jc.idepth, &m.gr);
+            part.points.push((hpp, gp, hxp));
+        };
+        let empty = || LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::new(), energy: 0.0, photometric: 0.0, pixels: 0, capped };
+        let n = lvl.points.len();
+        let chunk = |c: usize| {
+            let mut part = empty();
+            part.points.reserve(CHUNK);
+            for i in c * CHUNK..((c + 1) * CHUNK).min(n) {
+                point(&mut part, i);
+            }
+            part
+        };
+        // Fixed chunks summed in order: the same result on any number of threads.
+        let chunks = n.div_ceil(CHUNK);
+        let parts: Vec<LevelSystem> = if chunks > 1 { (0..chunks).into_par_iter().map(chunk).collect() } else { (0..chunks).map(chunk).collect() };
+        let mut sys = empty();
+        sys.points.reserve(n);
+        for part in parts {
+            sys.h += part.h;
+            sys.g += part.g;
+            sys.energy += part.energy;
+            sys.photometric += part.photometric;
+            sys.pixels += part.pixels;
+            sys.points.extend(part.points);
         }
         for a in 0..8 {
             for b in 0..a {
@@ -870,11 +911,13 @@ impl Initializer {
         let active = {
             let geom = PairGeometry::new(&pose, &levels[l].camera);
             let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
+            let pair = PairProjection::new(&geom, &geom, transfer, MARGIN);
             let target = frame.level(l);
             let energies: Vec<Option<f64>> = levels[l]
                 .points
-                .iter()
-                .map(|p| evaluate_patch::<_, false>(&geom, target, &p.patch, p.idepth, &transfer, MARGIN).ok().map(|r| r.energy(&self.cost)))
+                .par_iter()
+                .with_min_len(CHUNK)
+                .map(|p| patch_moments_unclipped::<false>(&pair, target, &p.patch, p.idepth, &self.cost).ok().map(|m| m.energy))
                 .collect();
             let mut seen: Vec<f64> = energies.iter().flatten().copied().collect();
             let median = if seen.is_empty() {
@@ -1145,6 +1188,68 @@ mod tests {
         let (img0, _) = render_corridor(&cam, &Se3::identity(), 1.0);
         let first = InitFrame { index: 0, timestamp: 0.0, pyramid: Arc::new(Pyramid::new(&img0, 5)), exposure: 1.0 };
         Initializer::new(first, &cam, &Settings::default()).expect("textured")
+    }
+
+    /// The normal equations a level accumulates from pattern moments (the centre's geometric
+    /// Jacobian shared by the pattern) against the same products pixel by pixel, each pixel with
+    /// its own Jacobian (`evaluate_patch_fej`): equal up to the pattern's few pixels of offset
+    /// (relative 1e-2; a point's own depth terms 5 % in the median), which checks every sign,
+    /// scale and affine term of the moment form.
+    #[test]
+    fn moment_normal_equations_match_the_per_pixel_products() {
+        let mut init = initializer();
+        init.snapped = true;
+        let cam = init.levels[0].camera;
+        let t_wc = Se3::new(So3::exp(&Vector3::new(0.01, 0.02, -0.005)), Vector3::new(0.05, -0.02, 0.1));
+        let (img, _) = render_corridor(&cam, &t_wc.inverse(), 1.0);
+        let frame = Pyramid::new(&img, 5);
+        let pose = t_wc.inverse();
+        let affine = AffineBrightness::new(0.05, 3.0);
+        let lvl = &init.levels[0];
+        let n = lvl.points.len();
+        let idepths: Vec<f64> = (0..n).map(|i| 0.5 + 0.5 * ((i * 37) % 11) as f64 / 11.0).collect();
+        let reg: Vec<(f64, f64)> = vec![(1.0, 0.0); n];
+        let active = vec![true; n];
+        let sys = init.accumulate(lvl, 0, &frame, 1.0, &pose, affine, &idepths, &reg, &active);
+        let geom = PairGeometry::new(&pose, &cam);
+        let transfer = BrightnessTransfer::new(AffineBrightness::default(), 1.0, affine, 1.0);
+        let s = scales(&init.settings);
+        let (mut h, mut g) = (SMatrix::<f64, 8, 8>::zeros(), SVector::<f64, 8>::zeros());
+        let mut point_errors = Vec::new();
+        for (i, p) in lvl.points.iter().enumerate() {
+            let Ok(res) = crate::residual::evaluate_patch_fej::<_, true, false>(&geom, &geom, &Unclipped(frame.level(0)), &p.patch, idepths[i], &transfer, MARGIN) else {
+                continue;
+            };
+            let (mut hpp, mut hxp) = (0.0, SVector::<f64, 8>::zeros());
+            for k in 0..res.len {
+                let px = &res.pixels[k];
+                let (_, w) = init.cost.evaluate(px.residual, px.weight);
+                let j = &res.jacobians[k];
+                let jx = SVector::<f64, 8>::from_fn(|a, _| if a < 6 { j.pose[a] * s[a] } else { j.affine[a - 4] * s[a] });
+                h += jx * jx.transpose() * w;
+                g += jx * (w * px.residual);
+                hxp += jx * (w * j.idepth);
+                hpp += w * j.idepth * j.idepth;
+            }
+            let (m_hpp, _, m_hxp) = sys.points[i];
+            if hpp > 0.0 {
+                point_errors.push(((m_hpp - hpp).abs() / hpp).max((m_hxp - hxp).norm() / hxp.norm().max(1e-9)));
+            }
+        }
+        assert!(point_errors.len() > n / 2, "{} of {n} points in view", point_errors.len());
+        let rel = |a: f64, b: f64, scale: f64| (a - b).abs() / scale;
+        let h_scale = h.diagonal().max();
+        for a in 0..8 {
+            assert!(rel(sys.g[a], g[a], g.norm()) < 1e-2, "g[{a}]: {} vs {}", sys.g[a], g[a]);
+            for b in 0..8 {
+                assert!(rel(sys.h[(a, b)], h[(a, b)], h_scale) < 1e-2, "H[{a},{b}]: {} vs {}", sys.h[(a, b)], h[(a, b)]);
+            }
+        }
+        // A point's own depth terms vary more across its pattern: near the epipole, where the
+        // depth Jacobian vanishes, the pattern's pixels differ in it by their whole size.
+        point_errors.sort_by(f64::total_cmp);
+        let median = point_errors[point_errors.len() / 2];
+        assert!(median < 0.05, "points' depth terms differ by {median} (median)");
     }
 
     #[test]

@@ -292,6 +292,9 @@ define_settings! {
     init_outlier_energy: f64 = 1152.0,
     /// The initializer restarts when its finest-level RMSE exceeds this.
     init_max_rmse: f64 = 30.0,
+    /// A frame noisier than this (grey levels, Immerkær's estimate) does not start the
+    /// initializer: camera frames have 0.3-4, a corrupted one tens.
+    init_max_noise: f64 = 20.0,
     /// The map restarts when the window RMSE after the 2nd keyframe exceeds this …
     init_rmse_keyframe2: f64 = 20.0,
     /// … after the 3rd …
@@ -477,6 +480,7 @@ impl Settings {
             ("init_max_flow_jump", self.init_max_flow_jump),
             ("init_outlier_energy", self.init_outlier_energy),
             ("init_max_rmse", self.init_max_rmse),
+            ("init_max_noise", self.init_max_noise),
             ("init_rmse_keyframe2", self.init_rmse_keyframe2),
             ("init_rmse_keyframe3", self.init_rmse_keyframe3),
             ("init_rmse_keyframe4", self.init_rmse_keyframe4),

@@ -24,7 +24,7 @@
 //! noise of 3 grey levels, the uncapped gain of 3 made a wrong map in TrajNet mode, 2.1 m APE
 //! against 0.52 m unbrightened).
 
-use crate::image::Image;
+use crate::image::{Image, ImageLevel};
 
 /// Every how many pixels (in each direction) the percentile is sampled.
 const SAMPLE_STRIDE: usize = 4;
@@ -61,18 +61,27 @@ pub fn bright_percentile(image: &Image) -> f64 {
 /// (Immerkær, "Fast noise variance estimation", 1996; the median instead of the mean, so that
 /// edges count less), sampled like the percentile.
 pub fn noise_level(image: &Image) -> f64 {
-    let (w, h) = (image.width, image.height);
+    let d = &image.data;
+    immerkaer(image.width, image.height, |i| d[i])
+}
+
+/// [`noise_level`] of a pyramid level's intensities.
+pub fn level_noise(level: &ImageLevel) -> f64 {
+    let d = &level.data;
+    immerkaer(level.width, level.height, |i| d[i][0])
+}
+
+fn immerkaer(w: usize, h: usize, at: impl Fn(usize) -> f32) -> f64 {
     if w < 3 || h < 3 {
         return 0.0;
     }
-    let d = &image.data;
     let mut responses: Vec<f32> = Vec::with_capacity((w / SAMPLE_STRIDE + 1) * (h / SAMPLE_STRIDE + 1));
     for y in (1..h - 1).step_by(SAMPLE_STRIDE) {
-        let (above, row, below) = (&d[(y - 1) * w..y * w], &d[y * w..(y + 1) * w], &d[(y + 1) * w..(y + 2) * w]);
+        let (above, row, below) = ((y - 1) * w, y * w, (y + 1) * w);
         for x in (1..w - 1).step_by(SAMPLE_STRIDE) {
-            let corners = above[x - 1] + above[x + 1] + below[x - 1] + below[x + 1];
-            let sides = above[x] + below[x] + row[x - 1] + row[x + 1];
-            responses.push((corners - 2.0 * sides + 4.0 * row[x]).abs());
+            let corners = at(above + x - 1) + at(above + x + 1) + at(below + x - 1) + at(below + x + 1);
+            let sides = at(above + x) + at(below + x) + at(row + x - 1) + at(row + x + 1);
+            responses.push((corners - 2.0 * sides + 4.0 * at(row + x)).abs());
         }
     }
     let mid = responses.len() / 2;
