@@ -25,7 +25,7 @@ use crate::image::Pyramid;
 use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
 use crate::track::{mean_intensity, DepthSample, FrameTracker, TrackingReference};
 use crate::normal_equations::CHUNK;
-use crate::residual::{center_jacobian, patch_moments_unclipped, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, PairProjection, RobustCost, Unclipped, PATTERN8};
+use crate::residual::{evaluate_patch, evaluate_patch_fej, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, Unclipped, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
 
@@ -801,84 +801,51 @@ impl Initializer {
         }
         let geom = PairGeometry::new(pose, &lvl.camera);
         let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
-        let pair = PairProjection::new(&geom, &geom, transfer, MARGIN);
         let target = frame.level(l);
         let s = scales(&self.settings);
+        let mut sys = LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::with_capacity(lvl.points.len()), energy: 0.0, photometric: 0.0, pixels: 0, capped };
         let cutoff_energy = self.settings.init_outlier_energy;
-        // One point's share: its regularizer, its pattern's moments and the products of eq. 4's
-        // Jacobians through them (the geometric Jacobian of the pattern's centre shared by its
-        // eight pixels, as in the window: `crate::window::hessian::add_residual`), with the
-        // variables in conditioning scales: pose (6), then the frame's affine a and b, whose
-        // residual derivatives are −sh and −1 (sh = scale · (I_h − b_h)).
-        let point = |part: &mut LevelSystem, i: usize| {
-            let p = &lvl.points[i];
+        for (i, p) in lvl.points.iter().enumerate() {
             let rho = idepths[i];
             let (target_rho, alpha) = if self.snapped { reg[i] } else if alpha_on { (1.0, alpha_w) } else { (1.0, 0.0) };
             let reg_energy = alpha * (rho - target_rho).powi(2);
             if !active[i] {
-                part.points.push((0.0, 0.0, SVector::zeros()));
-                return;
+                sys.points.push((0.0, 0.0, SVector::zeros()));
+                continue;
             }
-            let Ok(m) = patch_moments_unclipped::<true>(&pair, target, &p.patch, rho, &self.cost) else {
+            let Ok(res) = evaluate_patch_fej::<_, true, false>(&geom, &geom, target, &p.patch, rho, &transfer, MARGIN) else {
                 // Out of view: costs the outlier energy, so that leaving the image is no escape.
-                part.energy += cutoff_energy + reg_energy;
-                part.photometric += cutoff_energy;
-                part.pixels += res_len();
-                part.points.push((0.0, 0.0, SVector::zeros()));
-                return;
+                sys.energy += cutoff_energy + reg_energy;
+                sys.photometric += cutoff_energy;
+                sys.pixels += res_len();
+                sys.points.push((0.0, 0.0, SVector::zeros()));
+                continue;
             };
-            part.energy += reg_energy + m.energy;
-            part.photometric += m.energy;
-            part.pixels += p.patch.len;
-            let jc = center_jacobian(&geom, p.patch.u, p.patch.v, rho, false);
-            let mm = |d: &[f64; 2]| [m.gg[0] * d[0] + m.gg[1] * d[1], m.gg[1] * d[0] + m.gg[2] * d[1]];
-            let dot = |a: &[f64; 2], b: &[f64; 2]| a[0] * b[0] + a[1] * b[1];
-            let cols: [[f64; 2]; 6] = std::array::from_fn(|a| [jc.pose[0][a] * s[a], jc.pose[1][a] * s[a]]);
-            let m_rho = mm(&jc.idepth);
-            let mut hxp = SVector::<f64, 8>::zeros();
-            for a in 0..6 {
-                let md = mm(&cols[a]);
-                for b in a..6 {
-                    part.h[(a, b)] += dot(&cols[b], &md);
+            let (mut hpp, mut gp, mut hxp) = (alpha, alpha * (rho - target_rho), SVector::<f64, 8>::zeros());
+            sys.energy += reg_energy;
+            for k in 0..res.len {
+                let px = &res.pixels[k];
+                let (e, w) = self.cost.evaluate(px.residual, px.weight);
+                sys.energy += e;
+                sys.photometric += e;
+                sys.pixels += 1;
+                let j = &res.jacobians[k];
+                let jx: [f64; 8] = [
+                    j.pose[0] * s[0], j.pose[1] * s[1], j.pose[2] * s[2], j.pose[3] * s[3], j.pose[4] * s[4], j.pose[5] * s[5],
+                    j.affine[2] * s[6], j.affine[3] * s[7],
+                ];
+                for a in 0..8 {
+                    let wa = w * jx[a];
+                    sys.g[a] += wa * px.residual;
+                    hxp[a] += wa * j.idepth;
+                    for b in a..8 {
+                        sys.h[(a, b)] += wa * jx[b];
+                    }
                 }
-                part.h[(a, 6)] -= s[6] * dot(&cols[a], &m.g_sh);
-                part.h[(a, 7)] -= s[7] * dot(&cols[a], &m.g);
-                part.g[a] += dot(&cols[a], &m.gr);
-                hxp[a] = dot(&cols[a], &m_rho);
+                hpp += w * j.idepth * j.idepth;
+                gp += w * j.idepth * px.residual;
             }
-            part.h[(6, 6)] += s[6] * s[6] * m.sh_sh;
-            part.h[(6, 7)] += s[6] * s[7] * m.sh;
-            part.h[(7, 7)] += s[7] * s[7] * m.w;
-            part.g[6] -= s[6] * m.sh_r;
-            part.g[7] -= s[7] * m.r;
-            hxp[6] = -s[6] * dot(&jc.idepth, &m.g_sh);
-            hxp[7] = -s[7] * dot(&jc.idepth, &m.g);
-            let hpp = alpha + dot(&jc.idepth, &m_rho);
-            let gp = alpha * (rho - target_rho) + dot(&jc.idepth, &m.gr);
-            part.points.push((hpp, gp, hxp));
-        };
-        let empty = || LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::new(), energy: 0.0, photometric: 0.0, pixels: 0, capped };
-        let n = lvl.points.len();
-        let chunk = |c: usize| {
-            let mut part = empty();
-            part.points.reserve(CHUNK);
-            for i in c * CHUNK..((c + 1) * CHUNK).min(n) {
-                point(&mut part, i);
-            }
-            part
-        };
-        // Fixed chunks summed in order: the same result on any number of threads.
-        let chunks = n.div_ceil(CHUNK);
-        let parts: Vec<LevelSystem> = if chunks > 1 { (0..chunks).into_par_iter().map(chunk).collect() } else { (0..chunks).map(chunk).collect() };
-        let mut sys = empty();
-        sys.points.reserve(n);
-        for part in parts {
-            sys.h += part.h;
-            sys.g += part.g;
-            sys.energy += part.energy;
-            sys.photometric += part.photometric;
-            sys.pixels += part.pixels;
-            sys.points.extend(part.points);
+            sys.points.push((hpp, gp, hxp));
         }
         for a in 0..8 {
             for b in 0..a {
@@ -911,13 +878,12 @@ impl Initializer {
         let active = {
             let geom = PairGeometry::new(&pose, &levels[l].camera);
             let transfer = BrightnessTransfer::new(AffineBrightness::default(), self.first.exposure, affine, exposure);
-            let pair = PairProjection::new(&geom, &geom, transfer, MARGIN);
             let target = frame.level(l);
             let energies: Vec<Option<f64>> = levels[l]
                 .points
                 .par_iter()
                 .with_min_len(CHUNK)
-                .map(|p| patch_moments_unclipped::<false>(&pair, target, &p.patch, p.idepth, &self.cost).ok().map(|m| m.energy))
+                .map(|p| evaluate_patch::<_, false>(&geom, target, &p.patch, p.idepth, &transfer, MARGIN).ok().map(|r| r.energy(&self.cost)))
                 .collect();
             let mut seen: Vec<f64> = energies.iter().flatten().copied().collect();
             let median = if seen.is_empty() {
@@ -1190,66 +1156,21 @@ mod tests {
         Initializer::new(first, &cam, &Settings::default()).expect("textured")
     }
 
-    /// The normal equations a level accumulates from pattern moments (the centre's geometric
-    /// Jacobian shared by the pattern) against the same products pixel by pixel, each pixel with
-    /// its own Jacobian (`evaluate_patch_fej`): equal up to the pattern's few pixels of offset
-    /// (relative 1e-2; a point's own depth terms 5 % in the median), which checks every sign,
-    /// scale and affine term of the moment form.
     #[test]
-    fn moment_normal_equations_match_the_per_pixel_products() {
-        let mut init = initializer();
-        init.snapped = true;
-        let cam = init.levels[0].camera;
-        let t_wc = Se3::new(So3::exp(&Vector3::new(0.01, 0.02, -0.005)), Vector3::new(0.05, -0.02, 0.1));
-        let (img, _) = render_corridor(&cam, &t_wc.inverse(), 1.0);
-        let frame = Pyramid::new(&img, 5);
-        let pose = t_wc.inverse();
-        let affine = AffineBrightness::new(0.05, 3.0);
-        let lvl = &init.levels[0];
-        let n = lvl.points.len();
-        let idepths: Vec<f64> = (0..n).map(|i| 0.5 + 0.5 * ((i * 37) % 11) as f64 / 11.0).collect();
-        let reg: Vec<(f64, f64)> = vec![(1.0, 0.0); n];
-        let active = vec![true; n];
-        let sys = init.accumulate(lvl, 0, &frame, 1.0, &pose, affine, &idepths, &reg, &active);
-        let geom = PairGeometry::new(&pose, &cam);
-        let transfer = BrightnessTransfer::new(AffineBrightness::default(), 1.0, affine, 1.0);
-        let s = scales(&init.settings);
-        let (mut h, mut g) = (SMatrix::<f64, 8, 8>::zeros(), SVector::<f64, 8>::zeros());
-        let mut point_errors = Vec::new();
-        for (i, p) in lvl.points.iter().enumerate() {
-            let Ok(res) = crate::residual::evaluate_patch_fej::<_, true, false>(&geom, &geom, &Unclipped(frame.level(0)), &p.patch, idepths[i], &transfer, MARGIN) else {
-                continue;
-            };
-            let (mut hpp, mut hxp) = (0.0, SVector::<f64, 8>::zeros());
-            for k in 0..res.len {
-                let px = &res.pixels[k];
-                let (_, w) = init.cost.evaluate(px.residual, px.weight);
-                let j = &res.jacobians[k];
-                let jx = SVector::<f64, 8>::from_fn(|a, _| if a < 6 { j.pose[a] * s[a] } else { j.affine[a - 4] * s[a] });
-                h += jx * jx.transpose() * w;
-                g += jx * (w * px.residual);
-                hxp += jx * (w * j.idepth);
-                hpp += w * j.idepth * j.idepth;
-            }
-            let (m_hpp, _, m_hxp) = sys.points[i];
-            if hpp > 0.0 {
-                point_errors.push(((m_hpp - hpp).abs() / hpp).max((m_hxp - hxp).norm() / hxp.norm().max(1e-9)));
-            }
-        }
-        assert!(point_errors.len() > n / 2, "{} of {n} points in view", point_errors.len());
-        let rel = |a: f64, b: f64, scale: f64| (a - b).abs() / scale;
-        let h_scale = h.diagonal().max();
-        for a in 0..8 {
-            assert!(rel(sys.g[a], g[a], g.norm()) < 1e-2, "g[{a}]: {} vs {}", sys.g[a], g[a]);
-            for b in 0..8 {
-                assert!(rel(sys.h[(a, b)], h[(a, b)], h_scale) < 1e-2, "H[{a},{b}]: {} vs {}", sys.h[(a, b)], h[(a, b)]);
-            }
-        }
-        // A point's own depth terms vary more across its pattern: near the epipole, where the
-        // depth Jacobian vanishes, the pattern's pixels differ in it by their whole size.
-        point_errors.sort_by(f64::total_cmp);
-        let median = point_errors[point_errors.len() / 2];
-        assert!(median < 0.05, "points' depth terms differ by {median} (median)");
+    fn a_frame_of_noise_does_not_start_the_initializer() {
+        let cam = PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap();
+        let (mut img, _) = render_corridor(&cam, &Se3::identity(), 1.0);
+        let pyramid = |img: &crate::image::Image| Arc::new(Pyramid::new(img, 5));
+        let frame = |p| InitFrame { index: 0, timestamp: 0.0, pyramid: p, exposure: 1.0 };
+        assert!(Initializer::new(frame(pyramid(&img)), &cam, &Settings::default()).is_some());
+        let mut rng = crate::testing::TestRng::new(3);
+        // White noise over the whole range (σ ≈ 74 grey levels); also noise of σ ≈ 9 on the
+        // corridor, past any camera's but below the limit, still starts.
+        let noisy: Vec<f32> = img.data.iter().map(|v| (v + rng.range(-15.0, 15.0) as f32).clamp(0.0, 255.0)).collect();
+        img.data.iter_mut().for_each(|v| *v = rng.range(0.0, 255.0) as f32);
+        assert!(Initializer::new(frame(pyramid(&img)), &cam, &Settings::default()).is_none());
+        img.data = noisy;
+        assert!(Initializer::new(frame(pyramid(&img)), &cam, &Settings::default()).is_some());
     }
 
     #[test]

@@ -32,7 +32,7 @@ pub fn supports(target: &ImageLevel) -> bool {
 /// The CPU must have AVX2 and FMA, and [`supports`] must hold for `target`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-pub unsafe fn patch_moments<const JAC: bool, const CLIP: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
+pub unsafe fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
     use std::arch::x86_64::*;
     let x = pair.krki * nalgebra::Vector3::new(patch.u, patch.v, 1.0) + pair.kt * idepth;
     let (c0, c1) = (pair.krki.column(0), pair.krki.column(1));
@@ -107,7 +107,7 @@ pub unsafe fn patch_moments<const JAC: bool, const CLIP: bool>(pair: &PairProjec
     // Energy-only evaluations need no gradients.
     let intensity = channel(0);
     // A clipped sample of a live lane fails the patch, as in the definition.
-    if CLIP && _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(intensity, _mm256_set1_ps(target.clipping))) & live_bits != 0 {
+    if _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(intensity, _mm256_set1_ps(target.clipping))) & live_bits != 0 {
         return Err(ProjectionFailure::Clipped);
     }
     let (gx, gy) = if JAC { (channel(1), channel(2)) } else { (_mm256_setzero_ps(), _mm256_setzero_ps()) };
@@ -224,8 +224,8 @@ mod tests {
                 let idepth = rng.range(-0.2, 2.0);
                 let level = if case % 5 == 4 { &clipped_level } else { &level };
                 // SAFETY: the CPU has AVX2 and FMA (checked above) and `supports` holds.
-                let (lanes_e, lanes_j) = unsafe { (patch_moments::<false, true>(&pair, level, &patch, idepth, &cost), patch_moments::<true, true>(&pair, level, &patch, idepth, &cost)) };
-                let (def_e, def_j) = (patch_moments_per_pixel::<false, true>(&pair, level, &patch, idepth, &cost), patch_moments_per_pixel::<true, true>(&pair, level, &patch, idepth, &cost));
+                let (lanes_e, lanes_j) = unsafe { (patch_moments::<false>(&pair, level, &patch, idepth, &cost), patch_moments::<true>(&pair, level, &patch, idepth, &cost)) };
+                let (def_e, def_j) = (patch_moments_per_pixel::<false>(&pair, level, &patch, idepth, &cost), patch_moments_per_pixel::<true>(&pair, level, &patch, idepth, &cost));
                 assert_eq!(lanes_e, def_e, "energy-only, case {case}");
                 assert_eq!(lanes_j, def_j, "with Jacobian terms, case {case}");
                 if let Ok(m) = def_j {

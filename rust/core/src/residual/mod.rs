@@ -518,31 +518,17 @@ impl PairProjection {
 /// for bit; [`patch_moments_per_pixel`] is the definition.
 #[inline]
 pub fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
-    patch_moments_with::<JAC, true>(pair, target, patch, idepth, cost)
-}
-
-/// [`patch_moments`] that keeps clipped samples: the initializer's evaluation, which ignores
-/// clipping (see `Initializer::new`).
-#[inline]
-pub fn patch_moments_unclipped<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
-    patch_moments_with::<JAC, false>(pair, target, patch, idepth, cost)
-}
-
-/// [`patch_moments`] with clipped samples failing the patch (`CLIP`) or kept.
-#[inline]
-fn patch_moments_with<const JAC: bool, const CLIP: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
     #[cfg(target_arch = "x86_64")]
     if lanes::supports(target) {
         // SAFETY: `supports` checked the CPU and the level.
-        return unsafe { lanes::patch_moments::<JAC, CLIP>(pair, target, patch, idepth, cost) };
+        return unsafe { lanes::patch_moments::<JAC>(pair, target, patch, idepth, cost) };
     }
-    patch_moments_per_pixel::<JAC, CLIP>(pair, target, patch, idepth, cost)
+    patch_moments_per_pixel::<JAC>(pair, target, patch, idepth, cost)
 }
 
-/// [`patch_moments`] pixel by pixel in double precision: the definition (with `CLIP`, a
-/// clipped sample fails the patch).
+/// [`patch_moments`] pixel by pixel in double precision: the definition.
 #[inline]
-pub fn patch_moments_per_pixel<const JAC: bool, const CLIP: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
+pub fn patch_moments_per_pixel<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
     let x = pair.krki * Vector3::new(patch.u, patch.v, 1.0) + pair.kt * idepth;
     let (c0, c1) = (pair.krki.column(0), pair.krki.column(1));
     let tr = &pair.transfer;
@@ -574,7 +560,7 @@ pub fn patch_moments_per_pixel<const JAC: bool, const CLIP: bool>(pair: &PairPro
     let mut clipped = false;
     for k in 0..n {
         samples[k] = target.sample_unchecked(us[k], vs[k]);
-        clipped |= CLIP && target.is_clipped(samples[k][0]);
+        clipped |= target.is_clipped(samples[k][0]);
     }
     if clipped {
         return Err(ProjectionFailure::Clipped);
