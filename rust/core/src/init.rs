@@ -24,7 +24,7 @@ use crate::geometry::Se3;
 use crate::image::Pyramid;
 use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
 use crate::track::{mean_intensity, DepthSample, FrameTracker, TrackingReference};
-use crate::normal_equations::CHUNK;
+use crate::normal_equations::{NormalEquations, CHUNK};
 use crate::residual::{evaluate_patch, evaluate_patch_fej, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, Unclipped, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
@@ -804,6 +804,9 @@ impl Initializer {
         let target = frame.level(l);
         let s = scales(&self.settings);
         let mut sys = LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::with_capacity(lvl.points.len()), energy: 0.0, photometric: 0.0, pixels: 0, capped };
+        // The pose and affine blocks summed pixel after pixel in AVX lanes (the same products
+        // in the same order as one scalar loop: bit for bit).
+        let mut ne = NormalEquations::<8>::default();
         let cutoff_energy = self.settings.init_outlier_energy;
         for (i, p) in lvl.points.iter().enumerate() {
             let rho = idepths[i];
@@ -834,19 +837,18 @@ impl Initializer {
                     j.pose[0] * s[0], j.pose[1] * s[1], j.pose[2] * s[2], j.pose[3] * s[3], j.pose[4] * s[4], j.pose[5] * s[5],
                     j.affine[2] * s[6], j.affine[3] * s[7],
                 ];
+                // `sys.g += w jx r`, `sys.h += w jx jxᵀ` (upper triangle), as the scalar loop.
+                ne.add_row(&jx, px.residual, w);
                 for a in 0..8 {
-                    let wa = w * jx[a];
-                    sys.g[a] += wa * px.residual;
-                    hxp[a] += wa * j.idepth;
-                    for b in a..8 {
-                        sys.h[(a, b)] += wa * jx[b];
-                    }
+                    hxp[a] += (w * jx[a]) * j.idepth;
                 }
                 hpp += w * j.idepth * j.idepth;
                 gp += w * j.idepth * px.residual;
             }
             sys.points.push((hpp, gp, hxp));
         }
+        sys.h = ne.hessian;
+        sys.g = ne.gradient;
         for a in 0..8 {
             for b in 0..a {
                 sys.h[(a, b)] = sys.h[(b, a)];
