@@ -249,10 +249,6 @@ def _entry_points() -> dict[str, object]:
     ft.set_reference(img, pts)
     odo = core.Odometry(cam)
     refinable = core.Odometry(cam, core.Settings(keep_keyframe_images=True))
-    # Two frames prepared for the same state: the first is tracked by the valid call, the
-    # second reaches the boundary of the armed one.
-    preparing = core.Odometry(cam)
-    prepared = iter([preparing.prepare(img, 1.0), preparing.prepare(img, 2.0)])
     refinement = refinable.refinement()
     odo.track(img, 0.0)
     gain = core.DarkFrameGain()
@@ -300,10 +296,6 @@ def _entry_points() -> dict[str, object]:
         "Odometry.settings": lambda: odo.settings,
         "Odometry.check_frame": lambda: odo.check_frame(img.shape[1], img.shape[0], 1.0),
         "Odometry.track": lambda: odo.track(img, 1.0),
-        "Odometry.prepare": lambda: odo.prepare(img, 2.0),
-        "Odometry.track_prepared": lambda: preparing.track_prepared(next(prepared)),
-        # Made only by Odometry.prepare (no constructor of its own).
-        "PreparedFrame": lambda: odo.prepare(img, 2.0),
         "Odometry.reset": lambda: odo.reset(),
         "Odometry.flush": lambda: odo.flush(),
         "Odometry.trajectory": lambda: odo.trajectory(),

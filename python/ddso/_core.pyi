@@ -462,9 +462,6 @@ class OdometryResult(TypedDict):
     active_points: int
     keyframes_in_window: int
 
-class PreparedFrame:
-    """A frame whose pyramid :meth:`Odometry.prepare` built, for :meth:`Odometry.track_prepared`."""
-
 class Odometry:
     """Monocular DSO with optional relative-pose priors; ``ddso.Tracker`` wraps it."""
 
@@ -483,12 +480,6 @@ class Odometry:
         """Track the next frame. A refused frame leaves the odometry unchanged; after an
         ``InternalError`` frames are refused until :meth:`reset`. Calls from several threads
         are serialized."""
-    def prepare(self, image: Image, timestamp: float, exposure: float | None = None) -> PreparedFrame:
-        """The first half of :meth:`track`: check the frame and build its pyramid without the GIL,
-        changing nothing (a caller runs its pose prior on another thread meanwhile)."""
-    def track_prepared(self, frame: PreparedFrame, prior: npt.NDArray[np.float64] | None = None) -> OdometryResult:
-        """Track a frame from :meth:`prepare` as the next frame (once; refused after another
-        frame or a reset)."""
     def reset(self) -> None:
         """Forget everything."""
     def flush(self) -> None:

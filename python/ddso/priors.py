@@ -114,9 +114,7 @@ class PosePrior(Protocol):
     point from camera t−1's coordinates into camera t's, or ``None`` for no opinion. The
     translation's scale is free (the tracker rescales it). Optional, called when present:
     ``observe(motion)`` with the tracker's own ``T_{t,t-1}`` after each frame; ``reset()`` when
-    tracking restarts. A prior with the attribute ``concurrent = True`` is called on the
-    tracker's worker thread while the tracker builds the frame's pyramid (it must then not use
-    the tracker itself); others are called on the caller's thread.
+    tracking restarts.
     """
 
     def __call__(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray | None:  # pragma: no cover
@@ -444,10 +442,6 @@ class TrajNetPrior:
         prior = TrajNetPrior(camera=seq.camera)
         t_10 = prior(seq[0].image, seq[1].image)     # 4×4 T_{1,0}, translation up to scale
     """
-
-    #: The tracker may run it beside its pyramid build (see :class:`PosePrior`): onnxruntime and
-    #: the canonical resampling release the GIL, and one call runs at a time.
-    concurrent = True
 
     def __init__(self, model_path: str | Path | None = None, camera: Any = None, threads: int | None = None) -> None:
         self.model_path = Path(model_path) if model_path is not None else BUNDLED_MODEL

@@ -12,7 +12,6 @@ import math
 import threading
 import time
 import warnings
-from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -119,13 +118,6 @@ def _check_image(image: Any, camera: Camera, index: int) -> np.ndarray:
     if image.dtype == np.float64 and np.abs(image).max() > np.finfo(np.float32).max:
         raise InvalidInput(f"frame {index}: image values exceed the float32 range (intensities are in 0..255 units)")
     return image
-
-
-def _timed(prior: Any, previous: np.ndarray, current: np.ndarray) -> tuple[Any, float]:
-    """``prior(previous, current)`` and the seconds it took."""
-    t0 = time.perf_counter()
-    value = prior(previous, current)
-    return value, time.perf_counter() - t0
 
 
 def _rigid_inverse(t: np.ndarray) -> np.ndarray:
@@ -323,7 +315,6 @@ class Tracker:
         self._previous_pose: np.ndarray | None = None
         self._results: list[TrackResult] = []
         self._prior_seconds = 0.0
-        self._prior_worker: ThreadPoolExecutor | None = None
         self._dim_frames_checked = 0
 
     @property
@@ -434,10 +425,13 @@ class Tracker:
             self._odometry.check_frame(image.shape[1], image.shape[0], timestamp, exposure)
             given = image
             image = self._intensities(image, index)
+            prior = None
             if self._prior is not None and self._previous is not None:
-                r = self._track_with_prior(image, timestamp, exposure, index)
-            else:
-                r = self._odometry.track(image, timestamp, exposure, None)
+                t0 = time.perf_counter()
+                value = self._prior(self._previous, image)
+                self._prior_seconds += time.perf_counter() - t0
+                prior = _check_prior_output(value, index)
+            r = self._odometry.track(image, timestamp, exposure, prior)
             pose = r["pose"]
             result = TrackResult(
                 index=index,
@@ -460,29 +454,6 @@ class Tracker:
                 self._previous = image.copy() if image is given else image
                 self._previous_pose = result.pose
             return result
-
-    def _track_with_prior(self, image: np.ndarray, timestamp: float, exposure: float | None, index: int) -> dict[str, Any]:
-        """Run the prior and track with it. A prior that says it may (``concurrent = True``,
-        as :class:`~ddso.priors.TrajNetPrior` does) runs on this tracker's worker thread while
-        the core builds the frame's pyramid (without the GIL): on two cores that hides most of
-        the pyramid's time behind the network's. Same result either way."""
-        if not getattr(self._prior, "concurrent", False):
-            t0 = time.perf_counter()
-            value = self._prior(self._previous, image)
-            self._prior_seconds += time.perf_counter() - t0
-            return self._odometry.track(image, timestamp, exposure, _check_prior_output(value, index))
-        if self._prior_worker is None:
-            self._prior_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ddso-prior")
-        future = self._prior_worker.submit(_timed, self._prior, self._previous, image)
-        try:
-            prepared = self._odometry.prepare(image, timestamp, exposure)
-        except BaseException:
-            # Never leave the prior running behind a refused frame.
-            wait([future])
-            raise
-        value, seconds = future.result()
-        self._prior_seconds += seconds
-        return self._odometry.track_prepared(prepared, _check_prior_output(value, index))
 
     def reset(self) -> None:
         """Forget everything (map, trajectory, prior state); the next frame starts anew."""

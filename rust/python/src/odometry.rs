@@ -9,7 +9,7 @@ use std::sync::Mutex;
 
 use ddso_core::geometry::Se3;
 use ddso_core::map::{MapPoint, MAX_OBSERVERS};
-use ddso_core::odometry::{FrameResult, Odometry, PreparedFrame, TrajectoryEntry};
+use ddso_core::odometry::{FrameResult, Odometry, TrajectoryEntry};
 use ddso_core::photometric::PhotometricCalibration;
 use nalgebra::Matrix4;
 use numpy::ndarray::{Array1, Array2, Array3};
@@ -34,22 +34,6 @@ pub struct PyOdometry {
     camera: PyCamera,
     /// An internal error interrupted a `track()`: the state may be half-updated.
     broken: AtomicBool,
-}
-
-/// A frame prepared by :meth:`Odometry.prepare`, for :meth:`Odometry.track_prepared`.
-#[pyclass(name = "PreparedFrame", module = "ddso._core", frozen)]
-pub struct PyPreparedFrame {
-    inner: Mutex<Option<PreparedFrame>>,
-}
-
-fn prior_from_py(prior: Option<&Bound<'_, PyAny>>) -> PyResult<Option<Se3>> {
-    match prior {
-        Some(p) if !p.is_none() => {
-            let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
-            Ok(Some(guarded(|| Se3::from_matrix(&m)).map_err(|e| InvalidInput::new_err(format!("prior: {e}")))?))
-        }
-        _ => Ok(None),
-    }
 }
 
 fn frame_result<'py>(py: Python<'py>, r: &FrameResult) -> PyResult<Bound<'py, PyDict>> {
@@ -119,19 +103,6 @@ impl PyOdometry {
             let mut odometry = self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
             guarded(|| f(&mut odometry))
         })
-    }
-
-    /// A tracked frame's result as a dict; an internal error marks the odometry broken.
-    fn tracked<'py>(&self, py: Python<'py>, result: PyResult<FrameResult>) -> PyResult<Bound<'py, PyDict>> {
-        match result {
-            Ok(r) => frame_result(py, &r),
-            Err(e) => {
-                if e.is_instance_of::<InternalError>(py) {
-                    self.broken.store(true, Ordering::SeqCst);
-                }
-                Err(e)
-            }
-        }
     }
 
     fn check_usable(&self) -> PyResult<()> {
@@ -215,41 +186,23 @@ impl PyOdometry {
         boundary(|| {
             self.check_usable()?;
             let img = image_from_py(image, "image")?;
-            let prior = prior_from_py(prior)?;
+            let prior = match prior {
+                Some(p) if !p.is_none() => {
+                    let m: Matrix4<f64> = matrix_from_py(p, "prior")?;
+                    Some(guarded(|| Se3::from_matrix(&m)).map_err(|e| InvalidInput::new_err(format!("prior: {e}")))?)
+                }
+                _ => None,
+            };
             let result = self.with(py, |o| o.track(&img, timestamp, exposure, prior));
-            self.tracked(py, result)
-        })
-    }
-
-    /// The first half of :meth:`track`: check the frame and build its pyramid (without the
-    /// GIL), changing nothing; :meth:`track_prepared` tracks it as the next frame. Lets a
-    /// caller run its pose prior on another thread meanwhile.
-    #[pyo3(signature = (image, timestamp, exposure = None))]
-    fn prepare(&self, py: Python<'_>, image: &Bound<'_, PyAny>, timestamp: f64, exposure: Option<f64>) -> PyResult<PyPreparedFrame> {
-        boundary(|| {
-            self.check_usable()?;
-            let img = image_from_py(image, "image")?;
-            let frame = self.with(py, |o| o.prepare(&img, timestamp, exposure))?;
-            Ok(PyPreparedFrame { inner: Mutex::new(Some(frame)) })
-        })
-    }
-
-    /// Track a frame from :meth:`prepare` (this odometry's, with no frame tracked since) with
-    /// an optional prior ``T_{t,t-1}``; returns what :meth:`track` returns. A prepared frame is
-    /// tracked once.
-    #[pyo3(signature = (frame, prior = None))]
-    fn track_prepared<'py>(&self, py: Python<'py>, frame: &PyPreparedFrame, prior: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyDict>> {
-        boundary(|| {
-            self.check_usable()?;
-            let prior = prior_from_py(prior)?;
-            let frame = frame
-                .inner
-                .lock()
-                .unwrap_or_else(|poisoned| poisoned.into_inner())
-                .take()
-                .ok_or_else(|| InvalidInput::new_err("this prepared frame was tracked already"))?;
-            let result = self.with(py, |o| o.track_prepared(frame, prior));
-            self.tracked(py, result)
+            match result {
+                Ok(r) => frame_result(py, &r),
+                Err(e) => {
+                    if e.is_instance_of::<InternalError>(py) {
+                        self.broken.store(true, Ordering::SeqCst);
+                    }
+                    Err(e)
+                }
+            }
         })
     }
 
@@ -438,7 +391,6 @@ impl PyOdometry {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyOdometry>()?;
-    m.add_class::<PyPreparedFrame>()?;
     m.add_class::<crate::refine::PyRefinement>()?;
     m.add("ROTATION_TOLERANCE", ddso_core::geometry::ROTATION_TOLERANCE)
 }

@@ -91,34 +91,6 @@ pub struct KeyframeEntry {
     pub pose: Se3,
 }
 
-/// A frame made ready by [`Odometry::prepare`]: its pyramid (photometric calibration and the
-/// dark-frame gain applied), to be tracked by [`Odometry::track_prepared`] as the next frame.
-/// Preparing changes nothing in the odometry, so a caller can build the pyramid while it runs
-/// its pose prior on another thread, and drop the frame if the prior fails.
-#[derive(Debug)]
-pub struct PreparedFrame {
-    pyramid: Arc<Pyramid>,
-    timestamp: f64,
-    /// Exposure with the dark-frame gain applied.
-    exposure: f64,
-    /// The dark-frame gain's state once this frame is taken.
-    dark_gain: gain::DarkFrameGain,
-    seconds: f64,
-    /// Which odometry (and after how many frames) it was prepared for.
-    instance: u64,
-    frames_before: usize,
-}
-
-fn check_prior(prior: Option<&Se3>) -> Result<()> {
-    match prior {
-        Some(p) if p.translation.iter().any(|v| !v.is_finite()) => Err(Error::input("prior pose contains NaN or infinity")),
-        _ => Ok(()),
-    }
-}
-
-/// Distinguishes odometries (and their resets) for [`PreparedFrame`].
-static INSTANCES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-
 /// The result of [`Odometry::track`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameResult {
@@ -198,8 +170,6 @@ pub struct Odometry {
     settings: Settings,
     camera: PinholeCamera,
     pool: Option<Arc<rayon::ThreadPool>>,
-    /// Unique per odometry and per reset ([`PreparedFrame`]).
-    instance: u64,
     /// Buffers of dropped frames' pyramids, for the next frames'.
     level_pool: LevelPool,
     store: Arc<RwLock<TrajectoryStore>>,
@@ -327,7 +297,6 @@ impl Odometry {
             settings,
             camera,
             pool,
-            instance: INSTANCES.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             level_pool: LevelPool::new(),
             store,
             mapping,
@@ -489,41 +458,24 @@ impl Odometry {
     /// every fallible step runs before any state changes, and what follows cannot fail (a
     /// breakdown of the map is reported as a `Lost` frame, never as an error).
     pub fn track(&mut self, image: &Image, timestamp: f64, exposure: Option<f64>, prior: Option<Se3>) -> Result<FrameResult> {
-        let frame = self.prepare(image, timestamp, exposure)?;
-        self.track_prepared(frame, prior)
-    }
-
-    /// The first half of [`Self::track`]: check the frame and build its pyramid, changing
-    /// nothing. [`Self::track_prepared`] tracks it; `track` is the two in a row.
-    pub fn prepare(&self, image: &Image, timestamp: f64, exposure: Option<f64>) -> Result<PreparedFrame> {
         self.check_frame(image.width, image.height, timestamp, exposure)?;
         let exposure = exposure.unwrap_or(1.0);
-        match &self.worker_pool() {
-            Some(p) => p.install(|| self.build_frame(image, timestamp, exposure)),
-            None => self.build_frame(image, timestamp, exposure),
+        if let Some(p) = &prior {
+            if p.translation.iter().any(|v| !v.is_finite()) {
+                return Err(Error::input("prior pose contains NaN or infinity"));
+            }
+        }
+        // Sequential mapping runs everything inside the worker pool. With concurrent mapping the
+        // pool is the mapping thread's, and tracking stays on the caller's thread (a pool worker
+        // waiting for the mapper could otherwise take the worker the mapper needs).
+        let pool = self.pool.clone().filter(|_| !self.mapping.is_concurrent());
+        match &pool {
+            Some(p) => p.install(|| self.track_frame(image, timestamp, exposure, prior)),
+            None => self.track_frame(image, timestamp, exposure, prior),
         }
     }
 
-    /// Track a frame from [`Self::prepare`] (the same odometry's, with no frame tracked since).
-    pub fn track_prepared(&mut self, frame: PreparedFrame, prior: Option<Se3>) -> Result<FrameResult> {
-        if frame.instance != self.instance || frame.frames_before != self.frame_count() {
-            return Err(Error::input("a prepared frame must be tracked next, by the odometry that prepared it"));
-        }
-        check_prior(prior.as_ref())?;
-        match &self.worker_pool() {
-            Some(p) => p.install(|| self.track_frame(frame, prior)),
-            None => self.track_frame(frame, prior),
-        }
-    }
-
-    /// Sequential mapping runs everything inside the worker pool. With concurrent mapping the
-    /// pool is the mapping thread's, and tracking stays on the caller's thread (a pool worker
-    /// waiting for the mapper could otherwise take the worker the mapper needs).
-    fn worker_pool(&self) -> Option<Arc<rayon::ThreadPool>> {
-        self.pool.clone().filter(|_| !self.mapping.is_concurrent())
-    }
-
-    fn build_frame(&self, image: &Image, timestamp: f64, exposure: f64) -> Result<PreparedFrame> {
+    fn track_frame(&mut self, image: &Image, timestamp: f64, exposure: f64, prior: Option<Se3>) -> Result<FrameResult> {
         let t0 = Instant::now();
         let calibrated = match &self.photometric {
             Some(p) => Some(p.apply(image)?),
@@ -532,27 +484,14 @@ impl Odometry {
         let image = calibrated.as_ref().unwrap_or(image);
         // A dark frame is brightened, and its exposure raised by the same gain (see
         // `photometric::gain`).
-        let mut dark_gain = self.dark_gain;
-        let gain = dark_gain.update(image);
+        let gain = self.dark_gain.update(image);
         let brightened = (gain > 1.0).then(|| gain::brightened(image, gain));
         let pyramid = Pyramid::new_in(brightened.as_ref().unwrap_or(image), self.settings.pyramid_levels, &self.level_pool);
+        let exposure = exposure * gain;
         let clipping = self.photometric.as_ref().map_or(self.settings.clipping_intensity, |p| p.calibrated_clipping(self.settings.clipping_intensity)) * gain;
-        Ok(PreparedFrame {
-            pyramid: Arc::new(pyramid.with_clipping(clipping)),
-            timestamp,
-            exposure: exposure * gain,
-            dark_gain,
-            seconds: t0.elapsed().as_secs_f64(),
-            instance: self.instance,
-            frames_before: self.frame_count(),
-        })
-    }
-
-    fn track_frame(&mut self, frame: PreparedFrame, prior: Option<Se3>) -> Result<FrameResult> {
-        let PreparedFrame { pyramid, timestamp, exposure, dark_gain, seconds, .. } = frame;
-        self.dark_gain = dark_gain;
+        let pyramid = Arc::new(pyramid.with_clipping(clipping));
         // Nothing below fails: the frame is now recorded.
-        self.timings.pyramid += seconds;
+        self.timings.pyramid += t0.elapsed().as_secs_f64();
         self.timings.frames += 1;
         self.last_timestamp = Some(timestamp);
         self.priors.push(prior);
