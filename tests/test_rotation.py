@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import ddso
-from ddso.evaluation import rpe
+from ddso.evaluation import evaluate, rpe
 from ddso.priors import TrajNetPrior
 from tests.conftest import rendered
 
@@ -82,8 +82,6 @@ def test_a_camera_turning_fast_while_walking_gets_an_early_right_map(seed: int) 
     assert tracker.initialized_at_frame is not None and tracker.initialized_at_frame <= 30, f"map at {tracker.initialized_at_frame}"
     valid = trajectory.subset(trajectory.valid)
     gt = seq.groundtruth.subset(np.flatnonzero(trajectory.valid))
-    from ddso.evaluation import evaluate
-
     ape = evaluate(valid, gt, align="sim3")["ape"]["rmse"]
     assert ape <= 0.015 * seq.groundtruth.path_length(), f"APE {ape:.4f} m over a {seq.groundtruth.path_length():.2f} m path"
     error = rpe(trajectory, seq.groundtruth, "none", delta=10, pose_relation="rotation_angle_deg")
