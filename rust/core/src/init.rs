@@ -83,6 +83,56 @@ struct LevelSystem {
     capped: bool,
 }
 
+/// One pattern pixel's share of a level's normal equations.
+#[derive(Debug, Clone, Copy, Default)]
+struct PixelTerms {
+    energy: f64,
+    /// Robust weight.
+    weight: f64,
+    residual: f64,
+    /// Scaled pose and affine Jacobian.
+    jx: [f64; 8],
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+enum PointState {
+    #[default]
+    Inactive,
+    OutOfView,
+    Evaluated,
+}
+
+/// One point's terms of a level's normal equations, evaluated before they are summed.
+#[derive(Debug, Clone, Copy, Default)]
+struct PointTerms {
+    state: PointState,
+    len: usize,
+    reg_energy: f64,
+    pixels: [PixelTerms; crate::residual::MAX_PATTERN],
+    /// `(h_pp, g_p, h_xp)`.
+    point: (f64, f64, SVector<f64, 8>),
+}
+
+/// Buffers of [`PointTerms`] kept between accumulations (fresh memory costs page faults each
+/// time); one per alignment running at once.
+#[derive(Debug, Default)]
+struct TermBuffers(std::sync::Mutex<Vec<Vec<PointTerms>>>);
+
+impl TermBuffers {
+    /// A buffer of at least `len` terms (its contents stale).
+    fn take(&self, len: usize) -> Vec<PointTerms> {
+        let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
+        if v.len() < len {
+            v.resize(len, PointTerms::default());
+        }
+        v
+    }
+
+    fn give_back(&self, v: Vec<PointTerms>) {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).push(v);
+    }
+}
+
 /// Where the initializer stands after a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum InitStatus {
@@ -160,6 +210,7 @@ pub struct Initializer {
     pub last_rmse: f64,
     settings: Settings,
     cost: RobustCost,
+    scratch: TermBuffers,
 }
 
 impl Initializer {
@@ -234,6 +285,7 @@ impl Initializer {
             last_rmse: f64::NAN,
             settings: settings.clone(),
             cost,
+            scratch: TermBuffers::default(),
         })
     }
 
@@ -804,49 +856,73 @@ impl Initializer {
         let target = frame.level(l);
         let s = scales(&self.settings);
         let mut sys = LevelSystem { h: SMatrix::zeros(), g: SVector::zeros(), points: Vec::with_capacity(lvl.points.len()), energy: 0.0, photometric: 0.0, pixels: 0, capped };
-        // The pose and affine blocks summed pixel after pixel in AVX lanes (the same products
-        // in the same order as one scalar loop: bit for bit).
-        let mut ne = NormalEquations::<8>::default();
-        let cutoff_energy = self.settings.init_outlier_energy;
-        for (i, p) in lvl.points.iter().enumerate() {
+        // Each point's terms are evaluated on any core into a kept buffer (the same arithmetic
+        // per point), then summed in point order; the pose and affine blocks pixel after pixel
+        // in AVX lanes (the same products in the same order as one scalar loop): the sums are
+        // the sequential loop's, bit for bit.
+        let mut terms = self.scratch.take(lvl.points.len());
+        let cost = self.cost;
+        let snapped = self.snapped;
+        let evaluate = |(i, (p, t)): (usize, (&InitPoint, &mut PointTerms))| {
             let rho = idepths[i];
-            let (target_rho, alpha) = if self.snapped { reg[i] } else if alpha_on { (1.0, alpha_w) } else { (1.0, 0.0) };
-            let reg_energy = alpha * (rho - target_rho).powi(2);
+            let (target_rho, alpha) = if snapped { reg[i] } else if alpha_on { (1.0, alpha_w) } else { (1.0, 0.0) };
+            t.reg_energy = alpha * (rho - target_rho).powi(2);
+            t.len = 0;
             if !active[i] {
-                sys.points.push((0.0, 0.0, SVector::zeros()));
-                continue;
+                t.state = PointState::Inactive;
+                return;
             }
             let Ok(res) = evaluate_patch_fej::<_, true, false>(&geom, &geom, target, &p.patch, rho, &transfer, MARGIN) else {
-                // Out of view: costs the outlier energy, so that leaving the image is no escape.
-                sys.energy += cutoff_energy + reg_energy;
-                sys.photometric += cutoff_energy;
-                sys.pixels += res_len();
-                sys.points.push((0.0, 0.0, SVector::zeros()));
-                continue;
+                t.state = PointState::OutOfView;
+                return;
             };
+            t.state = PointState::Evaluated;
+            t.len = res.len;
             let (mut hpp, mut gp, mut hxp) = (alpha, alpha * (rho - target_rho), SVector::<f64, 8>::zeros());
-            sys.energy += reg_energy;
             for k in 0..res.len {
                 let px = &res.pixels[k];
-                let (e, w) = self.cost.evaluate(px.residual, px.weight);
-                sys.energy += e;
-                sys.photometric += e;
-                sys.pixels += 1;
+                let (e, w) = cost.evaluate(px.residual, px.weight);
                 let j = &res.jacobians[k];
                 let jx: [f64; 8] = [
                     j.pose[0] * s[0], j.pose[1] * s[1], j.pose[2] * s[2], j.pose[3] * s[3], j.pose[4] * s[4], j.pose[5] * s[5],
                     j.affine[2] * s[6], j.affine[3] * s[7],
                 ];
-                // `sys.g += w jx r`, `sys.h += w jx jxᵀ` (upper triangle), as the scalar loop.
-                ne.add_row(&jx, px.residual, w);
                 for a in 0..8 {
                     hxp[a] += (w * jx[a]) * j.idepth;
                 }
                 hpp += w * j.idepth * j.idepth;
                 gp += w * j.idepth * px.residual;
+                t.pixels[k] = PixelTerms { energy: e, weight: w, residual: px.residual, jx };
             }
-            sys.points.push((hpp, gp, hxp));
+            t.point = (hpp, gp, hxp);
+        };
+        lvl.points.par_iter().zip(terms[..lvl.points.len()].par_iter_mut()).enumerate().with_min_len(CHUNK / 4).for_each(evaluate);
+        let mut ne = NormalEquations::<8>::default();
+        let cutoff_energy = self.settings.init_outlier_energy;
+        for t in &terms[..lvl.points.len()] {
+            match t.state {
+                PointState::Inactive => sys.points.push((0.0, 0.0, SVector::zeros())),
+                PointState::OutOfView => {
+                    // Out of view: costs the outlier energy, so that leaving the image is no escape.
+                    sys.energy += cutoff_energy + t.reg_energy;
+                    sys.photometric += cutoff_energy;
+                    sys.pixels += res_len();
+                    sys.points.push((0.0, 0.0, SVector::zeros()));
+                }
+                PointState::Evaluated => {
+                    sys.energy += t.reg_energy;
+                    for px in &t.pixels[..t.len] {
+                        sys.energy += px.energy;
+                        sys.photometric += px.energy;
+                        sys.pixels += 1;
+                        // `sys.g += w jx r`, `sys.h += w jx jxᵀ` (upper triangle), as the scalar loop.
+                        ne.add_row(&px.jx, px.residual, px.weight);
+                    }
+                    sys.points.push(t.point);
+                }
+            }
         }
+        self.scratch.give_back(terms);
         sys.h = ne.hessian;
         sys.g = ne.gradient;
         for a in 0..8 {

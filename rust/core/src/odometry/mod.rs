@@ -513,22 +513,29 @@ impl Odometry {
         // Keyframes the mapping thread finished meanwhile: track against the newest map.
         let outcomes = self.mapping.poll();
         self.apply_outcomes(outcomes);
-        if !matches!(self.phase, Phase::Tracking) || self.map_young {
-            let t0 = Instant::now();
-            self.pose_by_rotation(index, &pyramid, prior.as_ref());
-            self.timings.initialization += t0.elapsed().as_secs_f64();
-        } else {
+        let rotation_due = !matches!(self.phase, Phase::Tracking) || self.map_young;
+        if !rotation_due {
             self.rotation_chain = None;
         }
+        let was_empty = matches!(self.phase, Phase::Empty);
+        let pose_by_rotation = |this: &mut Self| {
+            if rotation_due {
+                let t0 = Instant::now();
+                this.pose_by_rotation(index, &pyramid, prior.as_ref(), was_empty);
+                this.timings.initialization += t0.elapsed().as_secs_f64();
+            }
+        };
         Ok(match std::mem::replace(&mut self.phase, Phase::Empty) {
             Phase::Empty => {
-                self.start_initializer(index, timestamp, pyramid, exposure);
+                pose_by_rotation(self);
+                self.start_initializer(index, timestamp, pyramid.clone(), exposure);
                 self.result(index, f64::NAN, 0, 0, false)
             }
-            Phase::Initializing(init) => self.initialize_frame(init, index, timestamp, pyramid, exposure, prior),
+            Phase::Initializing(init) => self.initialize_frame(init, index, timestamp, pyramid.clone(), exposure, prior, rotation_due),
             Phase::Tracking => {
+                pose_by_rotation(self);
                 self.phase = Phase::Tracking;
-                self.track_against_map(index, timestamp, pyramid, exposure, prior)
+                self.track_against_map(index, timestamp, pyramid.clone(), exposure, prior)
             }
         })
     }
@@ -558,12 +565,13 @@ impl Odometry {
     /// `rotation_only_max_rmse`): the camera turned with too little translation to matter. A
     /// frame it does not explain ends the chain until the next segment. The chain runs on
     /// while the map is young, so that frames keep a pose when a young map is dropped.
-    fn pose_by_rotation(&mut self, index: usize, pyramid: &Pyramid, prior: Option<&Se3>) {
+    /// `was_empty`: the frame arrived with no initializer running.
+    fn pose_by_rotation(&mut self, index: usize, pyramid: &Pyramid, prior: Option<&Se3>, was_empty: bool) {
         if self.settings.rotation_only_max_rmse <= 0.0 {
             return;
         }
         let posed = match self.rotation_chain.take() {
-            None if matches!(self.phase, Phase::Empty) && self.store().frames.iter().rev().nth(1).is_none_or(|r| r.segment != self.segment) => {
+            None if was_empty && self.store().frames.iter().rev().nth(1).is_none_or(|r| r.segment != self.segment) => {
                 Some((self.segment_origin, So3::identity()))
             }
             None => None,
@@ -764,10 +772,19 @@ impl Odometry {
         self.timings.initialization += t0.elapsed().as_secs_f64();
     }
 
-    fn initialize_frame(&mut self, mut init: Box<Initializer>, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>) -> FrameResult {
+    /// `rotation`: the frame also gets a rotation-only pose (`pose_by_rotation`), aligned beside
+    /// the initializer's (neither reads what the other writes; the initializer's levels are
+    /// partly sequential, so the two share the cores).
+    #[allow(clippy::too_many_arguments)]
+    fn initialize_frame(&mut self, mut init: Box<Initializer>, index: usize, timestamp: f64, pyramid: Arc<Pyramid>, exposure: f64, prior: Option<Se3>, rotation: bool) -> FrameResult {
         let t0 = Instant::now();
         let previous = init.pose;
-        let status = init.track(index, timestamp, &pyramid, exposure, prior);
+        let status = if rotation {
+            let this = &mut *self;
+            rayon::join(|| init.track(index, timestamp, &pyramid, exposure, prior), || this.pose_by_rotation(index, &pyramid, prior.as_ref(), false)).0
+        } else {
+            init.track(index, timestamp, &pyramid, exposure, prior)
+        };
         if crate::diagnostics::enabled() {
             eprintln!("init frame {index}: {status:?} snapped {} flow {:.1} rmse {:.2}", init.snapped, init.last_flow, init.last_rmse);
         }
