@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
-use crate::image::Pyramid;
+use crate::image::{Image, LevelPool, Pyramid};
 use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
 use crate::track::{mean_intensity, DepthSample, FrameTracker, TrackingReference};
 use crate::normal_equations::{NormalEquations, CHUNK};
@@ -144,6 +144,37 @@ pub enum InitStatus {
     Failed,
 }
 
+/// A frame kept to be tracked again once a map exists (the initializer's consumed frames, and
+/// the odometry's frames from attempts that failed): its level-0 intensities, from which its
+/// pyramid is built again bit for bit when it is needed. A third of a pyramid's memory, and
+/// the frame's own pyramid goes back to the level pool (a pyramid kept for each of up to 40
+/// frames meant fresh, page-faulting memory for every initializer frame).
+#[derive(Debug, Clone)]
+pub struct KeptFrame {
+    pub index: usize,
+    /// Level-0 intensities (after any photometric correction and dark-frame gain).
+    pub image: Image,
+    /// The pyramid's clipping level.
+    pub clipping: f64,
+    pub exposure: f64,
+}
+
+impl KeptFrame {
+    pub fn new(index: usize, pyramid: &Pyramid, exposure: f64) -> Self {
+        let level = pyramid.level(0);
+        KeptFrame { index, image: level.to_image(), clipping: f64::from(level.clipping), exposure }
+    }
+
+    /// The frame's pyramid of up to `levels` levels (levels are built from level 0 alone).
+    pub fn pyramid(&self, levels: usize, pool: Option<&LevelPool>) -> Pyramid {
+        let p = match pool {
+            Some(pool) => Pyramid::new_in(&self.image, levels, pool),
+            None => Pyramid::new(&self.image, levels),
+        };
+        p.with_clipping(self.clipping)
+    }
+}
+
 /// The first frame of an initialization attempt.
 #[derive(Debug, Clone)]
 pub struct InitFrame {
@@ -180,9 +211,9 @@ pub struct Initializer {
     capped: bool,
     frames_since_snap: usize,
     history: Vec<(usize, Se3, AffineBrightness)>,
-    /// The last frames consumed (pyramid and exposure), so that they can be tracked again
-    /// against the finished map; at most [`KEPT_FRAMES`].
-    kept: std::collections::VecDeque<(usize, Arc<Pyramid>, f64)>,
+    /// The last frames consumed, so that they can be tracked again against the finished map;
+    /// at most [`KEPT_FRAMES`].
+    kept: std::collections::VecDeque<KeptFrame>,
     /// The level-0 points as epipolar-search candidates (same order), traced under the pose
     /// prior's chain to triangulate them (DDSO); empty when not used.
     candidates: Vec<Option<ImmaturePoint>>,
@@ -301,7 +332,7 @@ impl Initializer {
         // that dropped frames or a varying frame rate are not mistaken for a runaway.
         self.frame_interval = (timestamp - self.last_timestamp).max(1e-9);
         self.last_timestamp = timestamp;
-        self.kept.push_back((frame_index, frame.clone(), exposure));
+        self.kept.push_back(KeptFrame::new(frame_index, frame, exposure));
         while self.kept.len() > KEPT_FRAMES {
             self.kept.pop_front();
         }
@@ -381,7 +412,8 @@ impl Initializer {
 
     /// Mean squared tracking RMSE of the kept frames against a solution's map (its level-0
     /// depths), each frame tracked from the constant-velocity interpolation of `last`.
-    fn consistency(&self, levels: &[InitLevel], last: &Se3, affine: AffineBrightness, last_index: usize) -> f64 {
+    /// `kept`: the kept frames after the first, with their pyramids.
+    fn consistency(&self, kept: &[(usize, Pyramid, f64)], levels: &[InitLevel], last: &Se3, affine: AffineBrightness, last_index: usize) -> f64 {
         let lvl = &levels[0];
         let samples: Vec<DepthSample> = lvl
             .points
@@ -396,10 +428,7 @@ impl Initializer {
         let penalty = self.settings.init_max_rmse.powi(2);
         let (mut sum, mut n) = (0.0, 0usize);
         let span = (last_index - self.first.index).max(1) as f64;
-        for (j, pyramid, exposure) in &self.kept {
-            if *j <= self.first.index {
-                continue;
-            }
+        for (j, pyramid, exposure) in kept {
             let f = (*j - self.first.index) as f64 / span;
             let start = Se3::exp(&(last.log() * f));
             let aff = AffineBrightness::new(affine.a * f, affine.b * f);
@@ -461,7 +490,13 @@ impl Initializer {
         // The camera centre's direction in the first frame: T = [R | t] puts it at −Rᵀt.
         let centre = |p: &Se3| -p.rotation.inverse().rotate(&p.translation).normalize();
         let own_direction = centre(&self.pose);
-        let own_consistency = self.consistency(&self.levels, &self.pose, self.affine, frame_index);
+        let kept: Vec<(usize, Pyramid, f64)> = self
+            .kept
+            .par_iter()
+            .filter(|k| k.index > self.first.index)
+            .map(|k| (k.index, k.pyramid(self.settings.pyramid_levels, None), k.exposure))
+            .collect();
+        let own_consistency = self.consistency(&kept, &self.levels, &self.pose, self.affine, frame_index);
         if crate::diagnostics::enabled() {
             let c = own_direction;
             eprintln!("  direction own [{:.3},{:.3},{:.3}] rotation flow {rotation_flow:.1} px, translational flow {:.1} px", c[0], c[1], c[2], self.last_flow);
@@ -490,7 +525,7 @@ impl Initializer {
                 flatten(&mut levels);
                 let mut capped = false;
                 let (pose, affine, rmse) = this.align(&mut levels, &mut capped, frame, exposure, start, this.affine);
-                let consistency = if promising(&pose, rmse) { this.consistency(&levels, &pose, affine, frame_index) } else { f64::INFINITY };
+                let consistency = if promising(&pose, rmse) { this.consistency(&kept, &levels, &pose, affine, frame_index) } else { f64::INFINITY };
                 (levels, pose, affine, rmse, consistency)
             })
             .collect();
@@ -1049,8 +1084,8 @@ impl Initializer {
         Some(*v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1)
     }
 
-    /// The consumed frames still kept: `(frame index, pyramid, exposure)`.
-    pub fn kept_frames(&self) -> impl Iterator<Item = &(usize, Arc<Pyramid>, f64)> {
+    /// The consumed frames still kept, oldest first.
+    pub fn kept_frames(&self) -> impl Iterator<Item = &KeptFrame> {
         self.kept.iter()
     }
 

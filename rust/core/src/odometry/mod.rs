@@ -27,7 +27,7 @@ use crate::camera::PinholeCamera;
 use crate::error::{Error, Result};
 use crate::geometry::{Se3, So3};
 use crate::image::{Image, LevelPool, Pyramid};
-use crate::init::{InitFrame, InitStatus, Initializer};
+use crate::init::{InitFrame, InitStatus, Initializer, KeptFrame};
 use crate::map::MapPoint;
 use crate::motion::MotionHistory;
 use crate::photometric::{gain, PhotometricCalibration};
@@ -157,13 +157,6 @@ enum Phase {
 }
 
 /// A frame kept from before its segment's map, to be tracked against the map once it exists.
-struct PremapFrame {
-    index: usize,
-    /// Level-0 intensities (after any photometric correction) and their clipping level.
-    image: Image,
-    clipping: f64,
-    exposure: f64,
-}
 
 /// Monocular direct sparse odometry.
 pub struct Odometry {
@@ -194,7 +187,7 @@ pub struct Odometry {
     /// Frames of the current segment's failed initializer attempts, oldest first, to be
     /// tracked once its map exists (see `Settings::premap_retrack_frames`); cleared when the map
     /// is made and when the segment ends.
-    premap: VecDeque<PremapFrame>,
+    premap: VecDeque<KeptFrame>,
     segment: usize,
     /// The map is young (its first keyframes): keyframes are made before the next frame is
     /// tracked even with concurrent mapping, because the RMSE checks may still reject the map.
@@ -669,13 +662,14 @@ impl Odometry {
             return;
         }
         let first = &init.first;
-        let frames = std::iter::once((first.index, &first.pyramid, first.exposure)).chain(init.kept_frames().map(|(j, p, e)| (*j, p, *e)));
-        for (j, pyramid, exposure) in frames {
-            if j >= before || self.premap.back().is_some_and(|f| f.index >= j) {
-                continue;
+        let is_new = |premap: &VecDeque<KeptFrame>, j: usize| j < before && premap.back().is_none_or(|f| f.index < j);
+        if is_new(&self.premap, first.index) {
+            self.premap.push_back(KeptFrame::new(first.index, &first.pyramid, first.exposure));
+        }
+        for k in init.kept_frames() {
+            if is_new(&self.premap, k.index) {
+                self.premap.push_back(k.clone());
             }
-            let level = pyramid.level(0);
-            self.premap.push_back(PremapFrame { index: j, image: level.to_image(), clipping: f64::from(level.clipping), exposure });
         }
         while self.premap.len() > cap {
             self.premap.pop_front();
@@ -718,7 +712,7 @@ impl Odometry {
             if let Some(o) = old {
                 starts.push(o * newer.1.inverse() * newer.2);
             }
-            let pyramid = Pyramid::new(&f.image, self.settings.pyramid_levels).with_clipping(f.clipping);
+            let pyramid = f.pyramid(self.settings.pyramid_levels, Some(&self.level_pool));
             let tracked = tracker.track_at_least(&pyramid, &starts, starts.len(), 1.0, affine, f.exposure, Some(reference_rmse)).ok();
             let good = tracked.as_ref().is_some_and(|r| !r.lost && r.alignment.rmse[0] <= limit);
             if crate::diagnostics::enabled() {
@@ -905,11 +899,20 @@ impl Odometry {
                 // The frame after the first keyframe, as tracked again: where frames before the
                 // map are tracked from.
                 let mut after_first: Option<(Se3, f64)> = None;
-                for (j, pyramid, exposure) in init.kept_frames() {
+                for kept in init.kept_frames() {
+                    let (j, exposure) = (&kept.index, &kept.exposure);
                     if *j == first.index {
                         continue;
                     }
                     let Some((start, affine)) = estimates.get(j) else { continue };
+                    // The current frame's pyramid is at hand; the others are built again.
+                    let rebuilt;
+                    let pyramid: &Pyramid = if *j == index {
+                        &pyramid
+                    } else {
+                        rebuilt = kept.pyramid(self.settings.pyramid_levels, Some(&self.level_pool));
+                        &rebuilt
+                    };
                     // A second start, constant velocity between the first frame and the current
                     // one: an intermediate estimate (e.g. from a poor prior's chain) can be far
                     // off while the endpoints agree with the map.
