@@ -239,6 +239,33 @@ def _mean_model(path: Path, shape=(1, 2, 64, 208), meta: dict[str, str] | None =
     return path
 
 
+def _failing_model(path: Path) -> Path:
+    """A graph with the TrajNet contract's signature that loads but cannot run: it reshapes the
+    two frame means into seven values."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+    ints = lambda name, values: helper.make_tensor(name, TensorProto.INT64, [len(values)], values)  # noqa: E731
+    nodes = [
+        helper.make_node("Constant", [], ["axes"], value=ints("a", [2, 3])),
+        helper.make_node("ReduceMean", ["frames", "axes"], ["means"], keepdims=0),
+        helper.make_node("Constant", [], ["shape"], value=ints("s", [1, 7])),
+        helper.make_node("Reshape", ["means", "shape"], ["seven"]),
+        helper.make_node("Slice", ["seven", "start", "end", "axis"], ["pose"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "failing",
+        [helper.make_tensor_value_info("frames", TensorProto.FLOAT, [1, 2, 64, 208])],
+        [helper.make_tensor_value_info("pose", TensorProto.FLOAT, [1, 6])],
+        initializer=[ints("start", [0]), ints("end", [6]), ints("axis", [1])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 9
+    for k, v in _meta().items():
+        model.metadata_props.add(key=k, value=v)
+    onnx.save(model, str(path))
+    return path
+
+
 def _frames(camera, seed=0):
     rng = np.random.default_rng(seed)
     a = rng.integers(0, 256, size=(camera.height, camera.width)).astype(np.uint8)
@@ -309,6 +336,9 @@ def test_trajnet_prior_model_errors(tmp_path):
         TrajNetPrior(_mean_model(tmp_path / "badmeta.onnx", meta=bad))
     with pytest.raises(ModelError, match="version"):
         TrajNetPrior(_mean_model(tmp_path / "v2.onnx", meta=_meta(**{"ddso.format_version": "2"})))
+    # Loads, but fails on its first frame pair: refused at load, not on a frame.
+    with pytest.raises(ModelError, match="fails on an input of shape"):
+        TrajNetPrior(_failing_model(tmp_path / "failing.onnx"))
 
 
 def test_bundled_model_loads_or_says_how_to_build_it():

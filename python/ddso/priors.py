@@ -505,6 +505,15 @@ class TrajNetPrior:
         if "pose" not in names or list(names["pose"].shape) != [1, 6]:
             got = [(o.name, o.shape) for o in outputs]
             raise ModelError(f"{path}: expected an output 'pose' of shape [1, 6], got {got}")
+        # One run at load: a graph that loads but cannot run on a frame pair of its input size
+        # fails here rather than on a frame, and onnxruntime's first-run set-up (~0.5-1 ms) is
+        # not paid by the first frame.
+        try:
+            (pose,) = session.run(["pose"], {inputs[0].name: np.zeros(expected, np.float32)})
+        except Exception as e:
+            raise ModelError(f"{path}: the model fails on an input of shape {expected}: {e}") from e
+        if np.asarray(pose).size != 6:
+            raise ModelError(f"{path}: 'pose' has {np.asarray(pose).size} values, expected 6")
         return session, meta, canonical
 
     # -- camera -----------------------------------------------------------------------------
