@@ -25,7 +25,7 @@ use crate::image::{Image, LevelPool, Pyramid};
 use crate::points::{ImmaturePoint, TraceProjection, TraceSettings, TraceStatus};
 use crate::track::{mean_intensity, DepthSample, FrameTracker, TrackingReference};
 use crate::normal_equations::{NormalEquations, CHUNK};
-use crate::residual::{evaluate_patch, evaluate_patch_fej, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, Unclipped, PATTERN8};
+use crate::residual::{evaluate_patch_in_level, AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, RobustCost, Unclipped, PATTERN8};
 use crate::select::{select_pixels, SelectionSettings};
 use crate::settings::Settings;
 
@@ -907,7 +907,7 @@ impl Initializer {
                 t.state = PointState::Inactive;
                 return;
             }
-            let Ok(res) = evaluate_patch_fej::<_, true, false>(&geom, &geom, target, &p.patch, rho, &transfer, MARGIN) else {
+            let Ok(res) = evaluate_patch_in_level::<true>(&geom, target, &p.patch, rho, &transfer, MARGIN) else {
                 t.state = PointState::OutOfView;
                 return;
             };
@@ -996,7 +996,7 @@ impl Initializer {
                 .points
                 .par_iter()
                 .with_min_len(CHUNK)
-                .map(|p| evaluate_patch::<_, false>(&geom, target, &p.patch, p.idepth, &transfer, MARGIN).ok().map(|r| r.energy(&self.cost)))
+                .map(|p| evaluate_patch_in_level::<false>(&geom, target, &p.patch, p.idepth, &transfer, MARGIN).ok().map(|r| r.energy(&self.cost)))
                 .collect();
             let mut seen: Vec<f64> = energies.iter().flatten().copied().collect();
             let median = if seen.is_empty() {

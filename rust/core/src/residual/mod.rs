@@ -526,6 +526,20 @@ pub fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &ImageLevel
     patch_moments_per_pixel::<JAC>(pair, target, patch, idepth, cost)
 }
 
+/// [`evaluate_patch_fej`] at the geometry it evaluates, without intrinsics, Jacobians with
+/// `JAC`, as the initializer's alignment uses it: in AVX2 lanes where the CPU has them
+/// ([`lanes::patch_residual`]: the same residuals and Jacobians bit for bit; a failing patch may
+/// name another of its failures).
+#[inline]
+pub fn evaluate_patch_in_level<const JAC: bool>(geometry: &PairGeometry, target: &ImageLevel, patch: &HostPatch, idepth: f64, transfer: &BrightnessTransfer, margin: f64) -> Result<PatchResidual, ProjectionFailure> {
+    #[cfg(target_arch = "x86_64")]
+    if lanes::supports(target) && margin >= 0.0 && geometry.camera.width == target.width && geometry.camera.height == target.height {
+        // SAFETY: `supports` checked the CPU and the level; the margin and the sizes as required.
+        return unsafe { lanes::patch_residual::<JAC>(geometry, target, patch, idepth, transfer, margin) };
+    }
+    evaluate_patch_fej::<_, JAC, false>(geometry, geometry, target, patch, idepth, transfer, margin)
+}
+
 /// [`patch_moments`] pixel by pixel in double precision: the definition.
 #[inline]
 pub fn patch_moments_per_pixel<const JAC: bool>(pair: &PairProjection, target: &ImageLevel, patch: &HostPatch, idepth: f64, cost: &RobustCost) -> Result<PatchMoments, ProjectionFailure> {
