@@ -26,6 +26,73 @@ pub fn supports(target: &ImageLevel) -> bool {
     crate::cpu::has_avx2_fma() && target.width >= 2 && target.height >= 2 && 3 * (target.width * target.height + target.width + 1) < i32::MAX as usize
 }
 
+/// Eight bilinear lookups in an `[I, ∂I/∂x, ∂I/∂y]` level, as `ImageLevel::sample_unchecked`
+/// takes them: the cells as in `ImageLevel::clamped_cell` (x0 = trunc(u) clamped to
+/// [0, w − 2]: positions inside the level keep their cell and the others' reads stay inside),
+/// the fractions (u − x0) rounded to f32, and each channel interpolated in single precision in
+/// the definition's order.
+#[cfg(target_arch = "x86_64")]
+struct Bilinear8 {
+    /// Float index of each cell's top-left value.
+    index: std::arch::x86_64::__m256i,
+    weights: [std::arch::x86_64::__m256; 4],
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Bilinear8 {
+    /// The cells of positions `(u, v)`, lanes 0-3 in the first halves, 4-7 in the second.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and [`supports`] must hold for `target`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn new(target: &ImageLevel, u: [std::arch::x86_64::__m256d; 2], v: [std::arch::x86_64::__m256d; 2]) -> Self {
+        use std::arch::x86_64::*;
+        let (w, hgt) = (target.width as i32, target.height as i32);
+        let cell = |c: __m256d, max: i32| -> (__m128i, __m128) {
+            // Clamped to [−1, 2³⁰] first, which leaves the clamped cell of every input
+            // unchanged and keeps the conversion in range.
+            let c0 = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(c, _mm256_set1_pd(-1.0)), _mm256_set1_pd(1073741824.0)));
+            let c0 = _mm_min_epi32(_mm_max_epi32(c0, _mm_setzero_si128()), _mm_set1_epi32(max));
+            (c0, _mm256_cvtpd_ps(_mm256_sub_pd(c, _mm256_cvtepi32_pd(c0))))
+        };
+        let ((x_lo, fx_lo), (x_hi, fx_hi)) = (cell(u[0], w - 2), cell(u[1], w - 2));
+        let ((y_lo, fy_lo), (y_hi, fy_hi)) = (cell(v[0], hgt - 2), cell(v[1], hgt - 2));
+        let (x0, y0) = (_mm256_set_m128i(x_hi, x_lo), _mm256_set_m128i(y_hi, y_lo));
+        let (fx, fy) = (_mm256_set_m128(fx_hi, fx_lo), _mm256_set_m128(fy_hi, fy_lo));
+        let w11 = _mm256_mul_ps(fx, fy);
+        let w10 = _mm256_sub_ps(fx, w11);
+        let w01 = _mm256_sub_ps(fy, w11);
+        let w00 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), fx), fy), w11);
+        let index = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
+        Bilinear8 { index, weights: [w00, w10, w01, w11] }
+    }
+
+    /// Channel `c` (0: intensity, 1, 2: the gradient) at the eight positions: the definition's
+    /// products and sums, in its order, (w00·a + w10·b) + w01·c, + w11·d.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, `self` must come from `target` and `c` be 0, 1 or 2.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn channel(&self, target: &ImageLevel, c: isize) -> std::arch::x86_64::__m256 {
+        use std::arch::x86_64::*;
+        let [w00, w10, w01, w11] = self.weights;
+        let (i, below) = (self.index, 3 * target.width as isize);
+        // SAFETY: each cell's top-left corner is at most (w − 2, h − 2), so its four pixels are
+        // inside the level, and their float indices fit an i32 (`supports`).
+        unsafe {
+            let p = (target.data.as_ptr() as *const f32).offset(c);
+            let a = _mm256_i32gather_ps::<4>(p, i);
+            let b = _mm256_i32gather_ps::<4>(p.offset(3), i);
+            let cc = _mm256_i32gather_ps::<4>(p.offset(below), i);
+            let d = _mm256_i32gather_ps::<4>(p.offset(below + 3), i);
+            let top = _mm256_add_ps(_mm256_mul_ps(w00, a), _mm256_mul_ps(w10, b));
+            _mm256_add_ps(_mm256_add_ps(top, _mm256_mul_ps(w01, cc)), _mm256_mul_ps(w11, d))
+        }
+    }
+}
+
 /// [`super::patch_moments`] in lanes. The caller checks [`supports`].
 ///
 /// # Safety
@@ -70,40 +137,10 @@ pub unsafe fn patch_moments<const JAC: bool>(pair: &PairProjection, target: &Ima
     if outside != 0 {
         return Err(ProjectionFailure::OutOfImage);
     }
-    // Bilinear cells as in `ImageLevel::clamped_cell`: x0 = trunc(u) clamped to [0, w − 2]
-    // (the coordinates of live lanes are inside, so the clamp changes nothing for them and
-    // keeps the others' reads inside the level), fractions (u − x0) rounded to f32.
-    let (w, hgt) = (target.width as i32, target.height as i32);
-    let cell = |c: __m256d, max: i32| -> (__m128i, __m128) {
-        // Clamped to [−1, 2³⁰] first, which leaves the clamped cell of every input unchanged
-        // and keeps the conversion in range.
-        let c0 = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(c, _mm256_set1_pd(-1.0)), _mm256_set1_pd(1073741824.0)));
-        let c0 = _mm_min_epi32(_mm_max_epi32(c0, _mm_setzero_si128()), _mm_set1_epi32(max));
-        (c0, _mm256_cvtpd_ps(_mm256_sub_pd(c, _mm256_cvtepi32_pd(c0))))
-    };
-    let ((x_lo, fx_lo), (x_hi, fx_hi)) = (cell(us[0], w - 2), cell(us[1], w - 2));
-    let ((y_lo, fy_lo), (y_hi, fy_hi)) = (cell(vs[0], hgt - 2), cell(vs[1], hgt - 2));
-    let (x0, y0) = (_mm256_set_m128i(x_hi, x_lo), _mm256_set_m128i(y_hi, y_lo));
-    let (fx, fy) = (_mm256_set_m128(fx_hi, fx_lo), _mm256_set_m128(fy_hi, fy_lo));
-    let one = _mm256_set1_ps(1.0);
-    let w11 = _mm256_mul_ps(fx, fy);
-    let w10 = _mm256_sub_ps(fx, w11);
-    let w01 = _mm256_sub_ps(fy, w11);
-    let w00 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(one, fx), fy), w11);
-    let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
-    let base = target.data.as_ptr() as *const f32;
-    // The definition's products and sums, in its order: (w00·a + w10·b) + w01·c, + w11·d.
-    // SAFETY: x0 ≤ w − 2 and y0 ≤ h − 2, so the cell's four pixels are inside the level, and
-    // their float indices fit an i32 (`supports`).
-    let channel = |c: isize| unsafe {
-        let p = base.offset(c);
-        let a = _mm256_i32gather_ps::<4>(p, i);
-        let b = _mm256_i32gather_ps::<4>(p.offset(3), i);
-        let cc = _mm256_i32gather_ps::<4>(p.offset(3 * w as isize), i);
-        let d = _mm256_i32gather_ps::<4>(p.offset(3 * w as isize + 3), i);
-        let top = _mm256_add_ps(_mm256_mul_ps(w00, a), _mm256_mul_ps(w10, b));
-        _mm256_add_ps(_mm256_add_ps(top, _mm256_mul_ps(w01, cc)), _mm256_mul_ps(w11, d))
-    };
+    // SAFETY: the CPU has AVX2 (this function's contract) and `supports` holds.
+    let sampler = unsafe { Bilinear8::new(target, us, vs) };
+    // SAFETY: as above.
+    let channel = |c: isize| unsafe { sampler.channel(target, c) };
     // Energy-only evaluations need no gradients.
     let intensity = channel(0);
     // A clipped sample of a live lane fails the patch, as in the definition.
@@ -242,33 +279,10 @@ pub unsafe fn patch_residual<const JAC: bool>(geometry: &PairGeometry, target: &
         return Err(ProjectionFailure::OutOfImage);
     }
     // The bilinear samples of all three channels, as `patch_moments` above takes them.
-    let (w, hgt) = (target.width as i32, target.height as i32);
-    let cell = |c: __m256d, max: i32| -> (__m128i, __m128) {
-        let c0 = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(c, _mm256_set1_pd(-1.0)), _mm256_set1_pd(1073741824.0)));
-        let c0 = _mm_min_epi32(_mm_max_epi32(c0, _mm_setzero_si128()), _mm_set1_epi32(max));
-        (c0, _mm256_cvtpd_ps(_mm256_sub_pd(c, _mm256_cvtepi32_pd(c0))))
-    };
-    let ((x_lo, fx_lo), (x_hi, fx_hi)) = (cell(proj[0][0], w - 2), cell(proj[1][0], w - 2));
-    let ((y_lo, fy_lo), (y_hi, fy_hi)) = (cell(proj[0][1], hgt - 2), cell(proj[1][1], hgt - 2));
-    let (x0, y0) = (_mm256_set_m128i(x_hi, x_lo), _mm256_set_m128i(y_hi, y_lo));
-    let (wx, wy) = (_mm256_set_m128(fx_hi, fx_lo), _mm256_set_m128(fy_hi, fy_lo));
-    let w11 = _mm256_mul_ps(wx, wy);
-    let w10 = _mm256_sub_ps(wx, w11);
-    let w01 = _mm256_sub_ps(wy, w11);
-    let w00 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), wx), wy), w11);
-    let i = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w)), x0), _mm256_set1_epi32(3));
-    let base = target.data.as_ptr() as *const f32;
-    // SAFETY: x0 ≤ w − 2 and y0 ≤ h − 2, so the cell's four pixels are inside the level, and
-    // their float indices fit an i32 (`supports`).
-    let channel = |c: isize| unsafe {
-        let p = base.offset(c);
-        let a = _mm256_i32gather_ps::<4>(p, i);
-        let b = _mm256_i32gather_ps::<4>(p.offset(3), i);
-        let cc = _mm256_i32gather_ps::<4>(p.offset(3 * w as isize), i);
-        let d = _mm256_i32gather_ps::<4>(p.offset(3 * w as isize + 3), i);
-        let top = _mm256_add_ps(_mm256_mul_ps(w00, a), _mm256_mul_ps(w10, b));
-        _mm256_add_ps(_mm256_add_ps(top, _mm256_mul_ps(w01, cc)), _mm256_mul_ps(w11, d))
-    };
+    // SAFETY: the CPU has AVX2 (this function's contract) and `supports` holds.
+    let sampler = unsafe { Bilinear8::new(target, [proj[0][0], proj[1][0]], [proj[0][1], proj[1][1]]) };
+    // SAFETY: as above.
+    let channel = |c: isize| unsafe { sampler.channel(target, c) };
     let (intensity, gx, gy) = (channel(0), channel(1), channel(2));
     let (scale, host_b, target_b) = (set(transfer.scale), set(transfer.host_b), set(transfer.target_b));
     let (tx, ty, tz, rho_h, zero) = (set(t.x), set(t.y), set(t.z), set(idepth), _mm256_setzero_pd());
