@@ -125,21 +125,7 @@ impl ImageLevel {
         assert_eq!(intensity.len(), width * height, "intensities do not match the level size");
         let mut data: Vec<[f32; 3]> = pool.and_then(|p| p.take(width * height)).unwrap_or_else(|| vec![[0.0; 3]; width * height]);
         // Every value is written below (a recycled buffer holds an older frame's).
-        let fill_row = |(y, out): (usize, &mut [[f32; 3]])| {
-            let row = &intensity[y * width..(y + 1) * width];
-            for (o, &i) in out.iter_mut().zip(row) {
-                *o = [i, 0.0, 0.0];
-            }
-            if width < 3 || height < 3 || y == 0 || y + 1 == height {
-                return;
-            }
-            let above = &intensity[(y - 1) * width + 1..y * width - 1];
-            let below = &intensity[(y + 1) * width + 1..(y + 2) * width - 1];
-            for ((((o, left), right), a), b) in out[1..width - 1].iter_mut().zip(&row[..width - 2]).zip(&row[2..]).zip(above).zip(below) {
-                o[1] = 0.5 * (right - left);
-                o[2] = 0.5 * (b - a);
-            }
-        };
+        let fill_row = |(y, out): (usize, &mut [[f32; 3]])| crate::wide!(level_row(intensity, width, height, y, out));
         // Rows in parallel for full-size levels (every frame pays for level 0; small levels are
         // not worth a task), and only on a worker of the caller's pool: with concurrent mapping
         // the tracking thread is outside it and the other core is the mapper's.
@@ -421,6 +407,28 @@ fn block_means(intensity: &[f32], width: usize, height: usize) -> Vec<f32> {
     }
     out
 }
+
+/// Row `y` of a level: `[I, ∂I/∂x, ∂I/∂y]`, central differences, zero gradients on the border;
+/// each pixel written once. Compiled for AVX2 where the CPU has it (`wide!`: the same
+/// operations, bit for bit).
+#[inline(always)]
+fn level_row(intensity: &[f32], width: usize, height: usize, y: usize, out: &mut [[f32; 3]]) {
+    let row = &intensity[y * width..(y + 1) * width];
+    if width < 3 || height < 3 || y == 0 || y + 1 == height {
+        for (o, &i) in out.iter_mut().zip(row) {
+            *o = [i, 0.0, 0.0];
+        }
+        return;
+    }
+    let above = &intensity[(y - 1) * width + 1..y * width - 1];
+    let below = &intensity[(y + 1) * width + 1..(y + 2) * width - 1];
+    out[0] = [row[0], 0.0, 0.0];
+    out[width - 1] = [row[width - 1], 0.0, 0.0];
+    for (((((o, &i), left), right), a), b) in out[1..width - 1].iter_mut().zip(&row[1..width - 1]).zip(&row[..width - 2]).zip(&row[2..]).zip(above).zip(below) {
+        *o = [i, 0.5 * (right - left), 0.5 * (b - a)];
+    }
+}
+
 
 /// An image pyramid: level 0 is full resolution, each next level half the size.
 #[derive(Debug, Clone)]
