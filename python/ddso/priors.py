@@ -424,6 +424,9 @@ class TrajNetPrior:
         mapping), so a second thread takes a core that would idle; the threads sleep instead of
         spinning when the model is done, leaving the cores to the tracker.
 
+    Loading checks the model's contract and runs it once on a blank frame pair, so that a model
+    that cannot run raises :class:`~ddso.errors.ModelError` here rather than on a frame.
+
     ONNX contract (what ``training/export.py`` writes, checked here on load): one input
     ``frames``, float32 ``(1, 2, H, W)``: channel 0 the previous frame I_{t−1}, channel 1 the
     current frame I_t, both gray, already warped to the canonical camera, in 0..255 units (the

@@ -1222,6 +1222,25 @@ mod tests {
     use crate::testing::render_corridor;
     use nalgebra::Vector3;
 
+    /// A kept frame's pyramid, built again from its level-0 intensities, is the frame's own
+    /// pyramid bit for bit, clipping level included, with or without the level pool.
+    #[test]
+    fn a_kept_frame_gives_back_its_pyramid_bit_for_bit() {
+        let cam = PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap();
+        let (img, _) = render_corridor(&cam, &Se3::new(So3::exp(&Vector3::new(0.01, 0.02, 0.0)), Vector3::new(0.1, 0.0, 0.3)), 1.1);
+        let pool = LevelPool::new();
+        let own = Pyramid::new_in(&img, 5, &pool).with_clipping(200.0);
+        let kept = KeptFrame::new(7, &own, 1.5);
+        assert_eq!((kept.index, kept.exposure), (7, 1.5));
+        for again in [kept.pyramid(5, None), kept.pyramid(5, Some(&pool))] {
+            assert_eq!(again.len(), own.len());
+            for (a, b) in again.levels.iter().zip(&own.levels) {
+                assert_eq!((a.width, a.height, a.clipping.to_bits()), (b.width, b.height, b.clipping.to_bits()));
+                assert!(a.data.iter().flatten().zip(b.data.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
+            }
+        }
+    }
+
     #[test]
     fn initializes_on_forward_motion_and_recovers_relative_depths() {
         let cam = PinholeCamera::new(300.0, 300.0, 207.5, 159.5, 416, 320).unwrap();
