@@ -156,8 +156,6 @@ enum Phase {
     Tracking,
 }
 
-/// A frame kept from before its segment's map, to be tracked against the map once it exists.
-
 /// Monocular direct sparse odometry.
 pub struct Odometry {
     settings: Settings,
