@@ -377,6 +377,12 @@ mod tests {
     use crate::residual::AffineBrightness;
     use crate::testing::TestRng;
 
+    /// A `w × h` level of smooth texture with noise: every pattern has gradients.
+    fn textured_level(w: usize, h: usize, rng: &mut TestRng) -> ImageLevel {
+        let intensity: Vec<f32> = (0..w * h).map(|i| (40.0 * ((i % w) as f64 * 0.31).sin() * ((i / w) as f64 * 0.17).cos() + 120.0 + rng.range(-25.0, 25.0)) as f32).collect();
+        ImageLevel::from_intensities(w, h, &intensity)
+    }
+
     /// Bit-identical to the definition (the `PatchMoments` compared with `==` field by field)
     /// over poses that keep the patches inside, push some out of the image and put some behind
     /// the target, for the 8-pixel and the 1-pixel pattern, with and without Jacobian terms, and
@@ -388,8 +394,7 @@ mod tests {
         }
         let (w, h) = (97usize, 61usize);
         let mut rng = TestRng::new(7);
-        let intensity: Vec<f32> = (0..w * h).map(|i| (40.0 * ((i % w) as f64 * 0.31).sin() * ((i / w) as f64 * 0.17).cos() + 120.0 + rng.range(-25.0, 25.0)) as f32).collect();
-        let level = ImageLevel::from_intensities(w, h, &intensity);
+        let level = textured_level(w, h, &mut rng);
         assert!(supports(&level));
         let mut clipped_level = level.clone();
         clipped_level.clipping = 150.0;
@@ -424,11 +429,12 @@ mod tests {
         }
         assert!(compared > 1000 && failures > 100 && clipped > 30, "{compared} evaluated, {failures} failed ({clipped} clipped)");
     }
+
     /// Every field of every pixel's residual and Jacobians the same bits as the definition's
     /// (`evaluate_patch_fej` at its own geometry, no intrinsics, with and without Jacobians),
-    /// over poses that keep patches
-    /// inside, push some out of the image or behind the target, with margins 0-4 and the
-    /// 8-pixel and 1-pixel patterns; the failures are the definition's failures.
+    /// over poses that keep patches inside, push some out of the image or behind the target,
+    /// with margins 0-4 and the 8-pixel and 1-pixel patterns; the failures are the definition's
+    /// failures.
     #[test]
     fn patch_residual_lanes_give_the_definition_bit_for_bit() {
         if !crate::cpu::has_avx2_fma() {
@@ -436,8 +442,7 @@ mod tests {
         }
         let (w, h) = (97usize, 61usize);
         let mut rng = TestRng::new(11);
-        let intensity: Vec<f32> = (0..w * h).map(|i| (40.0 * ((i % w) as f64 * 0.31).sin() * ((i / w) as f64 * 0.17).cos() + 120.0 + rng.range(-25.0, 25.0)) as f32).collect();
-        let level = ImageLevel::from_intensities(w, h, &intensity);
+        let level = textured_level(w, h, &mut rng);
         let cam = PinholeCamera::new(80.0, 81.0, 48.0, 30.0, w, h).unwrap();
         let cost = RobustCost::default();
         let bits = |r: &PatchResidual| -> Vec<u64> {
