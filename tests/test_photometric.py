@@ -1,5 +1,6 @@
 """Photometric calibration: DSO's pcalib.txt / vignette.png are read, cropped like the images
-and undone by the tracker; bad files are clear errors. Seeds 250-254."""
+and undone by the tracker; bad files are clear errors; a vignette is estimated online where none is
+given. Seeds 250-254, 257-259."""
 
 from __future__ import annotations
 
@@ -107,3 +108,30 @@ def test_the_dark_frame_gain_is_held_and_validated() -> None:
     for name, value in (("dark_frame_threshold", -1.0), ("dark_frame_target", 300.0), ("dark_frame_max_gain", 0.5)):
         with pytest.raises(ddso.InvalidInput, match=name):
             ddso.Tracker(ddso.Camera(300, 300, 160, 120, 320, 240), settings={name: value})
+
+
+def _track(seq, **settings):
+    tracker = ddso.Tracker(seq.camera, settings=settings)
+    for k in range(len(seq)):
+        tracker.track(seq.images[k], seq.timestamps[k])
+    return tracker, evaluate(tracker.trajectory(), seq.groundtruth, align="sim3")["ape"]["rmse"]
+
+
+@pytest.mark.parametrize("vignetting", [0.2, 0.0])
+def test_the_vignette_estimated_online_is_the_camera_s_and_none_where_there_is_none(vignetting) -> None:
+    # A room circled by a camera whose lens darkens the corners to 1 - vignetting (the raw
+    # images, as most cameras give them: the map's scale bends with the vignette).
+    seq = rendered("room", 180, 259, orbit=True, width=320, height=240, speed=0.6, vignetting=vignetting)
+    plain, error_plain = _track(seq, online_vignetting=False)
+    online, error_online = _track(seq)
+    assert plain.stats()["online_vignetting_at_corner"] is None
+    corner = online.stats()["online_vignetting_at_corner"]
+    assert online.lost_events == 0
+    if vignetting > 0:
+        # Found, close to the lens's 0.8 at the corners, and the trajectory is better for it.
+        assert corner is not None and 0.75 <= corner <= 0.93, corner
+        assert error_online < 0.8 * error_plain, (error_online, error_plain)
+    else:
+        # Nothing to find: the held-out check refuses it and the run is the plain one.
+        assert corner is None
+        np.testing.assert_array_equal(online.trajectory().poses, plain.trajectory().poses)

@@ -339,6 +339,10 @@ class Settings:
     """The refinement offers each point the keyframes within this many of its host as new observations (0: off)."""
     refinement_vignetting: bool
     """Without a calibrated vignette, the refinement first estimates a radial one from the map and divides it out."""
+    online_vignetting: bool
+    """Without a calibrated vignette, estimate a radial one online from the points that leave the window (the refinement's estimator) and divide it out of every later frame once it is accepted (a darkening to 0.97 or less at the corners); a given calibration is kept."""
+    online_vignetting_keyframes: int
+    """Keyframes whose points must be in before the online vignetting estimate (tried again at 2× and 4× while refused)."""
     threads: int
     """Worker threads for residual and Hessian accumulation (0 = one per core)."""
     concurrent_mapping: bool
@@ -508,7 +512,8 @@ class Odometry:
     def stats(self) -> dict[str, Any]:
         """Counters and cumulative seconds per stage; ``mapping_seconds`` and
         ``mapping_wait_seconds``: the mapping thread's working time and the time the tracking side
-        waited for it (concurrent mapping)."""
+        waited for it (concurrent mapping); ``online_vignetting_at_corner``: the vignetting estimated
+        online and divided out of the frames since (its value at the corners), or None."""
 
 class Refinement:
     """A photometric bundle adjustment over every keyframe of a run and its map's points, made

@@ -416,27 +416,7 @@ impl GlobalRefinement {
             let index = |id: usize| lookup.get(id).copied().flatten();
             for p in &w.points {
                 point += 1;
-                let Some(hi) = index(p.host) else { continue };
-                let patch = &p.patch;
-                let offsets = &patch.offsets[..patch.len];
-                let host_intensity = patch.intensity[..patch.len].iter().sum::<f64>() / patch.len as f64;
-                let in_world = w.keyframes[hi].pose.inverse().transform(&camera.back_project(patch.u, patch.v, 1.0 / p.idepth));
-                for r in p.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
-                    let Some(ti) = index(r.target) else { continue };
-                    let target = &w.keyframes[ti];
-                    let Some(x) = camera.project(&target.pose.transform(&in_world)) else { continue };
-                    let level = target.pyramid.level(0);
-                    let Some(target_sum) = offsets.iter().map(|o| level.sample_intensity(x.x + o[0], x.y + o[1])).sum::<Option<f64>>() else { continue };
-                    pairs.push(BrightnessPair {
-                        host: offset + hi,
-                        target: offset + ti,
-                        host_pixel: [patch.u, patch.v],
-                        target_pixel: [x.x, x.y],
-                        host_intensity,
-                        target_intensity: target_sum / offsets.len() as f64,
-                        point,
-                    });
-                }
+                w.brightness_pairs(camera, p, |id| index(id).map(|i| offset + i), point, &mut pairs);
             }
             offset += w.keyframes.len();
         }

@@ -430,6 +430,17 @@ define_settings! {
     /// images when it predicts held-out points clearly better (see
     /// `photometric::vignetting`). The online tracking is not affected.
     refinement_vignetting: bool = true,
+    /// Without a calibrated vignette, estimate a radial one online, with the refinement's
+    /// estimator (`photometric::vignetting`: how the brightness of points changes between the
+    /// keyframes that observe them), from the points that leave the window, once points of
+    /// `online_vignetting_keyframes` keyframes are in (and again at twice and four times as many
+    /// while it is refused); when it is accepted (a darkening to 0.97 or less at the corners) it
+    /// is divided out of every later frame. A calibration given by the caller is kept. Over five
+    /// starts of `ddso bench`'s sequences it changed no mean APE by more than 1 % for the worse
+    /// (README, "No photometric calibration?").
+    online_vignetting: bool = true,
+    /// See `online_vignetting`.
+    online_vignetting_keyframes: usize = 20,
 
     // --- parallelism / determinism ---
     /// Worker threads for residual and Hessian accumulation (0 = one per core).

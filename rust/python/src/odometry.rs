@@ -350,7 +350,7 @@ impl PyOdometry {
     /// Counters and per-stage timings (seconds, cumulative).
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         boundary(|| {
-            let (t, (mapping, waited), frames, keyframes, init, lost, active, candidates, map) = self.with(py, |o| {
+            let (t, (mapping, waited), frames, keyframes, init, lost, active, candidates, map, vignetting) = self.with(py, |o| {
                 Ok((
                     o.timings(),
                     (o.mapping_seconds(), o.mapping_wait_seconds()),
@@ -361,6 +361,7 @@ impl PyOdometry {
                     o.active_point_count(),
                     o.candidate_count(),
                     o.map_point_count(),
+                    o.online_vignetting().map(|v| v.at_corner()),
                 ))
             })?;
             let d = PyDict::new(py);
@@ -373,6 +374,7 @@ impl PyOdometry {
             d.set_item("map_points", map)?;
             d.set_item("mapping_seconds", mapping)?;
             d.set_item("mapping_wait_seconds", waited)?;
+            d.set_item("online_vignetting_at_corner", vignetting)?;
             let s = PyDict::new(py);
             s.set_item("pyramid", t.pyramid)?;
             s.set_item("initialization", t.initialization)?;

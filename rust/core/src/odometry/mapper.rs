@@ -15,6 +15,7 @@ use crate::camera::PinholeCamera;
 use crate::geometry::{Se3, Sim3};
 use crate::image::Pyramid;
 use crate::map::{MapPoint, PointMap};
+use crate::photometric::vignetting::{OnlineVignetting, RadialVignetting};
 use crate::points::{optimize_candidate, ActivationTarget, ImmaturePoint, TraceProjection, TraceSettings};
 use crate::residual::{AffineBrightness, BrightnessTransfer, PairGeometry, PairProjection, RobustCost};
 use crate::select::{PixelSelector, SelectionSettings};
@@ -64,6 +65,9 @@ pub(crate) struct ReferenceUpdate {
     /// Active points and keyframes in the window after the keyframe.
     pub active_points: usize,
     pub keyframes_in_window: usize,
+    /// A vignetting estimated online with this keyframe (`Settings::online_vignetting`): to be
+    /// divided out of every later frame.
+    pub vignetting: Option<RadialVignetting>,
 }
 
 /// The result of making a keyframe.
@@ -108,6 +112,10 @@ pub(crate) struct Mapper {
     /// concurrent mapper that takes keyframe requests queued against an older keyframe
     /// (`Settings::mapping_wait_score`), to align them on the newest and ask them again.
     pub(super) newest_tracker: Option<(usize, FrameTracker)>,
+    /// The online vignetting estimate's samples (with `Settings::online_vignetting`), and an
+    /// accepted estimate not yet handed to the tracking side.
+    online_vignetting: Option<OnlineVignetting>,
+    vignetting_found: Option<RadialVignetting>,
     /// Fault injection for the tests: the next tracking-reference build fails.
     #[cfg(test)]
     pub fail_next_reference: bool,
@@ -136,6 +144,8 @@ impl Mapper {
             kept_keyframes: Vec::new(),
             newest_tracker: None,
             store,
+            online_vignetting: settings.online_vignetting.then(|| OnlineVignetting::new(settings.online_vignetting_keyframes)),
+            vignetting_found: None,
             #[cfg(test)]
             fail_next_reference: false,
         }
@@ -509,6 +519,9 @@ impl Mapper {
             || rayon::join(|| timed(&mut || reference = reference_input.build()), || timed(&mut || fresh = candidate_input.as_ref().map(|c| c.select()))),
         );
         self.timings.marginalization += marginalization_s - (inline_loops(self) - loops_before) + reference_s;
+        if let Some(found) = self.online_vignetting.as_mut().and_then(|v| v.try_estimate(&self.camera)) {
+            self.vignetting_found = Some(found.vignetting);
+        }
         let t5 = Instant::now();
         let Some(reference) = reference else {
             self.timings.keyframe_other += candidates_s;
@@ -532,6 +545,7 @@ impl Mapper {
             young: self.segment_keyframes <= 4,
             active_points: self.window.points.len(),
             keyframes_in_window: self.window.keyframes.len(),
+            vignetting: self.vignetting_found.take(),
         })
     }
 
@@ -655,6 +669,7 @@ impl Mapper {
             .map(|(i, _)| i)
             .collect();
         let options = self.window_options();
+        self.sample_vignetting(&marg);
         let gone = marginalize_points(&mut self.window, &marg, &options);
         if self.loops.is_some() {
             for p in &gone {
@@ -677,6 +692,23 @@ impl Mapper {
         }
     }
 
+    /// Brightness pairs of the window points `indices` (about to be marginalized) for the
+    /// online vignetting estimate.
+    fn sample_vignetting(&mut self, indices: &[usize]) {
+        let Some(online) = self.online_vignetting.as_mut().filter(|v| v.gathering()) else { return };
+        for kf in &self.window.keyframes {
+            online.slot(kf.id);
+        }
+        let mut pairs = std::mem::take(online.pairs_mut());
+        for &i in indices {
+            let p = &self.window.points[i];
+            let point = online.next_point(p.host);
+            let slots = online.slots();
+            self.window.brightness_pairs(&self.camera, p, |id| slots.get(&id).copied(), point, &mut pairs);
+        }
+        *online.pairs_mut() = pairs;
+    }
+
     fn marginalize_keyframe(&mut self, id: usize) {
         let options = self.window_options();
         let host_pose = {
@@ -697,6 +729,15 @@ impl Mapper {
         });
         if let Some(kept) = self.window.keyframe(id).and_then(|kf| self.kept(kf)) {
             self.kept_keyframes.push(kept);
+        }
+        if self.online_vignetting.is_some() {
+            // The keyframe's points that `marginalize_keyframe` folds into the prior.
+            let min_h = self.settings.map_min_idepth_hessian;
+            let own: Vec<usize> = (0..self.window.points.len()).filter(|&i| {
+                let p = &self.window.points[i];
+                p.host == id && p.idepth_hessian >= min_h && p.inliers() > 0
+            }).collect();
+            self.sample_vignetting(&own);
         }
         let out = marginalize_keyframe(&mut self.window, id, &options, self.settings.map_min_idepth_hessian);
         if self.settings.keep_map {

@@ -30,6 +30,7 @@ use crate::image::{Image, LevelPool, Pyramid};
 use crate::init::{InitFrame, InitStatus, Initializer, KeptFrame};
 use crate::map::MapPoint;
 use crate::motion::MotionHistory;
+use crate::photometric::vignetting::RadialVignetting;
 use crate::photometric::{gain, PhotometricCalibration};
 use crate::prior::PriorScale;
 use crate::refine::{FrameLink, GlobalRefinement, Reassociation, RefinementKeyframe};
@@ -208,6 +209,9 @@ pub struct Odometry {
     timings: StageTimings,
     cost: RobustCost,
     photometric: Option<PhotometricCalibration>,
+    /// The vignetting estimated online (`Settings::online_vignetting`), once accepted: the
+    /// `photometric` calibration divides it out of every later frame.
+    online_vignetting: Option<RadialVignetting>,
     /// Rotation-only poses of the frames before the segment's map has matured (`None` from
     /// then on, or when a frame broke the chain; see `pose_by_rotation`).
     rotation_chain: Option<RotationChain>,
@@ -316,6 +320,7 @@ impl Odometry {
             reinit_pending: false,
             timings: StageTimings::default(),
             photometric: None,
+            online_vignetting: None,
             rotation_chain: None,
         })
     }
@@ -397,7 +402,8 @@ impl Odometry {
     /// Forget everything: the next frame starts a new initialization (segment numbering and
     /// statistics restart too). The worker pool and the photometric calibration are kept.
     pub fn reset(&mut self) -> Result<()> {
-        let photometric = self.photometric.take();
+        // The caller's calibration stays; one estimated online goes with the run.
+        let photometric = if self.online_vignetting.is_some() { None } else { self.photometric.take() };
         *self = Self::with_pool(self.camera, self.settings.clone(), self.pool.clone())?;
         self.photometric = photometric;
         Ok(())
@@ -1194,6 +1200,34 @@ impl Odometry {
         self.map_young = update.young;
         self.window_size = (update.active_points, update.keyframes_in_window);
         self.tracker = Some(FrameTracker::new(&self.settings, update.reference).with_parallel(!self.mapping.is_concurrent()));
+        if let Some(v) = update.vignetting {
+            self.use_online_vignetting(v);
+        }
+    }
+
+    /// Divide a vignetting estimated online out of every later frame (the window's keyframes
+    /// keep theirs: they leave within a window's length, as after an exposure change). A
+    /// calibration given by the caller stays.
+    fn use_online_vignetting(&mut self, v: RadialVignetting) {
+        if self.photometric.is_some() {
+            return;
+        }
+        let (w, h) = (self.camera.width, self.camera.height);
+        let identity: Vec<f64> = (0..256).map(|k| k as f64).collect();
+        let Ok(image) = Image::new(w, h, v.image(w, h)) else { return };
+        if let Ok(calibration) = PhotometricCalibration::new(&identity, Some(image)) {
+            if crate::diagnostics::enabled() {
+                eprintln!("online vignetting accepted: {:.3} at the corners", v.at_corner());
+            }
+            self.photometric = Some(calibration);
+            self.online_vignetting = Some(v);
+        }
+    }
+
+    /// The vignetting estimated online and divided out of the frames since (see
+    /// `Settings::online_vignetting`), if any.
+    pub fn online_vignetting(&self) -> Option<&RadialVignetting> {
+        self.online_vignetting.as_ref()
     }
 
     /// Tracking failed (or the map broke down) at frame `index`: report it, keep every earlier

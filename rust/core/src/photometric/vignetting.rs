@@ -234,6 +234,83 @@ fn fit(equations: &[Equation], use_it: impl Fn(&Equation) -> bool, keyframes: us
     Some(current)
 }
 
+/// The online estimate (`Settings::online_vignetting`): brightness pairs gathered from the
+/// points that leave the sliding window, the keyframes they were seen in numbered as they come,
+/// and an attempt each time the keyframes whose points are in reach `first × 2^k` (k < 3).
+#[derive(Debug, Clone, Default)]
+pub struct OnlineVignetting {
+    pairs: Vec<BrightnessPair>,
+    slots: std::collections::HashMap<usize, usize>,
+    hosts: std::collections::HashSet<usize>,
+    points: usize,
+    first: usize,
+    attempts: u32,
+    /// Accepted, or refused three times: nothing more is gathered.
+    settled: bool,
+}
+
+impl OnlineVignetting {
+    /// Pairs kept at most (about 80 bytes each): a few hundred keyframes' worth of points.
+    const MAX_PAIRS: usize = 400_000;
+    const ATTEMPTS: u32 = 3;
+    /// Darkest corner value worth dividing out (3 % and more).
+    const MAX_CORNER: f64 = 0.97;
+
+    pub fn new(first_attempt_keyframes: usize) -> Self {
+        OnlineVignetting { first: first_attempt_keyframes.max(2), ..Self::default() }
+    }
+
+    /// Whether points are still wanted.
+    pub fn gathering(&self) -> bool {
+        !self.settled && self.pairs.len() < Self::MAX_PAIRS
+    }
+
+    /// The estimator's number of keyframe `id` (numbered as they come).
+    pub fn slot(&mut self, id: usize) -> usize {
+        let next = self.slots.len();
+        *self.slots.entry(id).or_insert(next)
+    }
+
+    /// The slots known so far, for [`Self::add`]'s lookups.
+    pub fn slots(&self) -> &std::collections::HashMap<usize, usize> {
+        &self.slots
+    }
+
+    /// A new point's number (its pairs share it).
+    pub fn next_point(&mut self, host: usize) -> usize {
+        self.hosts.insert(host);
+        self.points += 1;
+        self.points
+    }
+
+    pub fn pairs_mut(&mut self) -> &mut Vec<BrightnessPair> {
+        &mut self.pairs
+    }
+
+    /// Try the estimate when enough keyframes' points are in: `Some` once it is accepted
+    /// (after which nothing more is gathered and `None` follows).
+    pub fn try_estimate(&mut self, camera: &PinholeCamera) -> Option<VignettingEstimate> {
+        if self.settled || self.hosts.len() < self.first << self.attempts {
+            return None;
+        }
+        self.attempts += 1;
+        // Switching the frames' intensities mid-run costs a window's worth of keyframes seen
+        // both ways: worth it for a clear darkening only.
+        let result = estimate(camera, &self.pairs, self.slots.len()).and_then(|e| {
+            let corner = e.vignetting.at_corner();
+            if corner <= Self::MAX_CORNER { Ok(e) } else { Err(NoVignetting::Implausible(corner)) }
+        });
+        if crate::diagnostics::enabled() {
+            eprintln!("online vignetting from {} pairs over {} keyframes: {result:?}", self.pairs.len(), self.slots.len());
+        }
+        if result.is_ok() || self.attempts >= Self::ATTEMPTS {
+            self.settled = true;
+            self.pairs = Vec::new();
+        }
+        result.ok()
+    }
+}
+
 /// Estimate a radial vignetting from brightness pairs over `keyframes` keyframes (see the
 /// module doc for the model and the held-out check).
 pub fn estimate(camera: &PinholeCamera, pairs: &[BrightnessPair], keyframes: usize) -> std::result::Result<VignettingEstimate, NoVignetting> {

@@ -27,6 +27,7 @@ use nalgebra::SMatrix;
 use crate::camera::PinholeCamera;
 use crate::geometry::Se3;
 use crate::image::Pyramid;
+use crate::photometric::vignetting::BrightnessPair;
 use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, PairGeometry, PairProjection, RobustCost};
 
 pub use marginalize::MarginalizationPrior;
@@ -271,6 +272,36 @@ impl Window {
             }
         }
         PairTable { index, states }
+    }
+}
+
+impl Window {
+    /// A point's mean pattern brightness in its host and in each keyframe where it is an inlier,
+    /// at the current geometry: the vignetting estimator's equations
+    /// (`photometric::vignetting::estimate`). `slot` numbers the keyframes for the estimator
+    /// (`None`: not counted); `point` tells the point's pairs from others'.
+    pub fn brightness_pairs(&self, camera: &PinholeCamera, p: &WindowPoint, slot: impl Fn(usize) -> Option<usize>, point: usize, out: &mut Vec<BrightnessPair>) {
+        let (Some(hi), Some(host)) = (self.index_of(p.host), slot(p.host)) else { return };
+        let patch = &p.patch;
+        let offsets = &patch.offsets[..patch.len];
+        let host_intensity = patch.intensity[..patch.len].iter().sum::<f64>() / patch.len as f64;
+        let in_world = self.keyframes[hi].pose.inverse().transform(&camera.back_project(patch.u, patch.v, 1.0 / p.idepth));
+        for r in p.residuals.iter().filter(|r| r.state == ResidualState::Inlier) {
+            let (Some(ti), Some(target)) = (self.index_of(r.target), slot(r.target)) else { continue };
+            let kf = &self.keyframes[ti];
+            let Some(x) = camera.project(&kf.pose.transform(&in_world)) else { continue };
+            let level = kf.pyramid.level(0);
+            let Some(target_sum) = offsets.iter().map(|o| level.sample_intensity(x.x + o[0], x.y + o[1])).sum::<Option<f64>>() else { continue };
+            out.push(BrightnessPair {
+                host,
+                target,
+                host_pixel: [patch.u, patch.v],
+                target_pixel: [x.x, x.y],
+                host_intensity,
+                target_intensity: target_sum / offsets.len() as f64,
+                point,
+            });
+        }
     }
 }
 
