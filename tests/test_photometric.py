@@ -122,11 +122,14 @@ def test_the_vignette_estimated_online_is_the_camera_s_and_none_where_there_is_n
     # A room circled by a camera whose lens darkens the corners to 1 - vignetting (the raw
     # images, as most cameras give them: the map's scale bends with the vignette).
     seq = rendered("room", 180, 259, orbit=True, width=320, height=240, speed=0.6, vignetting=vignetting)
-    plain, error_plain = _track(seq, online_vignetting=False)
-    online, error_online = _track(seq)
+    plain, error_plain = _track(seq)
+    online, error_online = _track(seq, online_vignetting=True)
     assert plain.stats()["online_vignetting_at_corner"] is None
     corner = online.stats()["online_vignetting_at_corner"]
     assert online.lost_events == 0
+    # With the refinement's images kept, the refinement estimates it instead.
+    kept, _ = _track(seq, online_vignetting=True, keep_keyframe_images=True)
+    assert kept.stats()["online_vignetting_at_corner"] is None
     if vignetting > 0:
         # Found, close to the lens's 0.8 at the corners, and the trajectory is better for it.
         assert corner is not None and 0.75 <= corner <= 0.93, corner

@@ -340,7 +340,7 @@ class Settings:
     refinement_vignetting: bool
     """Without a calibrated vignette, the refinement first estimates a radial one from the map and divides it out."""
     online_vignetting: bool
-    """Without a calibrated vignette, estimate a radial one online from the points that leave the window (the refinement's estimator) and divide it out of every later frame once it is accepted (a darkening to 0.97 or less at the corners); a given calibration is kept."""
+    """Without a calibrated vignette, estimate a radial one online from the points that leave the window (the refinement's estimator) and divide it out of every later frame once it is accepted (a darkening to 0.97 or less at the corners); a given calibration is kept, and with ``keep_keyframe_images`` (the refinement) none is estimated online. Off by default."""
     online_vignetting_keyframes: int
     """Keyframes whose points must be in before the online vignetting estimate (tried again at 2× and 4× while refused)."""
     threads: int
