@@ -271,7 +271,7 @@ impl OnlineVignetting {
         *self.slots.entry(id).or_insert(next)
     }
 
-    /// The slots known so far, for [`Self::add`]'s lookups.
+    /// The slots known so far (for `Window::brightness_pairs`' numbering).
     pub fn slots(&self) -> &std::collections::HashMap<usize, usize> {
         &self.slots
     }
