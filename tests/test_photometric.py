@@ -122,19 +122,27 @@ def test_the_vignette_estimated_online_is_the_camera_s_and_none_where_there_is_n
     # A room circled by a camera whose lens darkens the corners to 1 - vignetting (the raw
     # images, as most cameras give them: the map's scale bends with the vignette).
     seq = rendered("room", 180, 259, orbit=True, width=320, height=240, speed=0.6, vignetting=vignetting)
-    plain, error_plain = _track(seq)
-    online, error_online = _track(seq, online_vignetting=True)
+    plain, error_plain = _track(seq, online_vignetting=False)
+    online, error_online = _track(seq)  # on by default
     assert plain.stats()["online_vignetting_at_corner"] is None
     corner = online.stats()["online_vignetting_at_corner"]
     assert online.lost_events == 0
-    # With the refinement's images kept, the refinement estimates it instead.
-    kept, _ = _track(seq, online_vignetting=True, keep_keyframe_images=True)
-    assert kept.stats()["online_vignetting_at_corner"] is None
+    # Keeping the keyframes' images for the refinement changes nothing online; the refinement
+    # starts from the online estimate (keyframes kept before it get it divided out too) and
+    # refines it over the whole map.
+    kept, _ = _track(seq, keep_keyframe_images=True)
+    assert kept.stats()["online_vignetting_at_corner"] == corner
+    np.testing.assert_array_equal(kept.trajectory().poses, online.trajectory().poses)
+    refined = kept.refine(iterations=10)
+    assert refined.final_energy <= refined.initial_energy
+    error_refined = evaluate(refined.trajectory, seq.groundtruth, align="sim3")["ape"]["rmse"]
+    assert error_refined <= error_online * 1.02 + 1e-4, (error_refined, error_online)
     if vignetting > 0:
         # Found, close to the lens's 0.8 at the corners, and the trajectory is better for it.
         assert corner is not None and 0.75 <= corner <= 0.93, corner
         assert error_online < 0.8 * error_plain, (error_online, error_plain)
+        assert refined.vignetting_at_corner is not None and 0.75 <= refined.vignetting_at_corner <= 0.86, refined.vignetting_at_corner
     else:
         # Nothing to find: the held-out check refuses it and the run is the plain one.
-        assert corner is None
+        assert corner is None and (refined.vignetting_at_corner is None or refined.vignetting_at_corner > 0.97)
         np.testing.assert_array_equal(online.trajectory().poses, plain.trajectory().poses)

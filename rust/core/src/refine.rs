@@ -12,7 +12,9 @@
 //!
 //! Frames without a calibrated vignette first get one estimated from the map and divided out
 //! of the keyframes' images ([`GlobalRefinement::new`], [`crate::photometric::vignetting`]):
-//! over a whole run the uncorrected fall-off is a systematic error the window never sees.
+//! over a whole run the uncorrected fall-off is a systematic error the window never sees. A
+//! vignetting estimated online (divided out of the keyframes after some point of the run) is
+//! where that estimate starts, and every keyframe is brought under the same one first.
 //!
 //! Residual states are fixed once, at the start (an observation above its target's outlier
 //! threshold is left out), so the energy of every iteration is over the same residuals; a
@@ -26,7 +28,7 @@ use crate::error::{Error, Result};
 use crate::geometry::Se3;
 use crate::image::{ImageLevel, Pyramid};
 use crate::map::MapPoint;
-use crate::photometric::vignetting::{self, BrightnessPair, RadialVignetting, VignettingEstimate};
+use crate::photometric::vignetting::{self, BrightnessPair, RadialVignetting};
 use crate::residual::{AffineBrightness, HostPatch, RobustCost, PATTERN8};
 use crate::window::hessian::{photometric_energy, residual_energies};
 use crate::window::solve::{ReducedSolver, SolverChoice};
@@ -107,6 +109,16 @@ pub struct RefinementKeyframe {
     pub kept: KeptKeyframe,
     pub pose: Se3,
     pub depth_scale: f64,
+    /// The vignetting already divided out of the kept image (one estimated online), if any.
+    pub vignetting_removed: Option<RadialVignetting>,
+}
+
+/// The vignetting the refinement works under: `known` (one estimated online, or none) to start
+/// from, and whether to estimate what is left of the lens's (frames without a calibrated one).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RefinementVignetting {
+    pub known: Option<RadialVignetting>,
+    pub estimate: bool,
 }
 
 /// A frame of the trajectory: its keyframe and its pose relative to it (`T_kf⁻¹ T_frame`,
@@ -147,8 +159,9 @@ pub struct RefinementSummary {
     pub final_photometric_energy: f64,
     /// Segments whose photometric energy would have risen: left as they were.
     pub reverted_segments: usize,
-    /// The vignetting estimated from the map and divided out of the keyframes' images before
-    /// the refinement (its attenuation at the farthest corner), if one was found.
+    /// The vignetting estimated from the map (with one estimated online, their product) and
+    /// divided out of the keyframes' images before the refinement (its attenuation at the
+    /// farthest corner), if one was found.
     pub vignetting_at_corner: Option<f64>,
 }
 
@@ -197,7 +210,7 @@ pub struct GlobalRefinement {
     frames: RefinementFrames,
     iterations: usize,
     summary: Option<RefinementSummary>,
-    vignetting: Option<VignettingEstimate>,
+    vignetting: Option<RadialVignetting>,
 }
 
 impl GlobalRefinement {
@@ -205,7 +218,7 @@ impl GlobalRefinement {
     /// `points` (hosted in them). `options` are the window's; the refinement runs one
     /// iteration per [`step`](Self::step) and solves sparsely.
     ///
-    /// With `estimate_vignetting` (frames without a calibrated vignette), a radial vignetting
+    /// With `vignetting.estimate` (frames without a calibrated vignette), a radial vignetting
     /// is first estimated from the map and divided out of the keyframes' images (see
     /// [`crate::photometric::vignetting`]). The online geometry has partly absorbed the
     /// vignetting (the window moved points to where their brightness matched), so an estimate
@@ -214,6 +227,8 @@ impl GlobalRefinement {
     /// under the current vignetting for a few iterations, estimate what is left of it at the
     /// refined geometry, multiply it in; until what is left is negligible or not predictive.
     /// The returned problem starts from the online state again, under the final vignetting.
+    /// A `vignetting.known` one (estimated online) is the first round's: the rounds estimate
+    /// what it left, and keyframes kept before it was divided out get it divided out too.
     pub fn new(
         camera: PinholeCamera,
         options: &WindowOptions,
@@ -221,10 +236,10 @@ impl GlobalRefinement {
         points: Vec<RefinementPoint>,
         frames: RefinementFrames,
         reassociation: &Reassociation,
-        estimate_vignetting: bool,
+        vignetting: RefinementVignetting,
     ) -> Result<Self> {
-        let mut found: Option<VignettingEstimate> = None;
-        if estimate_vignetting {
+        let mut found = vignetting.known;
+        if vignetting.estimate {
             for round in 0..VIGNETTING_ROUNDS {
                 let mut trial = Self::build(found, camera, options, keyframes.clone(), points.clone(), Vec::new(), reassociation)?;
                 if round > 0 {
@@ -242,8 +257,8 @@ impl GlobalRefinement {
                 let Ok(left) = left else { break };
                 let small = left.vignetting.at_corner().ln().abs() < VIGNETTING_NEGLIGIBLE;
                 found = Some(match found {
-                    None => left,
-                    Some(f) => VignettingEstimate { vignetting: f.vignetting.times(&left.vignetting), ..left },
+                    None => left.vignetting,
+                    Some(f) => f.times(&left.vignetting),
                 });
                 if small {
                     break;
@@ -253,8 +268,9 @@ impl GlobalRefinement {
         Self::build(found, camera, options, keyframes, points, frames, reassociation)
     }
 
-    /// The problem with `vignetting` (if any) divided out of the keyframes' images.
-    fn build(vignetting: Option<VignettingEstimate>, camera: PinholeCamera, options: &WindowOptions, keyframes: Vec<RefinementKeyframe>, points: Vec<RefinementPoint>, frames: RefinementFrames, reassociation: &Reassociation) -> Result<Self> {
+    /// The problem with `vignetting` (if any) divided out of the keyframes' images (of a
+    /// keyframe's with one divided out already, what is left of it).
+    fn build(vignetting: Option<RadialVignetting>, camera: PinholeCamera, options: &WindowOptions, keyframes: Vec<RefinementKeyframe>, points: Vec<RefinementPoint>, frames: RefinementFrames, reassociation: &Reassociation) -> Result<Self> {
         let mut options = options.clone();
         options.iterations = 1;
         options.solver = SolverChoice::Sparse;
@@ -277,7 +293,12 @@ impl GlobalRefinement {
             kfs.sort_by_key(|k| k.kept.id);
             let mut window = Window::new(camera);
             for (n, k) in kfs.iter().enumerate() {
-                let level = k.kept.image.level(vignetting.as_ref().map(|v| &v.vignetting));
+                let to_remove = match (vignetting, k.vignetting_removed) {
+                    (v, None) => v,
+                    (Some(v), Some(removed)) => Some(v.times(&removed.inverse())),
+                    (None, Some(removed)) => Some(removed.inverse()),
+                };
+                let level = k.kept.image.level(to_remove.as_ref());
                 if level.width != camera.width || level.height != camera.height {
                     return Err(Error::input(format!("keyframe {}: image {}×{} does not match the camera", k.kept.id, level.width, level.height)));
                 }
@@ -430,7 +451,7 @@ impl GlobalRefinement {
 
     /// The vignetting estimated and divided out of the keyframes' images, if any.
     pub fn vignetting(&self) -> Option<&RadialVignetting> {
-        self.vignetting.as_ref().map(|v| &v.vignetting)
+        self.vignetting.as_ref()
     }
 
     /// Keyframes and points in the problem.
@@ -479,7 +500,7 @@ impl GlobalRefinement {
         let mut summary = RefinementSummary {
             iterations: self.iterations,
             segments: self.segments.len(),
-            vignetting_at_corner: self.vignetting.map(|v| v.vignetting.at_corner()),
+            vignetting_at_corner: self.vignetting.map(|v| v.at_corner()),
             ..RefinementSummary::default()
         };
         for seg in &mut self.segments {

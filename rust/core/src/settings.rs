@@ -435,12 +435,10 @@ define_settings! {
     /// keyframes that observe them), from the points that leave the window, once points of
     /// `online_vignetting_keyframes` keyframes are in (and again at twice and four times as many
     /// while it is refused); when it is accepted (a darkening to 0.97 or less at the corners) it
-    /// is divided out of every later frame. A calibration given by the caller is kept, and with
-    /// `keep_keyframe_images` (the offline refinement) no estimate is made online: the
-    /// refinement estimates the vignette over all keyframes, which it needs in one photometric
-    /// state. Off by default until the refinement takes keyframes from both sides of the switch
-    /// (README, "No photometric calibration?").
-    online_vignetting: bool = false,
+    /// is divided out of every later frame. A calibration given by the caller is kept. The
+    /// offline refinement starts its own estimate from this one, after dividing it out of the
+    /// keyframes kept from before it was found.
+    online_vignetting: bool = true,
     /// See `online_vignetting`.
     online_vignetting_keyframes: usize = 20,
 

@@ -144,7 +144,7 @@ impl Mapper {
             kept_keyframes: Vec::new(),
             newest_tracker: None,
             store,
-            online_vignetting: (settings.online_vignetting && !settings.keep_keyframe_images).then(|| OnlineVignetting::new(settings.online_vignetting_keyframes)),
+            online_vignetting: settings.online_vignetting.then(|| OnlineVignetting::new(settings.online_vignetting_keyframes)),
             vignetting_found: None,
             #[cfg(test)]
             fail_next_reference: false,

@@ -33,7 +33,7 @@ use crate::motion::MotionHistory;
 use crate::photometric::vignetting::RadialVignetting;
 use crate::photometric::{gain, PhotometricCalibration};
 use crate::prior::PriorScale;
-use crate::refine::{FrameLink, GlobalRefinement, Reassociation, RefinementKeyframe};
+use crate::refine::{FrameLink, GlobalRefinement, Reassociation, RefinementKeyframe, RefinementVignetting};
 use crate::residual::{AffineBrightness, BrightnessTransfer, HostPatch, RobustCost, PATTERN8};
 use crate::settings::Settings;
 use crate::track::rotation::{RotationAlignment, RotationReference};
@@ -212,6 +212,8 @@ pub struct Odometry {
     /// The vignetting estimated online (`Settings::online_vignetting`), once accepted: the
     /// `photometric` calibration divides it out of every later frame.
     online_vignetting: Option<RadialVignetting>,
+    /// The first frame whose image had `online_vignetting` divided out.
+    online_vignetting_from: usize,
     /// Rotation-only poses of the frames before the segment's map has matured (`None` from
     /// then on, or when a frame broke the chain; see `pose_by_rotation`).
     rotation_chain: Option<RotationChain>,
@@ -321,6 +323,7 @@ impl Odometry {
             timings: StageTimings::default(),
             photometric: None,
             online_vignetting: None,
+            online_vignetting_from: 0,
             rotation_chain: None,
         })
     }
@@ -1206,8 +1209,8 @@ impl Odometry {
     }
 
     /// Divide a vignetting estimated online out of every later frame (the window's keyframes
-    /// keep theirs: they leave within a window's length, as after an exposure change). A
-    /// calibration given by the caller stays.
+    /// keep theirs: they leave within a window's length, as after an exposure change; the
+    /// refinement divides it out of those it kept). A calibration given by the caller stays.
     fn use_online_vignetting(&mut self, v: RadialVignetting) {
         if self.photometric.is_some() {
             return;
@@ -1221,6 +1224,9 @@ impl Odometry {
             }
             self.photometric = Some(calibration);
             self.online_vignetting = Some(v);
+            // The frame being tracked was corrected (or not) before this update arrived.
+            let next_frame = self.store().frames.len();
+            self.online_vignetting_from = next_frame;
         }
     }
 
@@ -1352,7 +1358,8 @@ impl Odometry {
             .filter_map(|k| {
                 let c_wk = reported.get(&k.id)?;
                 let depth_scale = store.keyframe_corrections.get(k.id).map_or(1.0, |w| w.scale);
-                Some(RefinementKeyframe { pose: c_wk.inverse(), depth_scale, kept: k })
+                let vignetting_removed = self.online_vignetting.filter(|_| k.frame_index >= self.online_vignetting_from);
+                Some(RefinementKeyframe { pose: c_wk.inverse(), depth_scale, kept: k, vignetting_removed })
             })
             .collect();
         let frames = store
@@ -1370,9 +1377,10 @@ impl Odometry {
         drop(store);
         let loops = self.mapping.read(|m| m.loop_events().0.iter().map(|e| (e.query, e.candidate)).collect());
         let reassociation = Reassociation { span: self.settings.refinement_reassociation_span, loops };
-        let calibrated_vignette = self.photometric.as_ref().is_some_and(|p| p.vignette_size().is_some());
-        let estimate_vignetting = self.settings.refinement_vignetting && !calibrated_vignette;
-        GlobalRefinement::new(self.camera, &options, keyframes, points, frames, &reassociation, estimate_vignetting)
+        // A vignette in the frames' calibration is the caller's unless it was estimated online.
+        let calibrated_vignette = self.online_vignetting.is_none() && self.photometric.as_ref().is_some_and(|p| p.vignette_size().is_some());
+        let vignetting = RefinementVignetting { known: self.online_vignetting, estimate: self.settings.refinement_vignetting && !calibrated_vignette };
+        GlobalRefinement::new(self.camera, &options, keyframes, points, frames, &reassociation, vignetting)
     }
 
     pub fn candidate_count(&self) -> usize {

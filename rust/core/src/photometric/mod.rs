@@ -15,8 +15,12 @@ pub struct PhotometricCalibration {
     inverse_response: [f32; 256],
     /// Per-pixel attenuation in (0, 1], maximum 1; `None` for no vignetting.
     vignette: Option<Image>,
+    /// `1 / V` per pixel (a product per pixel is cheaper than a quotient).
+    inverse_vignette: Option<Vec<f32>>,
     /// The vignette's smallest value (1 without one).
     vignette_min: f32,
+    /// `G⁻¹` is the identity (a vignette estimated online comes without a response).
+    identity_response: bool,
 }
 
 impl PhotometricCalibration {
@@ -60,7 +64,9 @@ impl PhotometricCalibration {
             }
         };
         let vignette_min = vignette.as_ref().map_or(1.0, |v| v.data.iter().fold(1.0f32, |m, &x| m.min(x)));
-        Ok(PhotometricCalibration { inverse_response: g, vignette, vignette_min })
+        let inverse_vignette = vignette.as_ref().map(|v| v.data.iter().map(|&x| 1.0 / x).collect());
+        let identity_response = g.iter().enumerate().all(|(k, &v)| v == k as f32);
+        Ok(PhotometricCalibration { inverse_response: g, vignette, inverse_vignette, vignette_min, identity_response })
     }
 
     /// The calibrated intensity from which a pixel counts as clipped, for a raw clipping
@@ -99,13 +105,13 @@ impl PhotometricCalibration {
                 )));
             }
         }
-        // Interpolated between 8-bit levels (float input is allowed).
-        let mut data: Vec<f32> = image.data.iter().map(|&x| self.response(x)).collect();
-        if let Some(v) = &self.vignette {
-            for (d, &a) in data.iter_mut().zip(&v.data) {
-                *d /= a;
-            }
-        }
+        // Interpolated between 8-bit levels (float input is allowed); the identity is a clamp.
+        let data: Vec<f32> = match (&self.inverse_vignette, self.identity_response) {
+            (Some(inv), true) => image.data.iter().zip(inv).map(|(&x, &a)| x.clamp(0.0, 255.0) * a).collect(),
+            (Some(inv), false) => image.data.iter().zip(inv).map(|(&x, &a)| self.response(x) * a).collect(),
+            (None, true) => image.data.iter().map(|&x| x.clamp(0.0, 255.0)).collect(),
+            (None, false) => image.data.iter().map(|&x| self.response(x)).collect(),
+        };
         Ok(Image { width: image.width, height: image.height, data })
     }
 }

@@ -95,6 +95,13 @@ impl RadialVignetting {
         RadialVignetting { log_coefficients: [a[0] + b[0], a[1] + b[1], a[2] + b[2]], ..*self }
     }
 
+    /// The vignetting that undoes this one (its logs negated): `v.times(&u.inverse())` is
+    /// what is left of `v` once `u` was divided out.
+    pub fn inverse(&self) -> RadialVignetting {
+        let [a, b, c] = self.log_coefficients;
+        RadialVignetting { log_coefficients: [-a, -b, -c], ..*self }
+    }
+
     pub fn log_coefficients(&self) -> [f64; 3] {
         self.log_coefficients
     }
