@@ -85,9 +85,9 @@ impl PhotometricCalibration {
     fn response(&self, x: f32) -> f32 {
         let g = &self.inverse_response;
         let x = x.clamp(0.0, 255.0);
-        let k = (x as usize).min(254);
+        let k = (x as u32).min(254) as u8 as usize;
         let f = x - k as f32;
-        g[k] * (1.0 - f) + g[k + 1] * f
+        g[k] + (g[k + 1] - g[k]) * f
     }
 
     /// The vignette's size, if there is one.
