@@ -340,7 +340,7 @@ class Settings:
     refinement_vignetting: bool
     """Without a calibrated vignette, the refinement first estimates a radial one from the map and divides it out."""
     online_vignetting: bool
-    """Without a calibrated vignette, estimate a radial one online from the points that leave the window (the refinement's estimator) and divide it out of every later frame once it is accepted (a darkening to 0.97 or less at the corners); a given calibration is kept, and with ``keep_keyframe_images`` (the refinement) none is estimated online. Off by default."""
+    """Without a calibrated vignette, estimate a radial one online from the points that leave the window (the refinement's estimator) and divide it out of every later frame once it is accepted (a darkening to 0.97 or less at the corners); a given calibration is kept; the offline refinement starts its own estimate from it. On by default."""
     online_vignetting_keyframes: int
     """Keyframes whose points must be in before the online vignetting estimate (tried again at 2× and 4× while refused)."""
     threads: int
@@ -526,8 +526,8 @@ class Refinement:
         """One Levenberg-Marquardt iteration: ``iteration``, ``energy_before``, ``energy_after``,
         ``accepted``, ``done``."""
     def finish(self) -> dict[str, Any]:
-        """End it (a segment whose photometric energy would rise is put back): ``iterations``,
-        ``segments``, ``keyframes``, ``points``, ``residuals``, ``rejected_residuals``,
+        """End it (each segment put in the lowest photometric state it passed through; one that
+        never went below its start is put back): ``iterations``, ``segments``, ``keyframes``, ``points``, ``residuals``, ``rejected_residuals``,
         ``initial_photometric_energy``, ``final_photometric_energy``, ``reverted_segments``,
         ``vignetting_at_corner`` (float or None)."""
     def vignette(self) -> np.ndarray | None:

@@ -197,11 +197,13 @@ class RefinedMap:
 
     ``energies``: per iteration the total energy (photometric and frame priors) before and
     after it; ``initial_energy`` / ``final_energy``: the photometric energy over the same
-    residuals at the start and the end (the refinement never raises it: a map segment whose
-    energy would rise is left as it was, counted in ``reverted_segments``).
+    residuals at the start and the end (the refinement never raises it: each map segment ends
+    in the lowest photometric state it passed through; one that never went below its start is
+    left as it was, counted in ``reverted_segments``).
     ``vignetting_at_corner``: without a calibrated vignette, the refinement estimates a radial
-    one from the map and divides it out first; its attenuation at the farthest image corner
-    (e.g. 0.8), or None when the map showed none; ``vignette`` the same as an image of the
+    one from the map and divides it out first (with one estimated online, the product of
+    both); its attenuation at the farthest image corner (e.g. 0.8), or None when none was
+    found; ``vignette`` the same as an image of the
     camera's size (a calibration for a second run: ``Tracker(..., photometric=...)``)."""
 
     trajectory: Trajectory
@@ -506,7 +508,10 @@ class Tracker:
         Without a calibrated vignette (``photometric=`` with one), a radial vignetting is first
         estimated from the map in a few short trial refinements and divided out of the
         keyframes' images when it predicts the points' brightness clearly better
-        (``settings.refinement_vignetting``; the result's ``vignetting_at_corner``).
+        (``settings.refinement_vignetting``; the result's ``vignetting_at_corner``). A vignetting
+        estimated online (``settings.online_vignetting``) is where it starts: it is divided out
+        of the keyframes from before it was found, and what is left of the lens's is multiplied
+        in.
 
         Args:
             iterations: at most this many Levenberg-Marquardt iterations (fewer when converged).

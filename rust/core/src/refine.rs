@@ -17,8 +17,9 @@
 //! where that estimate starts, and every keyframe is brought under the same one first.
 //!
 //! Residual states are fixed once, at the start (an observation above its target's outlier
-//! threshold is left out), so the energy of every iteration is over the same residuals; a
-//! segment whose photometric energy would end higher than it started is left as it was.
+//! threshold is left out), so the energy of every iteration is over the same residuals; each
+//! segment ends in the state of lowest photometric energy it reached (the start, if it never
+//! went below it).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -193,11 +194,28 @@ struct Segment {
     /// Total energy at the current state.
     energy: f64,
     initial_photometric: f64,
-    /// Starting state, for a segment whose photometric energy ends higher.
-    start_poses: Vec<(Se3, AffineBrightness)>,
-    start_idepths: Vec<f64>,
+    /// The state of lowest photometric energy so far (the start at first): LM accepts a
+    /// step on the total energy, whose affine and anchor priors may buy a lower total with a
+    /// higher photometric energy; the refinement answers with its best photometric state.
+    best_photometric: f64,
+    best_poses: Vec<(Se3, AffineBrightness)>,
+    best_idepths: Vec<f64>,
+    /// Whether the best state is still the start.
+    best_is_start: bool,
     /// Points with no usable observation: they move with their host only.
     passengers: Vec<WindowPoint>,
+}
+
+impl Segment {
+    /// Keep the current state if its photometric energy `e` is the lowest yet.
+    fn remember_if_best(&mut self, e: f64) {
+        if e < self.best_photometric {
+            self.best_photometric = e;
+            self.best_poses = self.window.keyframes.iter().map(|k| (k.pose, k.affine)).collect();
+            self.best_idepths = self.window.points.iter().map(|p| p.idepth).collect();
+            self.best_is_start = e >= self.initial_photometric;
+        }
+    }
 }
 
 /// The global refinement problem: build it with [`GlobalRefinement::new`], call
@@ -317,8 +335,10 @@ impl GlobalRefinement {
                 done: false,
                 energy: 0.0,
                 initial_photometric: 0.0,
-                start_poses: Vec::new(),
-                start_idepths: Vec::new(),
+                best_photometric: f64::INFINITY,
+                best_poses: Vec::new(),
+                best_idepths: Vec::new(),
+                best_is_start: true,
                 passengers: Vec::new(),
             });
         }
@@ -416,8 +436,7 @@ impl GlobalRefinement {
             seg.window.points = kept;
             seg.passengers = passengers;
             seg.initial_photometric = photometric_energy(&seg.window, &options);
-            seg.start_poses = seg.window.keyframes.iter().map(|k| (k.pose, k.affine)).collect();
-            seg.start_idepths = seg.window.points.iter().map(|p| p.idepth).collect();
+            seg.remember_if_best(seg.initial_photometric);
             seg.done = seg.window.points.is_empty();
             seg.energy = crate::window::optimize::total_energy(&seg.window, &options);
         }
@@ -454,6 +473,11 @@ impl GlobalRefinement {
         self.vignetting.as_ref()
     }
 
+    /// The photometric energy at the current state, over the residuals fixed at the start.
+    pub fn photometric_energy(&self) -> f64 {
+        self.segments.iter().map(|s| photometric_energy(&s.window, &self.options)).sum()
+    }
+
     /// Keyframes and points in the problem.
     pub fn size(&self) -> (usize, usize) {
         (self.segments.iter().map(|s| s.window.keyframes.len()).sum(), self.segments.iter().map(|s| s.window.points.len()).sum())
@@ -483,6 +507,9 @@ impl GlobalRefinement {
             let report = optimize(&mut seg.window, &options, &mut seg.solver)?;
             seg.lambda = report.lambda;
             seg.energy = report.final_energy;
+            if report.accepted > 0 {
+                seg.remember_if_best(photometric_energy(&seg.window, &self.options));
+            }
             it.energy_before += report.initial_energy;
             it.energy_after += report.final_energy;
             it.accepted += report.accepted;
@@ -492,7 +519,8 @@ impl GlobalRefinement {
         Ok(it)
     }
 
-    /// End the refinement: a segment whose photometric energy rose is put back as it started.
+    /// End the refinement: each segment is put in its state of lowest photometric energy (as it
+    /// started, if that is where it was lowest).
     pub fn finish(&mut self) -> RefinementSummary {
         if let Some(s) = &self.summary {
             return s.clone();
@@ -505,16 +533,18 @@ impl GlobalRefinement {
         };
         for seg in &mut self.segments {
             let mut e = photometric_energy(&seg.window, &self.options);
-            if e > seg.initial_photometric {
-                for (k, (p, a)) in seg.window.keyframes.iter_mut().zip(&seg.start_poses) {
+            if e > seg.best_photometric {
+                if seg.best_is_start {
+                    summary.reverted_segments += 1;
+                }
+                for (k, (p, a)) in seg.window.keyframes.iter_mut().zip(&seg.best_poses) {
                     k.pose = *p;
                     k.affine = *a;
                 }
-                for (p, d) in seg.window.points.iter_mut().zip(&seg.start_idepths) {
+                for (p, d) in seg.window.points.iter_mut().zip(&seg.best_idepths) {
                     p.idepth = *d;
                 }
-                e = seg.initial_photometric;
-                summary.reverted_segments += 1;
+                e = seg.best_photometric;
             }
             summary.keyframes += seg.window.keyframes.len();
             summary.points += seg.window.points.len();

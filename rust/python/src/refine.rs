@@ -55,8 +55,8 @@ impl PyRefinement {
         })
     }
 
-    /// End the refinement (a map segment whose photometric energy would have risen is put
-    /// back): a dict with ``iterations``, ``segments``, ``keyframes``, ``points``,
+    /// End the refinement (each map segment put in the lowest photometric state it passed
+    /// through; one that never went below its start is put back): a dict with ``iterations``, ``segments``, ``keyframes``, ``points``,
     /// ``residuals``, ``rejected_residuals``, ``initial_photometric_energy``,
     /// ``final_photometric_energy``, ``reverted_segments`` and ``vignetting_at_corner`` (the
     /// estimated vignetting's attenuation at the farthest corner, or None).

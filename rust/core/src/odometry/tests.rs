@@ -500,17 +500,22 @@ fn global_refinement_lowers_the_energy_and_keeps_the_trajectory() {
     assert_eq!(keyframes, odo.keyframes().len(), "every keyframe is a variable");
     assert!(keyframes > 8 && points > 1000, "{keyframes} keyframes, {points} points");
     let mut last = f64::INFINITY;
+    let mut lowest = refinement.photometric_energy();
     for _ in 0..12 {
         let it = refinement.step().unwrap();
         assert!(it.energy_after <= it.energy_before, "iteration {}: energy rose {} → {}", it.iteration, it.energy_before, it.energy_after);
         assert!(it.energy_before <= last * (1.0 + 1e-9));
         last = it.energy_after;
+        lowest = lowest.min(refinement.photometric_energy());
         if it.done {
             break;
         }
     }
     let summary = refinement.finish();
     assert!(summary.final_photometric_energy <= summary.initial_photometric_energy);
+    // The refinement answers with the lowest photometric state it passed through.
+    assert!(summary.final_photometric_energy <= lowest * (1.0 + 1e-12), "{} vs lowest {lowest}", summary.final_photometric_energy);
+    assert!((refinement.photometric_energy() - summary.final_photometric_energy).abs() <= 1e-9 * lowest);
     assert!(summary.final_photometric_energy < 0.999 * summary.initial_photometric_energy, "{summary:?}");
     let refined: Vec<Se3> = refinement.trajectory().iter().map(|e| e.pose.expect("pose")).collect();
     assert_eq!(refined.len(), online.len());
