@@ -227,6 +227,8 @@ class Settings:
     """After snapping, a frame whose translational flow grows more than this many times faster than its median rate since the snap (per second, and by more than twice ``init_snap_flow``) puts the initialization in doubt: it starts again from that frame instead of making a map."""
     init_direction_starts: bool
     """When the initializer is done (without the prior's triangulation), align its last frame again from flat depth along 26 translation directions and keep a solution that explains that frame clearly better and the earlier frames as well: over short, rotation-rich baselines the carried alignment can settle on a wrong translation direction whose map then drifts in rotation."""
+    init_direction_max_deferrals: int
+    """When that second guess finds two acceptable directions more than 45° apart within 1 % in RMSE, the frame cannot tell the direction: initialize on, at most this many frames (0: never wait)."""
     init_regularization_unsnapped: float
     """Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w)."""
     init_regularization_snapped: float

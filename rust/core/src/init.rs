@@ -42,6 +42,22 @@ const DIRECTION_MAX_REVERSAL_COS: f64 = -0.5;
 /// Directions are second-guessed only while the median translational flow is at most this
 /// multiple of the flow of the rotation (angle × focal length).
 const DIRECTION_FLOW_RATIO: f64 = 2.0;
+/// Two acceptable directions more than acos(this) apart whose RMSEs on the last frame are
+/// within [`DIRECTION_TIE_RMSE`] of each other make the direction a tie: the frame cannot tell
+/// them apart, and the initializer goes on (`Settings::init_direction_max_deferrals`).
+const DIRECTION_TIE_COS: f64 = std::f64::consts::FRAC_1_SQRT_2;
+const DIRECTION_TIE_RMSE: f64 = 0.01;
+
+/// What [`Initializer::second_guess_direction`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Direction {
+    /// The initializer's own solution stands.
+    Kept,
+    /// A fresh start's solution replaced it.
+    Changed,
+    /// Two far-apart directions explain the frame equally well: initialize on.
+    Tie,
+}
 
 /// Frames kept for re-tracking once the map exists.
 const KEPT_FRAMES: usize = 40;
@@ -405,7 +421,10 @@ impl Initializer {
         self.last_rmse = chosen.2;
         let status = self.finish_frame(frame_index, previous, chosen.0, chosen.1, prior, was_snapped);
         if status == InitStatus::Done && self.settings.init_direction_starts && !self.triangulated {
-            self.second_guess_direction(frame_index, frame, exposure);
+            let may_defer = self.frames_since_snap < self.settings.init_frames_after_snap + self.settings.init_direction_max_deferrals;
+            if self.second_guess_direction(frame_index, frame, exposure, may_defer) == Direction::Tie {
+                return InitStatus::Initializing;
+            }
         }
         status
     }
@@ -446,7 +465,11 @@ impl Initializer {
     /// `Settings::init_direction_starts`): align the last frame again from flat depth along 26
     /// directions around the camera (the current rotation, the current translation length) and
     /// take the solution whose RMSE on this frame is clearly lower than the initializer's own, as
-    /// long as its map explains the earlier frames about as well.
+    /// long as its map explains the earlier frames about as well. With `may_defer`, a tie
+    /// between two far-apart directions (see [`DIRECTION_TIE_COS`]) changes nothing and is
+    /// reported: the next frame, with more parallax, decides (on the shared 7-Scenes clip, one
+    /// frame after the snap's fourth a direction 32° from the true one and one 112° off are
+    /// within 0.2 % in RMSE and the wrong one wins; a frame later the right one does).
     ///
     /// Why: over a short, rotation-rich baseline (hand-held starts) the rotation and the
     /// translation direction trade against each other, and the joint alignment, carried from
@@ -457,15 +480,15 @@ impl Initializer {
     /// carried one missed. Free depths can also fit the last frame alone by sliding each point
     /// along a wrong epipolar line (forward motion, repetitive texture: KITTI), which is why a
     /// candidate must also track the kept frames about as well as the initializer's map.
-    fn second_guess_direction(&mut self, frame_index: usize, frame: &Pyramid, exposure: f64) {
+    fn second_guess_direction(&mut self, frame_index: usize, frame: &Pyramid, exposure: f64, may_defer: bool) -> Direction {
         let active: Vec<f64> = self.levels[0].points.iter().filter(|p| p.active).map(|p| p.idepth).collect();
         if active.is_empty() {
-            return;
+            return Direction::Kept;
         }
         // The translation length that gives flat (unit) depths the current parallax.
         let length = self.pose.translation.norm() * active.iter().sum::<f64>() / active.len() as f64;
         if length.is_nan() || length <= 1e-9 {
-            return;
+            return Direction::Kept;
         }
         let rotation = self.pose.rotation;
         // Only where the rotation moves the image about as much as the translation: a
@@ -475,7 +498,7 @@ impl Initializer {
         let fx = self.levels[0].camera.fx;
         let rotation_flow = rotation.angle() * fx;
         if self.last_flow > DIRECTION_FLOW_RATIO * rotation_flow {
-            return;
+            return Direction::Kept;
         }
         let mut directions = Vec::with_capacity(26);
         for x in -1i32..=1 {
@@ -530,6 +553,7 @@ impl Initializer {
             })
             .collect();
         let mut best: Option<usize> = None;
+        let mut acceptable = vec![false; candidates.len()];
         for (i, (_, pose, _, rmse, consistency)) in candidates.iter().enumerate() {
             if crate::diagnostics::enabled() {
                 let c = centre(pose);
@@ -540,21 +564,31 @@ impl Initializer {
                     d[0], d[1], d[2], c[0], c[1], c[2], self.last_rmse
                 );
             }
-            let acceptable = promising(pose, *rmse) && *consistency <= DIRECTION_CONSISTENCY_SLACK * own_consistency;
-            if acceptable && best.is_none_or(|b| *rmse < candidates[b].3) {
+            acceptable[i] = promising(pose, *rmse) && *consistency <= DIRECTION_CONSISTENCY_SLACK * own_consistency;
+            if acceptable[i] && best.is_none_or(|b| *rmse < candidates[b].3) {
                 best = Some(i);
             }
         }
-        if let Some(i) = best {
-            let (levels, pose, affine, rmse, _) = candidates.into_iter().nth(i).expect("index from the same list");
-            self.levels = levels;
-            self.pose = pose;
-            self.affine = affine;
-            self.last_rmse = rmse;
-            if let Some(last) = self.history.last_mut() {
-                *last = (frame_index, pose, affine);
+        let Some(b) = best else { return Direction::Kept };
+        let (best_direction, best_rmse) = (centre(&candidates[b].1), candidates[b].3);
+        let tie = candidates.iter().enumerate().any(|(i, (_, pose, _, rmse, _))| {
+            acceptable[i] && centre(pose).dot(&best_direction) < DIRECTION_TIE_COS && *rmse <= best_rmse * (1.0 + DIRECTION_TIE_RMSE)
+        });
+        if tie && may_defer {
+            if crate::diagnostics::enabled() {
+                eprintln!("  direction tie at frame {frame_index}: initializing on");
             }
+            return Direction::Tie;
         }
+        let (levels, pose, affine, rmse, _) = candidates.into_iter().nth(b).expect("index from the same list");
+        self.levels = levels;
+        self.pose = pose;
+        self.affine = affine;
+        self.last_rmse = rmse;
+        if let Some(last) = self.history.last_mut() {
+            *last = (frame_index, pose, affine);
+        }
+        Direction::Changed
     }
 
     /// All depths back to 1 (flat), without information.

@@ -256,7 +256,7 @@ define_settings! {
     /// the 640×480 scale) reaches this; before, each frame starts again from flat depth.
     init_snap_flow: f64 = 8.0,
     /// Frames tracked after snapping before the window is started …
-    init_frames_after_snap: usize = 5,
+    init_frames_after_snap: usize = 4,
     /// … and the median translational flow (pixels, at the 640×480 scale) the depths must be
     /// triangulated from by then (DSO asks for none; with 20 the shared 7-Scenes map came at
     /// frame 25, DSO's at 15, for no fewer wrong starts in `bench_starts.py`).
@@ -284,6 +284,10 @@ define_settings! {
     /// baselines the carried alignment can settle on a wrong translation direction whose map
     /// then drifts in rotation (see `Initializer::second_guess_direction`).
     init_direction_starts: bool = true,
+    /// When that second guess finds two acceptable directions far apart (over 45°) that explain
+    /// the frame within 1 % of each other, the frame cannot tell the direction: initialize on,
+    /// at most this many frames, before making the map (0: never wait).
+    init_direction_max_deferrals: usize = 3,
     /// Weight holding inverse depths at 1 and translation at 0 before snapping (DSO's α_w).
     init_regularization_unsnapped: f64 = 22500.0,
     /// Weight pulling inverse depths toward their neighbours' after snapping.
