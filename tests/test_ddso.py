@@ -232,18 +232,19 @@ def test_a_wrong_translation_direction_at_the_start_is_corrected() -> None:
 
 @pytest.mark.slow
 def test_a_tie_between_two_translation_directions_waits_for_the_next_frame() -> None:
-    """7-Scenes redkitchen from frame 0, plain mode: four frames after the snap (frame 17) the
-    second guess finds a direction 32° from the true one and one 112° off that explain the frame
-    within 0.2 % of each other, and the wrong one is lower. The initializer takes such a tie as
-    doubt and goes on; a frame later the right direction wins clearly. Made at frame 17 anyway,
-    the map turns the camera away from the truth by 40° over 120 frames."""
+    """7-Scenes redkitchen from frame 0, plain mode, with the map due four frames after the snap
+    (frame 17; the default is five): there the second guess finds a direction 32° from the true
+    one and one 112° off that explain the frame within 0.2 % of each other, and the wrong one is
+    lower. The initializer takes such a tie as doubt and goes on; a frame later the right
+    direction wins clearly. Made at frame 17 anyway, the map turns the camera away from the
+    truth by 40° over 120 frames."""
     from ddso.datasets import open_sequence
 
     seq = open_sequence(shared_sequence("7scenes-redkitchen-0000-0499"))
     truth = seq.groundtruth.poses
 
-    def start(settings: dict | None) -> tuple[int, float]:
-        tracker = ddso.Tracker(seq.camera, settings=settings)
+    def start(settings: dict) -> tuple[int, float]:
+        tracker = ddso.Tracker(seq.camera, settings={"init_frames_after_snap": 4, **settings})
         for i in range(120):
             tracker.track(seq[i].image, seq[i].timestamp)
         poses, a = tracker.trajectory().poses, tracker.initialized_at_frame
@@ -254,7 +255,7 @@ def test_a_tie_between_two_translation_directions_waits_for_the_next_frame() -> 
             worst = max(worst, float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1)))))
         return a, worst
 
-    frame, drift = start(None)
+    frame, drift = start({})
     assert frame <= 18 and drift < 8.0, (frame, drift)  # measured 18, 3.6°
     hasty_frame, hasty_drift = start({"init_direction_max_deferrals": 0})
     assert hasty_frame < frame and hasty_drift > 20.0, f"not waiting no longer goes wrong ({hasty_frame}, {hasty_drift:.1f}°): the case needs rebuilding"

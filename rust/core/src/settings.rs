@@ -256,7 +256,7 @@ define_settings! {
     /// the 640×480 scale) reaches this; before, each frame starts again from flat depth.
     init_snap_flow: f64 = 8.0,
     /// Frames tracked after snapping before the window is started …
-    init_frames_after_snap: usize = 4,
+    init_frames_after_snap: usize = 5,
     /// … and the median translational flow (pixels, at the 640×480 scale) the depths must be
     /// triangulated from by then (DSO asks for none; with 20 the shared 7-Scenes map came at
     /// frame 25, DSO's at 15, for no fewer wrong starts in `bench_starts.py`).

@@ -516,9 +516,7 @@ fn global_refinement_lowers_the_energy_and_keeps_the_trajectory() {
     // The refinement answers with the lowest photometric state it passed through.
     assert!(summary.final_photometric_energy <= lowest * (1.0 + 1e-12), "{} vs lowest {lowest}", summary.final_photometric_energy);
     assert!((refinement.photometric_energy() - summary.final_photometric_energy).abs() <= 1e-9 * lowest);
-    // It descends (0.1 % here: the corridor's online map is already close to the optimum; the
-    // map made four frames after the snap instead of five left 0.097 % to gain).
-    assert!(summary.final_photometric_energy < 0.9995 * summary.initial_photometric_energy, "{summary:?}");
+    assert!(summary.final_photometric_energy < 0.999 * summary.initial_photometric_energy, "{summary:?}");
     let refined: Vec<Se3> = refinement.trajectory().iter().map(|e| e.pose.expect("pose")).collect();
     assert_eq!(refined.len(), online.len());
     let (e_online, e_refined) = (scaled_position_rmse(&online, &gts, first), scaled_position_rmse(&refined, &gts, first));
